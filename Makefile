@@ -1,0 +1,33 @@
+# Two commands on a fresh machine: `make demo` and `make test`.
+SHELL := /bin/bash
+PY ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.setup-stamp
+WORKSPACE ?= demo-workspace
+PYTEST_ARGS ?=
+
+.PHONY: setup demo test test-fast models serve stop bench clean
+
+# The venv is refreshed only when pyproject.toml changed (a quick no-op otherwise).
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	@$(BIN)/python -m pip install -q --upgrade pip
+	@$(BIN)/python -c "import torch, torchvision; assert torch.__version__.startswith('2.14.1')" 2>/dev/null \
+	  || $(BIN)/pip install -q torch==2.14.1 torchvision==0.29.1
+	@$(BIN)/pip install -q -e ".[orchestration,models,dev]"
+	@touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/egopressure demo $(WORKSPACE)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow and not services" $(PYTEST_ARGS)
+
+clean:
+	rm -rf $(WORKSPACE) .pytest_cache

@@ -1,0 +1,192 @@
+"""The pipeline config: one typed section per stage, plus runtime settings.
+
+```python
+cfg = load_config("my.yaml", overrides=["pose.lr=0.003"])
+cfg.pose.lr            # typed
+cfg.section("pose")    # the stage config that goes into the pose stage key
+```
+
+Sources, later ones win: the defaults (identical to `configs/default.yaml`),
+a named preset (`configs/presets/<name>.yaml`), a YAML file, `--set
+key.path=value` overrides (values parsed as YAML). Unknown keys and wrong types
+are errors that name the dotted key. `runtime` holds how to run (workers,
+tracking URI, device): it is never part of a stage key.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import Field, ValidationError
+
+from egopressure.configbase import ConfigBase, canonical_json, content_hash
+from egopressure.io.ingest import IngestConfig
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+CONFIG_DIR = REPO_ROOT / "configs"
+
+
+class ConfigError(ValueError):
+    """A config source is invalid; the message names the key."""
+
+
+class RuntimeConfig(ConfigBase):
+    """How to run: never part of any stage key."""
+
+    dask_address: str | None = None
+    """Address of an existing Dask scheduler (tcp://host:8786); None starts a LocalCluster."""
+    n_workers: int = 2
+    """LocalCluster workers."""
+    threads_per_worker: int = 1
+    """Threads per LocalCluster worker."""
+    processes: bool | None = None
+    """LocalCluster worker processes (True) or threads (False); None: processes
+    only when a Prefect API server is configured (ephemeral Prefect and process
+    workers do not mix)."""
+    mlflow_tracking_uri: str | None = None
+    """MLflow tracking URI; None: sqlite:///<workspace>/mlflow.db."""
+    mlflow_experiment: str = "egopressure"
+    """MLflow experiment name."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Torch device for the fitting and learning stages."""
+    torch_threads: int | None = None
+    """torch.set_num_threads per task; None: cores / workers."""
+    task_retries: int = 1
+    """Prefect retries per stage task (a lost worker is retried)."""
+
+
+class PipelineConfig(ConfigBase):
+    """Every stage's config."""
+
+    ingest: IngestConfig = Field(default_factory=IngestConfig)
+    runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)
+
+    def section(self, name: str) -> ConfigBase:
+        """One stage's config (what its stage key hashes)."""
+        if name not in type(self).model_fields:
+            raise ConfigError(f"unknown config section {name!r}; sections: {', '.join(type(self).model_fields)}")
+        return getattr(self, name)
+
+    def stage_hashes(self) -> dict[str, str]:
+        """Content hash of every stage section (runtime excluded)."""
+        return {n: getattr(self, n).content_hash() for n in type(self).model_fields if n != "runtime"}
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """`"pose.lr=0.003"` -> (["pose", "lr"], 0.003); the value is parsed as YAML."""
+    if "=" not in item:
+        raise ConfigError(f"override {item!r} must look like key.path=value")
+    key, value = item.split("=", 1)
+    path = [p for p in key.strip().split(".") if p]
+    if not path:
+        raise ConfigError(f"override {item!r} has an empty key")
+    try:
+        parsed = yaml.safe_load(value) if value.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"override {key!r}: value {value!r} is not valid YAML ({exc})") from None
+    return path, parsed
+
+
+def _set_path(data: dict, model: type[ConfigBase], path: list[str], value: Any, full: str) -> None:
+    node, cls = data, model
+    for i, part in enumerate(path):
+        fields = cls.model_fields if cls is not None else None
+        if fields is not None and part not in fields:
+            where = ".".join(path[:i]) or "the config"
+            raise ConfigError(f"unknown config key {full!r}: {where} has no field {part!r} "
+                              f"(fields: {', '.join(fields)})")
+        if i == len(path) - 1:
+            node[part] = value
+            return
+        ann = fields[part].annotation if fields is not None else None
+        cls = ann if isinstance(ann, type) and issubclass(ann, ConfigBase) else None
+        child = node.get(part)
+        if not isinstance(child, dict):
+            child = {}
+            node[part] = child
+        node = child
+
+
+def _merge(base: dict, update: Mapping) -> dict:
+    out = dict(base)
+    for k, v in update.items():
+        out[k] = _merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _check_keys(data: Mapping, model: type[ConfigBase], prefix: str, source: str) -> None:
+    for k, v in data.items():
+        if k not in model.model_fields:
+            full = f"{prefix}{k}"
+            raise ConfigError(f"{source}: unknown config key {full!r} "
+                              f"(fields of {prefix.rstrip('.') or 'the config'}: {', '.join(model.model_fields)})")
+        ann = model.model_fields[k].annotation
+        if isinstance(v, Mapping) and isinstance(ann, type) and issubclass(ann, ConfigBase):
+            _check_keys(v, ann, f"{prefix}{k}.", source)
+
+
+def _read_yaml(path: Path) -> dict:
+    try:
+        data = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config file {path}: invalid YAML ({exc})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path}: top level must be a mapping")
+    return data
+
+
+def load_config(path: str | Path | None = None, overrides: Iterable[str] = (), preset: str | None = None,
+                base: Mapping | None = None) -> PipelineConfig:
+    """Build the pipeline config from defaults, a preset, a YAML file and overrides."""
+    data: dict = dict(base or {})
+    if preset:
+        p = CONFIG_DIR / "presets" / f"{preset}.yaml"
+        if not p.is_file():
+            known = sorted(q.stem for q in (CONFIG_DIR / "presets").glob("*.yaml"))
+            raise ConfigError(f"unknown preset {preset!r} (known: {', '.join(known) or 'none'})")
+        layer = _read_yaml(p)
+        _check_keys(layer, PipelineConfig, "", str(p))
+        data = _merge(data, layer)
+    if path is not None:
+        layer = _read_yaml(Path(path))
+        _check_keys(layer, PipelineConfig, "", str(path))
+        data = _merge(data, layer)
+    for item in overrides:
+        keys, value = parse_override(item)
+        _set_path(data, PipelineConfig, keys, value, ".".join(keys))
+    return validate_config(data)
+
+
+def validate_config(data: Mapping) -> PipelineConfig:
+    """Validate a (nested) mapping; errors name the dotted key."""
+    try:
+        return PipelineConfig.model_validate(dict(data))
+    except ValidationError as exc:
+        lines = []
+        for err in exc.errors():
+            key = ".".join(str(p) for p in err["loc"])
+            if err["type"] == "extra_forbidden":
+                lines.append(f"unknown config key {key!r}")
+            else:
+                lines.append(f"config key {key!r}: {err['msg']} (got {err.get('input')!r})")
+        raise ConfigError("; ".join(lines)) from None
+
+
+def config_to_yaml(cfg: PipelineConfig) -> str:
+    """The resolved config as YAML (saved next to every run)."""
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+
+
+def default_config_yaml() -> str:
+    header = ("# Default pipeline config. Generated from egopressure/config.py "
+              "(`egopressure config --defaults > configs/default.yaml`); a test keeps them equal.\n")
+    return header + config_to_yaml(PipelineConfig())
+
+
+__all__ = ["ConfigError", "PipelineConfig", "RuntimeConfig", "canonical_json", "config_to_yaml", "content_hash",
+           "default_config_yaml", "load_config", "parse_override", "validate_config"]

@@ -1,0 +1,324 @@
+"""The HDF5 store: one folder per sequence, one HDF5 file per stage, published
+atomically.
+
+```
+<workspace>/store/<sequence>/
+    sequence.h5          the sequence's file: one group per stage (HDF5
+                         external links to the stage files below), rebuilt on
+                         every publish; open it with h5py to browse everything
+    ingest.h5            one file per stage: its datasets, and as attributes
+    sync.h5              its stage key, config, code version, upstream keys,
+    ...                  summary metrics, write id and completion flag
+```
+
+Why a file per stage and not groups inside one file: HDF5 is not safe against
+a process killed mid-write (the whole file, earlier stages included, can be
+left unreadable), and only a file rename is atomic. So a stage writes
+`<stage>.h5.tmp-<id>`, flushes, marks itself complete and renames onto
+`<stage>.h5`; a killed run leaves at most a temporary file that no reader
+trusts and the next writer removes. The per-sequence `sequence.h5` keeps the
+"one file per sequence, a group per stage" view for people browsing with h5py.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import errno
+import json
+import os
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+STORE_DIRNAME = "store"
+INDEX_NAME = "sequence.h5"
+_TMP_MARK = ".tmp-"
+
+
+class StoreError(RuntimeError):
+    """A stage output is missing, incomplete or cannot be written."""
+
+
+@dataclass(frozen=True)
+class StageInfo:
+    """What a published stage file records about itself."""
+
+    stage: str
+    key: str
+    config: dict[str, Any]
+    code_version: str
+    upstream: dict[str, str]
+    metrics: dict[str, float]
+    summary: dict[str, Any]
+    write_id: str
+    created_utc: str
+
+
+@dataclass
+class StageWriter:
+    """Handed to a stage while it writes: `h5` is the (temporary) file, fill
+    `metrics` (float summaries) and `summary` (small JSON-able extras)."""
+
+    h5: h5py.File
+    metrics: dict[str, float] = field(default_factory=dict)
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+class SequenceStore:
+    """All stage outputs of one sequence, under `<root>/<sequence>/`."""
+
+    def __init__(self, root: str | os.PathLike, sequence: str):
+        if not sequence or "/" in sequence or sequence.startswith("."):
+            raise ValueError(f"invalid sequence name {sequence!r}")
+        self.root = Path(root)
+        self.sequence = sequence
+        self.dir = self.root / sequence
+
+    def __repr__(self) -> str:
+        return f"SequenceStore({str(self.dir)!r})"
+
+    # -- reading -----------------------------------------------------------
+
+    def stage_path(self, stage: str) -> Path:
+        return self.dir / f"{stage}.h5"
+
+    def stages(self) -> list[str]:
+        """Names of the published (complete) stages, sorted by creation time."""
+        if not self.dir.is_dir():
+            return []
+        infos = []
+        for p in self.dir.glob("*.h5"):
+            if p.name == INDEX_NAME or _TMP_MARK in p.name:
+                continue
+            info = self._read_info(p)
+            if info is not None:
+                infos.append(info)
+        return [i.stage for i in sorted(infos, key=lambda i: i.created_utc)]
+
+    def has(self, stage: str, key: str | None = None) -> bool:
+        """True if `stage` is published complete (with stage key `key`, if given)."""
+        info = self._read_info(self.stage_path(stage))
+        return info is not None and (key is None or info.key == key)
+
+    def info(self, stage: str) -> StageInfo:
+        info = self._read_info(self.stage_path(stage))
+        if info is None:
+            raise StoreError(f"sequence {self.sequence!r}: stage {stage!r} has no complete output in {self.dir}")
+        return info
+
+    @contextlib.contextmanager
+    def open(self, stage: str) -> Iterator[h5py.File]:
+        """Read-only access to a published stage's file."""
+        self.info(stage)  # raises if missing or incomplete
+        with h5py.File(self.stage_path(stage), "r") as f:
+            yield f
+
+    def _read_info(self, path: Path) -> StageInfo | None:
+        if not path.is_file():
+            return None
+        try:
+            with h5py.File(path, "r") as f:
+                a = f.attrs
+                if not bool(a.get("complete", False)):
+                    return None
+                return StageInfo(
+                    stage=str(a["stage"]),
+                    key=str(a["stage_key"]),
+                    config=json.loads(a["config_json"]),
+                    code_version=str(a["code_version"]),
+                    upstream=json.loads(a["upstream_json"]),
+                    metrics=json.loads(a["metrics_json"]),
+                    summary=json.loads(a["summary_json"]),
+                    write_id=str(a["write_id"]),
+                    created_utc=str(a["created_utc"]),
+                )
+        except (OSError, KeyError, ValueError):
+            # Unreadable or foreign file: not a trusted stage output.
+            return None
+
+    # -- writing -----------------------------------------------------------
+
+    @contextlib.contextmanager
+    def publish(
+        self,
+        stage: str,
+        key: str,
+        config: dict[str, Any] | None = None,
+        code_version: str = "",
+        upstream: dict[str, str] | None = None,
+    ) -> Iterator[StageWriter]:
+        """Write a stage's output atomically.
+
+        Yields a `StageWriter` on a temporary file; on a clean exit the file is
+        marked complete, flushed to disk and renamed onto `<stage>.h5`. On an
+        exception (or a killed process) the previous output, if any, is left
+        untouched and the temporary file is removed (or ignored)."""
+        self._ensure_dir(stage)
+        self._remove_stale_tmp(stage)
+        tmp = self.dir / f"{stage}.h5{_TMP_MARK}{uuid.uuid4().hex[:12]}"
+        try:
+            f = h5py.File(tmp, "w", libver="latest")
+        except OSError as exc:
+            raise StoreError(f"sequence {self.sequence!r}: cannot create stage file {tmp}: {exc}") from exc
+        ok = False
+        try:
+            w = StageWriter(f)
+            yield w
+            a = f.attrs
+            a["stage"] = stage
+            a["stage_key"] = key
+            a["config_json"] = json.dumps(config or {}, sort_keys=True)
+            a["code_version"] = code_version
+            a["upstream_json"] = json.dumps(upstream or {}, sort_keys=True)
+            a["metrics_json"] = json.dumps({k: float(v) for k, v in w.metrics.items()}, sort_keys=True)
+            a["summary_json"] = json.dumps(w.summary, sort_keys=True, default=_json_default)
+            a["write_id"] = uuid.uuid4().hex
+            a["created_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="microseconds")
+            a["complete"] = True
+            f.flush()
+            f.close()
+            _fsync_path(tmp)
+            os.replace(tmp, self.stage_path(stage))
+            _fsync_path(self.dir)
+            ok = True
+        except OSError as exc:
+            raise StoreError(
+                f"sequence {self.sequence!r}: writing stage {stage!r} to {tmp} failed: "
+                f"{os.strerror(exc.errno) if exc.errno else exc}; nothing was published"
+            ) from exc
+        finally:
+            if not ok:
+                with contextlib.suppress(Exception):
+                    f.close()
+                with contextlib.suppress(FileNotFoundError):
+                    tmp.unlink()
+        self._refresh_index()
+
+    def delete(self, stage: str) -> None:
+        """Remove a stage's output (e.g. to force a recompute)."""
+        with contextlib.suppress(FileNotFoundError):
+            self.stage_path(stage).unlink()
+        self._refresh_index()
+
+    def _ensure_dir(self, stage: str) -> None:
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StoreError(f"sequence {self.sequence!r}: cannot create store folder {self.dir} for stage "
+                             f"{stage!r}: {exc.strerror or exc}") from exc
+        if not os.access(self.dir, os.W_OK):
+            raise StoreError(f"sequence {self.sequence!r}: store folder {self.dir} is not writable "
+                             f"(stage {stage!r}); nothing was published")
+
+    def _remove_stale_tmp(self, stage: str) -> None:
+        for p in self.dir.glob(f"{stage}.h5{_TMP_MARK}*"):
+            with contextlib.suppress(OSError):
+                p.unlink()
+
+    def _refresh_index(self) -> None:
+        """Rebuild `sequence.h5`: one external link per published stage."""
+        tmp = self.dir / f"{INDEX_NAME}{_TMP_MARK}{uuid.uuid4().hex[:12]}"
+        try:
+            with h5py.File(tmp, "w") as f:
+                f.attrs["sequence"] = self.sequence
+                for stage in self.stages():
+                    f[stage] = h5py.ExternalLink(f"{stage}.h5", "/")
+            os.replace(tmp, self.dir / INDEX_NAME)
+        except OSError:
+            # The index is a convenience view; the stage files are the truth.
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+
+
+class Workspace:
+    """A processing workspace: the store, Prefect results, MLflow, reports."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root).resolve()
+
+    @property
+    def store_root(self) -> Path:
+        return self.root / STORE_DIRNAME
+
+    @property
+    def results_dir(self) -> Path:
+        """Prefect result storage (task result records: small manifests)."""
+        return self.root / "results"
+
+    @property
+    def reports_dir(self) -> Path:
+        return self.root / "reports"
+
+    @property
+    def mlflow_uri(self) -> str:
+        return f"sqlite:///{self.root / 'mlflow.db'}"
+
+    def sequence(self, name: str) -> SequenceStore:
+        return SequenceStore(self.store_root, name)
+
+    def sequences(self) -> list[str]:
+        if not self.store_root.is_dir():
+            return []
+        return sorted(p.name for p in self.store_root.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+
+# -- dataset helpers ---------------------------------------------------------
+
+BYTES_DTYPE = h5py.vlen_dtype(np.dtype(np.uint8))
+"""Variable-length byte strings (encoded images)."""
+
+
+def write_array(group: h5py.Group, name: str, data: np.ndarray, chunk_frames: int | None = 1,
+                compression: str | None = "lzf") -> h5py.Dataset:
+    """Write `data` chunked along its first axis (`chunk_frames` frames per
+    chunk; None lets h5py choose) and compressed."""
+    data = np.asarray(data)
+    chunks = None
+    if data.ndim >= 1 and data.size > 0 and chunk_frames is not None:
+        chunks = (min(chunk_frames, data.shape[0]), *data.shape[1:])
+    if data.size == 0 or data.ndim == 0:
+        return group.create_dataset(name, data=data)
+    return group.create_dataset(name, data=data, chunks=chunks, compression=compression)
+
+
+def write_bytes_list(group: h5py.Group, name: str, items: list[bytes]) -> h5py.Dataset:
+    """Store a list of encoded blobs (one per frame) without decoding them."""
+    ds = group.create_dataset(name, shape=(len(items),), dtype=BYTES_DTYPE)
+    for i, b in enumerate(items):
+        ds[i] = np.frombuffer(b, dtype=np.uint8)
+    return ds
+
+
+def read_bytes(ds: h5py.Dataset, index: int) -> bytes:
+    """One encoded blob from a `write_bytes_list` dataset."""
+    return np.asarray(ds[index], dtype=np.uint8).tobytes()
+
+
+def _fsync_path(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError as exc:
+        if exc.errno not in (errno.EINVAL, errno.EBADF):
+            raise
+    finally:
+        os.close(fd)
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")

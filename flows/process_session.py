@@ -1,0 +1,97 @@
+"""`process_session`: one raw session -> every stage of every sequence.
+
+Sequences are independent (once a participant's β-calibration is done) and
+run in parallel on the Dask task runner; within a sequence the stages chain.
+Each stage is a cached task keyed by its stage key, so a re-run computes only
+what a config or input change affects. One MLflow run per flow run, one nested
+run per sequence.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from prefect import flow, get_run_logger, tags
+from prefect.artifacts import create_markdown_artifact
+
+from egopressure.config import PipelineConfig, config_to_yaml, validate_config
+from egopressure.io.ingest import raw_ref
+from egopressure.io.raw import read_raw_session
+from flows.runtime import RunRecord, make_task_runner, torch_threads, tracking_uri, workspace_dirs
+from tasks import stages as T
+from tasks.tracking import MlflowProgress, create_run, end_run
+
+
+@flow(name="process-session", log_prints=True)
+def process_session(session_dir: str, workspace: str, config: dict[str, Any] | None = None) -> list[dict]:
+    """Process every sequence of the raw session at `session_dir` into the
+    workspace's store. `config` is a (partial) pipeline config mapping.
+    Returns one row per stage task: sequence, stage, status (ran / cached /
+    failed), stage key and metrics."""
+    logger = get_run_logger()
+    cfg = validate_config(config or {})
+    ws = workspace_dirs(workspace)
+    session = read_raw_session(session_dir)
+    uri = tracking_uri(cfg.runtime, ws)
+    parent = create_run(uri, cfg.runtime.mlflow_experiment, f"process_session {session.session_id}",
+                        tags={"session": session.session_id, "flow": "process_session"})
+    _log_config(parent, cfg)
+    threads = torch_threads(cfg.runtime)
+
+    def opts(t):
+        return t.with_options(result_storage=ws.results_dir, retries=cfg.runtime.task_retries)
+
+    ingest = opts(T.ingest)
+    record = RunRecord()
+    chains: dict[str, dict[str, Any]] = {}
+    seq_runs = {}
+    for name, seq in session.sequences.items():
+        seq_runs[name] = create_run(uri, cfg.runtime.mlflow_experiment, name, parent_run_id=parent.run_id, tags={
+            "session": session.session_id, "sequence": name, "participant": seq.meta.participant_id,
+            "hand_side": seq.meta.hand_side, "gesture": seq.meta.gesture})
+        common = dict(store_root=str(ws.store_root), sequence=name, mlflow=seq_runs[name], torch_threads=threads)
+        with tags(f"sequence:{name}", f"participant:{seq.meta.participant_id}"):
+            f = {}
+            f["ingest"] = ingest.submit(upstream={"raw": raw_ref(session, name)},
+                                        cfg=cfg.ingest.model_dump(mode="json"), **common)
+        chains[name] = f
+
+    failed = []
+    for name, futures in chains.items():
+        seq_failed = False
+        for stage_name, fut in futures.items():
+            try:
+                res = fut.result()
+                record.add(name, stage_name, fut.state.name, res.computed, res.key, res.metrics)
+            except Exception as exc:  # record and keep going: other sequences are independent
+                record.add(name, stage_name, fut.state.name if fut.state else "Failed", None, error=str(exc))
+                logger.error(f"{name}: stage {stage_name} failed: {exc}")
+                seq_failed = True
+        end_run(seq_runs[name], "FAILED" if seq_failed else "FINISHED")
+        if seq_failed:
+            failed.append(name)
+    create_markdown_artifact(markdown=f"# process_session {session.session_id}\n\n{record.markdown()}",
+                             key="process-session-stages", description="stages run / cached per sequence")
+    end_run(parent, "FAILED" if failed else "FINISHED")
+    if failed:
+        errors = "; ".join(f"{r['sequence']}/{r['stage']}: {r['error']}" for r in record.rows if r["error"])
+        raise RuntimeError(f"{len(failed)} sequence(s) failed: {errors}")
+    return record.rows
+
+
+def _log_config(target, cfg: PipelineConfig) -> None:
+    progress = MlflowProgress(target)
+    progress.params(cfg.model_dump(mode="json"))
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "config.yaml"
+        p.write_text(config_to_yaml(cfg))
+        progress.artifact(str(p), "config")
+
+
+def run_process_session(session_dir: str | Path, workspace: str | Path, cfg: PipelineConfig) -> list[dict]:
+    """Run the flow with the task runner the runtime config asks for."""
+    runner = make_task_runner(cfg.runtime)
+    return process_session.with_options(task_runner=runner)(
+        str(Path(session_dir).resolve()), str(Path(workspace).resolve()), cfg.model_dump(mode="json"))
