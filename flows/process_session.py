@@ -19,7 +19,8 @@ from prefect.artifacts import create_markdown_artifact
 from egopressure.config import PipelineConfig, config_to_yaml, validate_config
 from egopressure.io.ingest import raw_ref
 from egopressure.io.raw import read_raw_session
-from flows.runtime import RunRecord, make_task_runner, torch_threads, tracking_uri, workspace_dirs
+from flows.runtime import (RunRecord, artifact_location, make_task_runner, torch_threads, tracking_uri,
+                           workspace_dirs)
 from tasks import stages as T
 from tasks.tracking import MlflowProgress, create_run, end_run
 
@@ -36,7 +37,8 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
     session = read_raw_session(session_dir)
     uri = tracking_uri(cfg.runtime, ws)
     parent = create_run(uri, cfg.runtime.mlflow_experiment, f"process_session {session.session_id}",
-                        tags={"session": session.session_id, "flow": "process_session"})
+                        tags={"session": session.session_id, "flow": "process_session"},
+                        artifact_location=artifact_location(uri, ws))
     _log_config(parent, cfg)
     threads = torch_threads(cfg.runtime)
 

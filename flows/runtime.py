@@ -45,6 +45,12 @@ def tracking_uri(rt: RuntimeConfig, ws: Workspace) -> str:
     return rt.mlflow_tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or ws.mlflow_uri
 
 
+def artifact_location(uri: str, ws: Workspace) -> str | None:
+    """Where a new experiment keeps artifacts: in the workspace for a local
+    sqlite store, the server's own artifact store otherwise."""
+    return (ws.root / "mlartifacts").as_uri() if uri.startswith("sqlite:") else None
+
+
 @dataclass
 class RunRecord:
     """One row per stage task of a flow run: what ran and what was cached."""

@@ -34,13 +34,17 @@ def mlflow_client(uri: str):
 
 
 def create_run(uri: str, experiment: str, name: str, tags: dict[str, str] | None = None,
-               parent_run_id: str | None = None) -> MlflowTarget:
-    """Create an MLflow run (nested under `parent_run_id` if given)."""
+               parent_run_id: str | None = None, artifact_location: str | None = None) -> MlflowTarget:
+    """Create an MLflow run (nested under `parent_run_id` if given).
+
+    `artifact_location` applies when the experiment is created here; with a
+    sqlite backend pass one (MLflow's default is ./mlruns in the current
+    directory)."""
     from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
 
     client = mlflow_client(uri)
     exp = client.get_experiment_by_name(experiment)
-    exp_id = exp.experiment_id if exp is not None else _create_experiment(client, experiment)
+    exp_id = exp.experiment_id if exp is not None else _create_experiment(client, experiment, artifact_location)
     all_tags = {MLFLOW_RUN_NAME: name, **(tags or {})}
     if parent_run_id:
         all_tags[MLFLOW_PARENT_RUN_ID] = parent_run_id
@@ -48,9 +52,9 @@ def create_run(uri: str, experiment: str, name: str, tags: dict[str, str] | None
     return MlflowTarget(uri, run.info.run_id)
 
 
-def _create_experiment(client, name: str) -> str:
+def _create_experiment(client, name: str, artifact_location: str | None) -> str:
     try:
-        return client.create_experiment(name)
+        return client.create_experiment(name, artifact_location=artifact_location)
     except Exception:  # created concurrently by another process
         exp = client.get_experiment_by_name(name)
         if exp is None:

@@ -329,8 +329,12 @@ class RawSessionWriter:
     `sequence(...)` and its methods, then `finish()` (writes COMPLETE last)."""
 
     def __init__(self, root: str | os.PathLike, session_id: str, rig_name: str = "egopressure-rig",
-                 jpeg_quality: int = 92):
+                 jpeg_quality: int = 92, created_utc: str | None = None):
+        """`created_utc` fixes the timestamps written into session.json and
+        COMPLETE (ISO 8601); None uses the current time. A simulator passes a
+        fixed value so the same seed gives byte-identical output."""
         self.root = Path(root)
+        self.created_utc = created_utc
         self.session_id = session_id
         self.rig_name = rig_name
         self.jpeg_quality = int(jpeg_quality)
@@ -353,13 +357,12 @@ class RawSessionWriter:
         return RawSequenceWriter(self.root / meta.name, meta, self.jpeg_quality)
 
     def finish(self) -> Path:
+        now = self.created_utc or _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         _write_json(self.root / "session.json", {
             "format": FORMAT, "session": self.session_id, "rig": self.rig_name,
-            "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-            "sequences": list(self._sequences)})
+            "created_utc": now, "sequences": list(self._sequences)})
         n = sum(1 for p in self.root.rglob("*") if p.is_file())
-        _write_json(self.root / COMPLETE_MARKER, {
-            "written_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), "files": n})
+        _write_json(self.root / COMPLETE_MARKER, {"written_utc": now, "files": n})
         return self.root
 
 
