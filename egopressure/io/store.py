@@ -27,6 +27,7 @@ import datetime as _dt
 import errno
 import json
 import os
+import socket
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -58,6 +59,8 @@ class StageInfo:
     summary: dict[str, Any]
     write_id: str
     created_utc: str
+    computed_by: str = ""
+    """host:pid of the process that computed it (provenance)."""
 
 
 @dataclass
@@ -137,6 +140,7 @@ class SequenceStore:
                     summary=json.loads(a["summary_json"]),
                     write_id=str(a["write_id"]),
                     created_utc=str(a["created_utc"]),
+                    computed_by=str(a.get("computed_by", "")),
                 )
         except (OSError, KeyError, ValueError):
             # Unreadable or foreign file: not a trusted stage output.
@@ -179,6 +183,7 @@ class SequenceStore:
             a["metrics_json"] = json.dumps({k: float(v) for k, v in w.metrics.items()}, sort_keys=True)
             a["summary_json"] = json.dumps(w.summary, sort_keys=True, default=_json_default)
             a["write_id"] = uuid.uuid4().hex
+            a["computed_by"] = f"{socket.gethostname()}:{os.getpid()}"
             a["created_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="microseconds")
             a["complete"] = True
             f.flush()

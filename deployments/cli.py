@@ -1,0 +1,111 @@
+"""The `egopressure` command line.
+
+It sits above the flows (deployments -> flows -> tasks -> egopressure), so the
+library never imports Prefect. Heavy imports happen inside the commands, so
+`egopressure --help` is instant.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="EgoPressure: raw capture sessions -> annotated hand-pressure datasets.")
+console = Console()
+
+ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config file (overrides the defaults).")
+SetOpt = typer.Option([], "--set", "-s", help="Override a config key: --set pose.lr=0.003 (repeatable).")
+PresetOpt = typer.Option(None, "--preset", help="Named preset from configs/presets/.")
+
+
+def _env_defaults() -> None:
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "90")
+    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+
+
+def _load(config: Optional[Path], overrides: list[str], preset: Optional[str]):
+    from egopressure.config import ConfigError, load_config
+
+    try:
+        return load_config(config, overrides, preset)
+    except ConfigError as exc:
+        console.print(f"[red]config error:[/red] {exc}")
+        raise typer.Exit(2) from None
+
+
+def print_run_table(rows: list[dict], title: str = "what ran") -> None:
+    t = Table(title=title)
+    for col in ("sequence", "stage", "status", "key"):
+        t.add_column(col)
+    colour = {"ran": "green", "cached": "cyan", "failed": "red"}
+    for r in rows:
+        status = r["status"] + (f": {r['error'][:60]}" if r.get("error") else "")
+        t.add_row(r["sequence"], r["stage"], f"[{colour.get(r['status'], 'white')}]{status}[/]", r["key"][:12])
+    console.print(t)
+
+
+@app.command()
+def process(session: Path = typer.Argument(..., help="Raw session folder."),
+            workspace: Path = typer.Option(Path("workspace"), "--workspace", "-w", help="Workspace folder."),
+            config: Optional[Path] = ConfigOpt, set_: list[str] = SetOpt, preset: Optional[str] = PresetOpt):
+    """Process every sequence of a raw session (cached: only what changed runs)."""
+    _env_defaults()
+    cfg = _load(config, set_, preset)
+    from flows.process_session import run_process_session
+
+    t0 = time.perf_counter()
+    rows = run_process_session(session, workspace, cfg)
+    print_run_table(rows, f"process {session.name} ({time.perf_counter() - t0:.1f} s)")
+
+
+@app.command()
+def status(workspace: Path = typer.Argument(Path("workspace"), help="Workspace folder."),
+           config: Optional[Path] = ConfigOpt, set_: list[str] = SetOpt, preset: Optional[str] = PresetOpt):
+    """Which stages are done for which sequences, with their keys; a stage is
+    'stale' when its config differs from the current one or its upstream changed."""
+    from egopressure.io.store import Workspace
+    from egopressure.status import workspace_status
+
+    cfg = _load(config, set_, preset)
+    ws = Workspace(workspace)
+    rows = workspace_status(ws, cfg)
+    if not rows:
+        console.print(f"no sequences in {ws.store_root}")
+        raise typer.Exit(1)
+    t = Table(title=f"workspace {ws.root}")
+    for col in ("sequence", "stage", "state", "key", "created (UTC)"):
+        t.add_column(col)
+    for r in rows:
+        c = {"current": "green", "stale": "yellow", "missing": "red"}[r["state"]]
+        t.add_row(r["sequence"], r["stage"], f"[{c}]{r['state']}[/]", r["key"][:12], r["created_utc"][:19])
+    console.print(t)
+
+
+@app.command("config")
+def show_config(defaults: bool = typer.Option(False, "--defaults", help="Print the built-in defaults."),
+                config: Optional[Path] = ConfigOpt, set_: list[str] = SetOpt, preset: Optional[str] = PresetOpt):
+    """Print the resolved config as YAML."""
+    from egopressure.config import config_to_yaml, default_config_yaml
+
+    if defaults:
+        sys.stdout.write(default_config_yaml())
+    else:
+        sys.stdout.write(config_to_yaml(_load(config, set_, preset)))
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

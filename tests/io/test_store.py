@@ -1,0 +1,90 @@
+import os
+import stat
+
+import h5py
+import numpy as np
+import pytest
+
+from egopressure.io.store import SequenceStore, StoreError, Workspace, read_bytes, write_array, write_bytes_list
+
+
+def _publish(store, key="k1", value=1.0, stage="sync"):
+    with store.publish(stage, key, {"a": 1}, "code-v1", {"ingest": "up"}) as out:
+        write_array(out.h5, "x", np.arange(10, dtype=np.uint16).reshape(5, 2))
+        out.metrics["m"] = value
+        out.summary["note"] = "ok"
+
+
+def test_publish_records_key_config_code_metrics(tmp_path):
+    store = SequenceStore(tmp_path, "seq_a")
+    _publish(store)
+    info = store.info("sync")
+    assert (info.key, info.config, info.code_version, info.upstream) == ("k1", {"a": 1}, "code-v1", {"ingest": "up"})
+    assert info.metrics == {"m": 1.0} and info.summary == {"note": "ok"}
+    assert store.has("sync") and store.has("sync", "k1") and not store.has("sync", "k2")
+    with store.open("sync") as f:
+        assert f["x"].chunks == (1, 2) and f["x"].compression == "lzf"
+        np.testing.assert_array_equal(f["x"][()], np.arange(10).reshape(5, 2))
+    # the sequence file shows one group per stage
+    with h5py.File(store.dir / "sequence.h5", "r") as f:
+        assert list(f) == ["sync"]
+        np.testing.assert_array_equal(f["sync/x"][()], np.arange(10).reshape(5, 2))
+
+
+def test_failed_write_keeps_previous_output(tmp_path):
+    store = SequenceStore(tmp_path, "seq_a")
+    _publish(store, key="old", value=1.0)
+    with pytest.raises(RuntimeError, match="boom"):
+        with store.publish("sync", "new") as out:
+            out.h5["y"] = np.zeros(3)
+            raise RuntimeError("boom")
+    assert store.info("sync").key == "old"
+    assert not list(store.dir.glob("*.tmp-*"))
+
+
+def test_incomplete_file_is_not_trusted(tmp_path):
+    store = SequenceStore(tmp_path, "seq_a")
+    store.dir.mkdir(parents=True)
+    with h5py.File(store.stage_path("sync"), "w") as f:  # a foreign / half-written file
+        f.attrs["stage"] = "sync"
+    (store.dir / "pose.h5").write_bytes(b"not hdf5 at all")
+    assert not store.has("sync") and not store.has("pose")
+    assert store.stages() == []
+    with pytest.raises(StoreError, match="stage 'sync' has no complete output"):
+        store.info("sync")
+
+
+def test_unwritable_store_is_a_clear_error_and_publishes_nothing(tmp_path):
+    if os.geteuid() == 0:
+        # root ignores permission bits: make the folder path a file instead.
+        (tmp_path / "store").write_text("")
+        store = SequenceStore(tmp_path / "store", "seq_a")
+    else:
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(stat.S_IRUSR | stat.S_IXUSR)
+        store = SequenceStore(ro, "seq_a")
+    with pytest.raises(StoreError, match="seq_a"):
+        _publish(store)
+    assert not store.has("sync")
+
+
+def test_bytes_roundtrip(tmp_path):
+    store = SequenceStore(tmp_path, "s")
+    blobs = [b"\xff\xd8abc", b"", b"\x00" * 7]
+    with store.publish("ingest", "k") as out:
+        write_bytes_list(out.h5, "color", blobs)
+    with store.open("ingest") as f:
+        assert [read_bytes(f["color"], i) for i in range(3)] == blobs
+
+
+def test_workspace_lists_sequences(tmp_path):
+    ws = Workspace(tmp_path)
+    _publish(ws.sequence("b"))
+    _publish(ws.sequence("a"))
+    assert ws.sequences() == ["a", "b"]
+
+
+def test_invalid_sequence_name(tmp_path):
+    with pytest.raises(ValueError, match="invalid sequence name"):
+        SequenceStore(tmp_path, "../x")
