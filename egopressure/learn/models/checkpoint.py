@@ -90,7 +90,7 @@ def save_checkpoint(path: str | os.PathLike, model: nn.Module, optimizer: torch.
         "extra": dict(extra or {}),
         "rng": capture_rng_state() if rng else None,
         "model_class": f"{type(_unwrap(model)).__module__}.{type(_unwrap(model)).__qualname__}",
-        "torch_version": torch.__version__,
+        "torch_version": str(torch.__version__),
     }
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
