@@ -19,6 +19,7 @@ from prefect.artifacts import create_markdown_artifact
 from egopressure.config import PipelineConfig, config_to_yaml, validate_config
 from egopressure.io.ingest import raw_ref
 from egopressure.io.raw import read_raw_session
+from flows.monitoring import publish_run_views, session_tags, tag_current_flow_run
 from flows.runtime import (RunRecord, artifact_location, make_task_runner, torch_threads, tracking_uri,
                            workspace_dirs)
 from tasks import stages as T
@@ -34,6 +35,7 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
     logger = get_run_logger()
     cfg = validate_config(config or {})
     ws = workspace_dirs(workspace)
+    tag_current_flow_run(session_tags(session_dir))  # session, participant, sequence tags in the UI
     session = read_raw_session(session_dir)
     uri = tracking_uri(cfg.runtime, ws)
     parent = create_run(uri, cfg.runtime.mlflow_experiment, f"process_session {session.session_id}",
@@ -66,7 +68,7 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
         for stage_name, fut in futures.items():
             try:
                 res = fut.result()
-                record.add(name, stage_name, fut.state.name, res.computed, res.key, res.metrics)
+                record.add(name, stage_name, fut.state.name, res.computed, res.key, res.metrics, summary=res.summary)
             except Exception as exc:  # record and keep going: other sequences are independent
                 record.add(name, stage_name, fut.state.name if fut.state else "Failed", None, error=str(exc))
                 logger.error(f"{name}: stage {stage_name} failed: {exc}")
@@ -74,6 +76,7 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
         end_run(seq_runs[name], "FAILED" if seq_failed else "FINISHED")
         if seq_failed:
             failed.append(name)
+    publish_run_views(session.session_id, record.rows, ws.reports_dir, parent)  # quality table, HTML report
     create_markdown_artifact(markdown=f"# process_session {session.session_id}\n\n{record.markdown()}",
                              key="process-session-stages", description="stages run / cached per sequence")
     end_run(parent, "FAILED" if failed else "FINISHED")

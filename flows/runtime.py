@@ -58,11 +58,11 @@ class RunRecord:
     rows: list[dict] = field(default_factory=list)
 
     def add(self, sequence: str, stage: str, state: str, computed: bool | None, key: str = "",
-            metrics: dict | None = None, error: str = "") -> None:
+            metrics: dict | None = None, error: str = "", summary: dict | None = None) -> None:
         cached = state == "Cached" or computed is False
         self.rows.append({"sequence": sequence, "stage": stage, "state": state,
                           "status": "failed" if error else ("cached" if cached else "ran"),
-                          "key": key, "metrics": metrics or {}, "error": error})
+                          "key": key, "metrics": metrics or {}, "error": error, "summary": summary or {}})
 
     def executed(self) -> list[tuple[str, str]]:
         return [(r["sequence"], r["stage"]) for r in self.rows if r["status"] == "ran"]
