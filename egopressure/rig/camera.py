@@ -160,9 +160,8 @@ def undistort_pixels(uv: np.ndarray, intr: Intrinsics) -> np.ndarray:
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 1, 2)
     if len(uv) == 0:
         return np.zeros((0, 2))
-    out = cv2.undistortPointsIter(
-        uv, intr.K, intr.dist, None, intr.K, (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-    )
+    out = cv2.undistortPoints(uv, intr.K, intr.dist, P=intr.K,
+                              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10))
     return out.reshape(-1, 2)
 
 
