@@ -15,23 +15,22 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "slow: takes more than ~20 s on 2 cores")
 
 
-def hand_mesh():
-    """The MANO-format synthetic hand when egopressure.hand provides one, else
-    the trimesh hand-like mesh (1538 faces)."""
-    try:
-        from egopressure.hand import synthetic_hand  # built in parallel by the hand engineer
-    except ImportError:
-        return hand_like_trimesh()
+def hand_mesh(center=(0.0, 0.0, -0.03)):
+    """The MANO-format synthetic hand of `egopressure.hand` (778 vertices, 1538
+    faces, template pose) when it is available, else the trimesh hand-like
+    mesh; its box centred at `center` (world metres)."""
     import trimesh
 
+    try:
+        from egopressure.hand.synthetic import synthetic_hand
+    except ImportError:
+        synthetic_hand = None
+    if synthetic_hand is None:
+        return hand_like_trimesh(center)
     hand = synthetic_hand()
-    verts = getattr(hand, "vertices", None)
-    faces = getattr(hand, "faces", None)
-    if verts is None or faces is None:
-        return hand_like_trimesh()
-    verts = np.asarray(verts.detach().cpu() if isinstance(verts, torch.Tensor) else verts, dtype=np.float64)
-    faces = np.asarray(faces.detach().cpu() if isinstance(faces, torch.Tensor) else faces)
-    return trimesh.Trimesh(verts.reshape(-1, 3), faces.reshape(-1, 3), process=False)
+    verts = np.asarray(hand.v_template, dtype=np.float64)
+    verts = verts - (verts.min(0) + verts.max(0)) / 2 + np.asarray(center)
+    return trimesh.Trimesh(verts, np.asarray(hand.faces), process=False)
 
 
 @pytest.fixture(scope="session")
