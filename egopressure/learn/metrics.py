@@ -87,7 +87,7 @@ class PressureMetrics:
     contact_threshold_kpa: float = DEFAULT_CONTACT_THRESHOLD_KPA
     sums: _Sums = field(default_factory=_Sums, init=False, repr=False)
 
-    prefix: str = ""
+    prefix: str = field(default="", kw_only=True)
     """Prepended to every key of `compute()` ("uv_" in `UVPressureMetrics`)."""
 
     def reset(self) -> None:
@@ -167,14 +167,14 @@ class UVPressureMetrics(PressureMetrics):
     valid_texels: object = None
     """Optional (H, W) bool mask used when `update` gets none."""
 
-    prefix: str = "uv_"
+    prefix: str = field(default="uv_", kw_only=True)
 
     def update(self, pred_kpa, gt_kpa, valid=None) -> None:
         super().update(pred_kpa, gt_kpa, self.valid_texels if valid is None else valid)
 
     def compute(self) -> dict[str, float]:
         out = super().compute()
-        return {k: out[k] for k in ("uv_contact_iou", "uv_volumetric_iou")}
+        return {f"{self.prefix}{k}": out[f"{self.prefix}{k}"] for k in ("contact_iou", "volumetric_iou")}
 
     def compute_all(self) -> dict[str, float]:
         return super().compute()
