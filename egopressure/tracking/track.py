@@ -1,0 +1,176 @@
+"""Head tracking: the head-mounted camera's pose on every timeline frame.
+
+Per frame of the head-mounted camera's IR stream: blob detection
+(`blobs`), marker identification (`identify`), PnP with the reprojection-error
+gate (`pose`); then untracked frames between tracked ones are filled by slerp
+(`interpolate`). `track_head` is the stage's algorithm on plain arrays; the
+store wiring (`run_tracking`) sits on top of it.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections import Counter
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from egopressure.progress import NULL_PROGRESS, Progress
+from egopressure.rig.camera import CameraCalibration
+from egopressure.rig.markers import MarkerLayout
+from egopressure.tracking.blobs import detect_blobs
+from egopressure.tracking.config import TrackingConfig
+from egopressure.tracking.identify import identify_markers
+from egopressure.tracking.interpolate import interpolate_poses
+from egopressure.tracking.pose import PoseEstimate, estimate_pose
+
+
+class TrackStatus(enum.IntEnum):
+    """Per-frame status of the head pose (stored as uint8)."""
+
+    TRACKED = 0
+    """Pose from this frame's markers (PnP, reprojection error within the gate)."""
+    INTERPOLATED = 1
+    """No usable markers in this frame: pose by slerp between tracked frames."""
+    LOST = 2
+    """No pose: before the first / after the last tracked frame, or in a gap
+    longer than `interpolation.max_gap_frames`; ego_R, ego_T are NaN."""
+
+
+class FrameSource(Protocol):
+    """What `track_head` reads IR frames from: an (N, H, W) array, an h5py
+    dataset, or any object with len() and integer indexing to an (H, W) frame."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, index: int) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class HeadTrack:
+    """The head-mounted camera's pose per timeline frame (T frames).
+
+    - `ego_R` (T, 3, 3), `ego_T` (T, 3): world -> colour camera of the
+      head-mounted device, metres, P_cam = R P_world + T (the release's
+      ego_R, ego_T); NaN where `status` is LOST.
+    - `reprojection_error_px` (T,): mean PnP reprojection error on the IR
+      image, pixels; NaN where no PnP pose was computed.
+    - `status` (T,) uint8: `TrackStatus`.
+    - `n_markers` (T,) int16: identified markers (0 where none).
+    - `frame_index` (T,) int64: the IR frame read for each timeline frame (-1: none).
+    - `rejections`: why frames were not tracked, reason -> count.
+    """
+
+    ego_R: np.ndarray
+    ego_T: np.ndarray
+    reprojection_error_px: np.ndarray
+    status: np.ndarray
+    n_markers: np.ndarray
+    frame_index: np.ndarray
+    rejections: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def tracked(self) -> np.ndarray:
+        """(T,) bool."""
+        return self.status == TrackStatus.TRACKED
+
+    def summary(self) -> dict[str, float]:
+        """Fractions per status and the mean reprojection error of tracked frames."""
+        T = max(len(self.status), 1)
+        err = self.reprojection_error_px[self.tracked]
+        return {
+            "frames": float(len(self.status)),
+            "tracked_fraction": float(np.sum(self.status == TrackStatus.TRACKED) / T),
+            "interpolated_fraction": float(np.sum(self.status == TrackStatus.INTERPOLATED) / T),
+            "lost_fraction": float(np.sum(self.status == TrackStatus.LOST) / T),
+            "mean_reprojection_error_px": float(err.mean()) if len(err) else float("nan"),
+        }
+
+
+def track_frame(ir: np.ndarray, layout: MarkerLayout, calibration: CameraCalibration,
+                cfg: TrackingConfig | None = None) -> PoseEstimate:
+    """Blobs -> markers -> pose of one IR frame (H, W) of the head-mounted camera."""
+    cfg = cfg or TrackingConfig()
+    blobs = detect_blobs(ir, cfg.blobs)
+    ident = identify_markers(blobs.centroids, layout, calibration.depth, cfg.identification)
+    return estimate_pose(ident, layout, calibration, cfg.pose)
+
+
+def _reason_key(reason: str) -> str:
+    """Group rejection messages by their kind (drop the numbers)."""
+    return "".join(c for c in reason.split(":")[0] if not c.isdigit()).strip()
+
+
+def track_head(ir_frames: FrameSource, calibration: CameraCalibration, layout: MarkerLayout,
+               frame_index: Sequence[int] | np.ndarray | None = None, cfg: TrackingConfig | None = None,
+               times_us: np.ndarray | None = None, progress: Progress = NULL_PROGRESS,
+               workers: int = 1) -> HeadTrack:
+    """The head-mounted camera's pose on every timeline frame.
+
+    - `ir_frames`: the head-mounted camera's IR frames (N, H, W) (array or lazy
+      `FrameSource`), at the depth sensor's resolution.
+    - `calibration`: that device's calibration (`depth` intrinsics and
+      distortion for PnP, `depth_to_color` for the colour pose).
+    - `layout`: the IR markers.
+    - `frame_index` (T,): for each timeline frame, the row of `ir_frames`
+      (-1: the camera has no frame there, e.g. dropped); default every frame
+      in order. Sync's `camera_frame[:, 0]`.
+    - `times_us` (T,): timeline timestamps for the interpolation (default:
+      uniform frames).
+    - `workers`: threads tracking frames in parallel (OpenCV and most numpy
+      kernels release the GIL); a runtime choice, results do not depend on it.
+
+    Returns a `HeadTrack` with one entry per timeline frame.
+    """
+    cfg = cfg or TrackingConfig()
+    if calibration.depth is None:
+        raise ValueError(f"camera {calibration.token!r}: no depth/IR intrinsics for head tracking")
+    n_src = len(ir_frames)
+    fi = np.arange(n_src, dtype=np.int64) if frame_index is None else np.asarray(frame_index, dtype=np.int64)
+    if fi.ndim != 1:
+        raise ValueError(f"frame_index must be (T,), got shape {fi.shape}")
+    if np.any(fi >= n_src):
+        raise ValueError(f"camera {calibration.token!r}: frame_index refers to frame {int(fi.max())} "
+                         f"but the IR stream has {n_src} frames")
+    T = len(fi)
+    R = np.full((T, 3, 3), np.nan)
+    Tr = np.full((T, 3), np.nan)
+    err = np.full(T, np.nan)
+    n_markers = np.zeros(T, dtype=np.int16)
+    tracked = np.zeros(T, dtype=bool)
+    reasons: Counter[str] = Counter()
+    todo = np.nonzero(fi >= 0)[0]
+    reasons["no IR frame"] = int(T - len(todo))
+
+    def one(j: int) -> PoseEstimate:
+        return track_frame(np.asarray(ir_frames[int(fi[j])]), layout, calibration, cfg)
+
+    chunk = max(len(todo) // 20, 1)
+    with ThreadPoolExecutor(max_workers=max(workers, 1)) as pool:
+        for start in range(0, len(todo), chunk):
+            js = todo[start:start + chunk]
+            ests = list(pool.map(one, js)) if workers > 1 else [one(j) for j in js]
+            for j, est in zip(js, ests):
+                n_markers[j] = est.n_markers
+                err[j] = est.reprojection_error_px
+                if est.ok:
+                    R[j], Tr[j], tracked[j] = est.R, est.T, True
+                else:
+                    reasons[_reason_key(est.reason)] += 1
+            progress.advance("frames", int(min(start + chunk, len(todo))), len(todo))
+    if not reasons["no IR frame"]:
+        del reasons["no IR frame"]
+    status = np.full(T, TrackStatus.LOST, dtype=np.uint8)
+    status[tracked] = TrackStatus.TRACKED
+    if cfg.interpolation.enabled:
+        R, Tr, filled = interpolate_poses(R, Tr, tracked, times_us, cfg.interpolation.max_gap_frames)
+        status[filled] = TrackStatus.INTERPOLATED
+    lost = status == TrackStatus.LOST
+    R[lost], Tr[lost] = np.nan, np.nan
+    track = HeadTrack(R, Tr, err, status, n_markers, fi, dict(reasons))
+    for k, v in track.summary().items():
+        progress.metric(k, v)
+    return track
