@@ -81,7 +81,8 @@ def status(workspace: Path = typer.Argument(Path("workspace"), help="Workspace f
     rows = workspace_status(ws, cfg)
     if not rows:
         console.print(f"no sequences in {ws.store_root}")
-        raise typer.Exit(1)
+        shown = print_prefect_runs(console)  # run states from the Prefect API, if a server is configured
+        raise typer.Exit(0 if shown else 1)
     t = Table(title=f"workspace {ws.root}")
     for col in ("sequence", "stage", "state", "key", "created (UTC)"):
         t.add_column(col)
@@ -89,6 +90,7 @@ def status(workspace: Path = typer.Argument(Path("workspace"), help="Workspace f
         c = {"current": "green", "stale": "yellow", "missing": "red"}[r["state"]]
         t.add_row(r["sequence"], r["stage"], f"[{c}]{r['state']}[/]", r["key"][:12], r["created_utc"][:19])
     console.print(t)
+    print_prefect_runs(console)  # run states from the Prefect API, if a server is configured
 
 
 @app.command("config")
@@ -101,6 +103,11 @@ def show_config(defaults: bool = typer.Option(False, "--defaults", help="Print t
         sys.stdout.write(default_config_yaml())
     else:
         sys.stdout.write(config_to_yaml(_load(config, set_, preset)))
+
+
+from deployments.commands import print_prefect_runs, register as _register_service_commands  # noqa: E402
+
+_register_service_commands(app)  # serve, rerun, backfill (docs/operations.md)
 
 
 def main() -> None:

@@ -1,0 +1,107 @@
+"""Serve the four service deployments from one process (Prefect's `serve`):
+no work pool, no worker; the process polls the Prefect API for scheduled and
+triggered runs and executes each in a subprocess.
+
+```
+PREFECT_API_URL=http://127.0.0.1:4200/api MLFLOW_TRACKING_URI=http://127.0.0.1:5000 \
+    egopressure serve --inbox /data/inbox --workspace /data/ws --config lab.yaml --interval 60
+```
+
+The same deployments for a work pool and `prefect worker start` are in
+`prefect.yaml` (docs/operations.md has both).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from egopressure.config import config_to_yaml, load_config
+
+from deployments.names import CONFIG_ENV, DEPLOYMENT
+
+
+@dataclass
+class ServiceSettings:
+    """What the service needs to know; everything else is in the config."""
+
+    inbox: Path
+    workspace: Path
+    config: Path | None = None
+    """Service config YAML (`runtime.dask_address`, stage configs)."""
+    overrides: list[str] = field(default_factory=list)
+    """`stage.key=value` overrides on top of `config`."""
+    interval_s: float = 60.0
+    """Inbox scan interval."""
+    settle_s: float = 10.0
+    """A session's files must be unchanged this long before it is started."""
+    limit: int = 4
+    """Flow runs this process executes at once (watcher, sessions, backfills)."""
+
+
+def resolved_config_path(s: ServiceSettings) -> Path:
+    """Write the resolved service config into the workspace (so every flow
+    run subprocess, and a later `egopressure rerun`, reads the same one) and
+    return its path."""
+    cfg = load_config(s.config, s.overrides)
+    path = Path(s.workspace).resolve() / "service-config.yaml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(config_to_yaml(cfg), encoding="utf-8")
+    tmp.replace(path)
+    return path
+
+
+def build_deployments(s: ServiceSettings) -> list:
+    """The four RunnerDeployments (see `deployments.flows`)."""
+    from deployments import flows as F
+    from deployments import watcher as W
+
+    cfg_json = load_config(os.environ.get(CONFIG_ENV) or s.config, s.overrides).model_dump(mode="json")
+    inbox, ws = str(Path(s.inbox).resolve()), str(Path(s.workspace).resolve())
+    tags = ["egopressure"]
+    return [
+        W.inbox_watcher.to_deployment(
+            DEPLOYMENT, interval=s.interval_s, tags=tags,
+            parameters={"inbox": inbox, "workspace": ws, "config": cfg_json, "settle_seconds": s.settle_s},
+            description=f"every {s.interval_s:g} s: start one process-session run per new complete session in {inbox}"),
+        F.process_session_service.to_deployment(
+            DEPLOYMENT, tags=tags, parameters={"workspace": ws, "config": cfg_json},
+            description="process one raw session into the workspace store"),
+        F.rerun_session.to_deployment(
+            DEPLOYMENT, tags=tags, parameters={"workspace": ws, "config": cfg_json},
+            description="re-process a session with --set overrides; only changed stages run"),
+        F.backfill.to_deployment(
+            DEPLOYMENT, tags=tags, parameters={"workspace": ws, "config": cfg_json},
+            description="re-process every session of the workspace with a new config version"),
+    ]
+
+
+def serve_forever(s: ServiceSettings) -> None:
+    """Resolve the config, then serve the deployments until interrupted."""
+    # Set before deployments.flows is imported: its process_session_service
+    # binds the task runner of this config.
+    os.environ[CONFIG_ENV] = str(resolved_config_path(s))
+    Path(s.inbox).mkdir(parents=True, exist_ok=True)
+    from prefect import serve
+
+    serve(*build_deployments(s), limit=s.limit, print_starting_message=True)
+
+
+def parse_args(argv: list[str] | None = None) -> ServiceSettings:
+    p = argparse.ArgumentParser(prog="python -m deployments.serve", description=__doc__.split("\n")[0])
+    p.add_argument("--inbox", type=Path, required=True)
+    p.add_argument("--workspace", type=Path, required=True)
+    p.add_argument("--config", type=Path)
+    p.add_argument("--set", dest="overrides", action="append", default=[])
+    p.add_argument("--interval", type=float, default=60.0)
+    p.add_argument("--settle", type=float, default=10.0)
+    p.add_argument("--limit", type=int, default=4)
+    a = p.parse_args(argv)
+    return ServiceSettings(a.inbox, a.workspace, a.config, a.overrides, a.interval, a.settle, a.limit)
+
+
+if __name__ == "__main__":
+    serve_forever(parse_args())
