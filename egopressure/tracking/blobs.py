@@ -64,7 +64,9 @@ def detect_blobs(image: np.ndarray, cfg: BlobDetectionConfig | None = None) -> B
     bounding box) with an area in [min_area_px, max_area_px], a bounding-box
     aspect ratio <= max_aspect_ratio and a fill ratio >= min_fill_ratio are
     kept, at most `max_blobs`, by decreasing flux. Centroids weight each
-    component pixel by its intensity above the background.
+    pixel by its intensity above the background, over the component and its
+    wings (pixels within `centroid_margin_px` that exceed the background by
+    `threshold_sigma` noise deviations but not the threshold).
     """
     cfg = cfg or BlobDetectionConfig()
     img = np.asarray(image)
@@ -81,6 +83,7 @@ def detect_blobs(image: np.ndarray, cfg: BlobDetectionConfig | None = None) -> B
     # on each region's bounding box give its exact pixels.
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     cents, fluxes, areas = [], [], []
+    wing = cfg.threshold_sigma * noise
     for c in contours:
         x, y, w, h = cv2.boundingRect(c)
         if w * h < cfg.min_area_px or max(w, h) > cfg.max_aspect_ratio * min(w, h):
@@ -92,11 +95,21 @@ def detect_blobs(image: np.ndarray, cfg: BlobDetectionConfig | None = None) -> B
         area = int(st[label, cv2.CC_STAT_AREA])
         if not (cfg.min_area_px <= area <= cfg.max_area_px) or area < cfg.min_fill_ratio * w * h:
             continue
-        wgt = np.where(lab == label, img[y:y + h, x:x + w].astype(np.float64) - bg, 0.0)
+        # centroid over the component grown by a margin: its unsaturated wings
+        # carry the sub-pixel information; pixels of other blobs are left out
+        m = cfg.centroid_margin_px
+        x0, y0 = max(x - m, 0), max(y - m, 0)
+        x1, y1 = min(x + w + m, img.shape[1]), min(y + h + m, img.shape[0])
+        win = img[y0:y1, x0:x1].astype(np.float64) - bg
+        own = np.zeros(win.shape, bool)
+        own[y - y0:y - y0 + h, x - x0:x - x0 + w] = lab == label
+        use = own | ((win > wing) & (win <= margin))
+        wgt = np.where(use, win, 0.0)
         total = wgt.sum()
         if total <= 0:
             continue
-        cents.append((x + (wgt.sum(axis=0) @ np.arange(w)) / total, y + (wgt.sum(axis=1) @ np.arange(h)) / total))
+        cents.append((x0 + (wgt.sum(axis=0) @ np.arange(x1 - x0)) / total,
+                      y0 + (wgt.sum(axis=1) @ np.arange(y1 - y0)) / total))
         fluxes.append(total)
         areas.append(area)
     if not cents:

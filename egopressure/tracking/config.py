@@ -29,6 +29,10 @@ class BlobDetectionConfig(ConfigBase):
     min_fill_ratio: float = Field(0.4, gt=0, le=1)
     """Smallest ratio of blob area to bounding-box area; rejects thin or
     ring-shaped components."""
+    centroid_margin_px: int = Field(2, ge=0)
+    """The intensity-weighted centroid also uses the pixels up to this far
+    around a blob that exceed the background by `threshold_sigma` noise
+    deviations (the spot's unsaturated wings)."""
     max_blobs: int = Field(32, ge=1)
     """At most this many blobs are kept per frame (the brightest by
     background-subtracted flux)."""

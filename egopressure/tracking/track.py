@@ -100,8 +100,9 @@ def track_frame(ir: np.ndarray, layout: MarkerLayout, calibration: CameraCalibra
 
 
 def _reason_key(reason: str) -> str:
-    """Group rejection messages by their kind (drop the numbers)."""
-    return "".join(c for c in reason.split(":")[0] if not c.isdigit()).strip()
+    """Group rejection messages by kind: their first two ':'-parts without numbers."""
+    head = ":".join(reason.split(":")[:2])
+    return " ".join("".join(c for c in head if not c.isdigit() and c not in ".=").split())
 
 
 def track_head(ir_frames: FrameSource, calibration: CameraCalibration, layout: MarkerLayout,

@@ -65,7 +65,8 @@ def make_session(n_lit: int = 60, seed: int = 0, before: int = 12, after: int = 
                  static_hw: tuple[int, int] = (144, 160), drop_rate: float = 0.02,
                  start_drops: dict[str, int] | None = None, extra_drops: dict[str, list[int]] | None = None,
                  lit_in: dict[str, bool] | None = None, hidden_rate: float = 0.15,
-                 keep_transitions: bool = True, scene: IRScene = IRScene(flux=6e5)) -> SyncSession:
+                 keep_transitions: bool = True, scene: IRScene = IRScene(flux=6e5),
+                 t0_phase_us: int | None = None) -> SyncSession:
     """A recording: `before` exposures before t0 (~300 ms), `n_lit` exposures
     with the markers on, `after` exposures after t1.
 
@@ -75,6 +76,8 @@ def make_session(n_lit: int = 60, seed: int = 0, before: int = 12, after: int = 
       exposures when `keep_transitions`).
     - `lit_in`: token -> False renders that camera's markers dark throughout.
     - `hidden_rate`: probability that the hand hides a marker in a frame.
+    - `t0_phase_us`: t0 this long after a trigger pulse (default random, clear
+      of every camera's exposure delay).
     """
     rng = np.random.default_rng(seed)
     layout = default_marker_layout()
@@ -84,7 +87,8 @@ def make_session(n_lit: int = 60, seed: int = 0, before: int = 12, after: int = 
     total = before + n_lit + after
     # t0 somewhere in the period before exposure (k_rec + before) of the head camera
     k_on = k_rec + before
-    t0 = origin + (k_on - 1) * PERIOD_US + int(rng.integers(2000, PERIOD_US - 2000))
+    phase = int(rng.integers(2000, PERIOD_US - 2000)) if t0_phase_us is None else int(t0_phase_us)
+    t0 = origin + (k_on - 1) * PERIOD_US + phase
     t1 = origin + (k_on + n_lit - 1) * PERIOD_US + int(rng.integers(2000, PERIOD_US - 2000))
     depth = Intrinsics(static_hw[1] * 0.79, static_hw[1] * 0.79, static_hw[1] / 2 - 0.5, static_hw[0] / 2 - 0.5,
                        static_hw[1], static_hw[0], np.array([0.03, -0.01, 0, 0, 0, 0, 0, 0]))
