@@ -29,5 +29,15 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -m "not slow and not services" $(PYTEST_ARGS)
 
+# The local service (docs/operations.md): Prefect server, MLflow server, Dask
+# scheduler + workers and the deployments, all on 127.0.0.1; PID files in .run/.
+INBOX ?= inbox
+SERVE_ARGS ?=
+serve: $(STAMP)
+	@$(BIN)/python -m deployments.service start --inbox $(INBOX) --workspace $(WORKSPACE) $(SERVE_ARGS)
+
+stop:
+	@$(BIN)/python -m deployments.service stop
+
 clean:
 	rm -rf $(WORKSPACE) .pytest_cache

@@ -107,7 +107,7 @@ def register(app: typer.Typer) -> None:
             raise typer.Exit(2) from None
         if local:
             _env_defaults()
-            from deployments.flows import rerun_session, resolve_session
+            from deployments.service_flows import rerun_session, resolve_session
 
             cfg = _load(config, [], None)
             rows = rerun_session(str(resolve_session(session, workspace)), str(workspace.resolve()), list(set_),

@@ -8,5 +8,5 @@ WATCHER_DEPLOYMENT = f"inbox-watcher/{DEPLOYMENT}"
 RERUN_DEPLOYMENT = f"rerun-session/{DEPLOYMENT}"
 BACKFILL_DEPLOYMENT = f"backfill/{DEPLOYMENT}"
 CONFIG_ENV = "EGOPRESSURE_CONFIG"
-"""Environment variable naming the service's config YAML; `deployments.flows`
+"""Environment variable naming the service's config YAML; `deployments.service_flows`
 reads it at import to bind `process_session` to the service's task runner."""

@@ -54,34 +54,42 @@ def resolved_config_path(s: ServiceSettings) -> Path:
     return path
 
 
+ENTRYPOINTS = {
+    "inbox-watcher": "deployments.watcher.inbox_watcher",
+    "process-session": "deployments.service_flows.process_session_service",
+    "rerun-session": "deployments.service_flows.rerun_session",
+    "backfill": "deployments.service_flows.backfill",
+}
+"""Module-path entrypoints (also in prefect.yaml): each flow run subprocess
+imports its flow from here, so `process-session` gets the service's task
+runner, which a file-path entrypoint of the bare flow would not."""
+
+
 def build_deployments(s: ServiceSettings) -> list:
-    """The four RunnerDeployments (see `deployments.flows`)."""
-    from deployments import flows as F
-    from deployments import watcher as W
+    """The four RunnerDeployments (see `deployments.service_flows`)."""
+    from prefect.deployments.runner import RunnerDeployment
 
     cfg_json = load_config(os.environ.get(CONFIG_ENV) or s.config, s.overrides).model_dump(mode="json")
     inbox, ws = str(Path(s.inbox).resolve()), str(Path(s.workspace).resolve())
-    tags = ["egopressure"]
-    return [
-        W.inbox_watcher.to_deployment(
-            DEPLOYMENT, interval=s.interval_s, tags=tags,
-            parameters={"inbox": inbox, "workspace": ws, "config": cfg_json, "settle_seconds": s.settle_s},
-            description=f"every {s.interval_s:g} s: start one process-session run per new complete session in {inbox}"),
-        F.process_session_service.to_deployment(
-            DEPLOYMENT, tags=tags, parameters={"workspace": ws, "config": cfg_json},
-            description="process one raw session into the workspace store"),
-        F.rerun_session.to_deployment(
-            DEPLOYMENT, tags=tags, parameters={"workspace": ws, "config": cfg_json},
-            description="re-process a session with --set overrides; only changed stages run"),
-        F.backfill.to_deployment(
-            DEPLOYMENT, tags=tags, parameters={"workspace": ws, "config": cfg_json},
-            description="re-process every session of the workspace with a new config version"),
-    ]
+    common = {"workspace": ws, "config": cfg_json}
+    spec = {
+        "inbox-watcher": dict(interval=s.interval_s,
+                              parameters={"inbox": inbox, **common, "settle_seconds": s.settle_s},
+                              description=f"every {s.interval_s:g} s: one process-session run per new complete "
+                                          f"session in {inbox}"),
+        "process-session": dict(parameters=common, description="process one raw session into the workspace store"),
+        "rerun-session": dict(parameters=common,
+                              description="re-process a session with --set overrides; only changed stages run"),
+        "backfill": dict(parameters=common,
+                         description="re-process every session of the workspace with a new config version"),
+    }
+    return [RunnerDeployment.from_entrypoint(ENTRYPOINTS[name], DEPLOYMENT, tags=["egopressure"], **kw)
+            for name, kw in spec.items()]
 
 
 def serve_forever(s: ServiceSettings) -> None:
     """Resolve the config, then serve the deployments until interrupted."""
-    # Set before deployments.flows is imported: its process_session_service
+    # Set before deployments.service_flows is imported: its process_session_service
     # binds the task runner of this config.
     os.environ[CONFIG_ENV] = str(resolved_config_path(s))
     Path(s.inbox).mkdir(parents=True, exist_ok=True)
