@@ -8,8 +8,10 @@ offset, and the first 1-3 exposures of a recording are missing, so ticks alone
 cannot tell which exposure a frame is. The markers switch on at OS time t0
 and are visible from the next exposure of every camera: the first lit frame
 is exposure k_on = the first exposure at or after t0. Every other frame is
-k_on + round((tick - tick_first_lit) / period): dropped frames stay gaps and
-never shift later frames. As a check, the markers switch off at t1, and the
+k_on + round((tick - tick_first_lit) / period) (with the period measured in
+device µs, so that a device clock running a few ppm fast or slow does not
+accumulate rounding errors): dropped frames stay gaps and never shift later
+frames. As a check, the markers switch off at t1, and the
 exposures from switch-on to switch-off measured in ticks must equal the
 count that t0, t1 and the trigger grid predict, in every camera.
 
@@ -43,12 +45,13 @@ class ClockMapping:
     - `os_timestamp_us` (N,) int64: OS time of each frame's exposure,
       trigger_origin + k * period + exposure_delay.
     - `clock_offset_us`: OS time minus device tick (median over frames), µs.
-    - `max_residual_us`: largest |tick step - whole periods| of the rounding, µs.
+    - `max_residual_us`: largest |tick - fitted trigger grid| of the rounding, µs.
     - `anchor`: "switch_on" or "switch_off".
     - `frames_between_markers`: exposures from the first lit to the first dark
       frame, measured in ticks (-1 if no dark frame follows).
     - `expected_frames_between_markers`: the same count from t0, t1 and the grid.
     - `dropped_frames`: exposures missing between the first and last received frame.
+    - `clock_drift_ppm`: how much faster the device clock runs than OS time, ppm.
     """
 
     exposure_index: np.ndarray
@@ -59,19 +62,32 @@ class ClockMapping:
     frames_between_markers: int
     expected_frames_between_markers: int
     dropped_frames: int
+    clock_drift_ppm: float = 0.0
 
 
-def tick_steps(ticks: np.ndarray, period_us: int, token: str, cfg: SyncConfig) -> tuple[np.ndarray, float]:
-    """Whole trigger periods (N,) of each frame after the first, and the
-    largest rounding residual (µs); raises if the clock is not monotonic or
+def tick_steps(ticks: np.ndarray, period_us: int, token: str, cfg: SyncConfig) -> tuple[np.ndarray, float, float]:
+    """Whole trigger periods (N,) of each frame after the first, the largest
+    rounding residual (µs) and the device clock's rate error (ppm).
+
+    The device clock may run slightly fast or slow against OS time: the
+    ticks are rounded with the nominal period, a line tick = a + b k is
+    fitted to the result (b: the trigger period in device µs), and the
+    rounding is repeated with it. Raises if the clock is not monotonic or
     strays from the grid."""
     t = np.asarray(ticks, dtype=np.int64)
     if t.ndim != 1 or len(t) == 0:
         raise SyncError(f"camera {token!r}: device timestamps must be a non-empty (N,) array")
-    rel = (t - t[0]) / period_us
-    k = np.rint(rel).astype(np.int64)
-    resid = np.abs(rel - k) * period_us
-    max_res = float(resid.max()) if len(resid) else 0.0
+    rel = (t - t[0]).astype(np.float64)
+    step = float(period_us)
+    k = np.rint(rel / step).astype(np.int64)
+    a = 0.0
+    for _ in range(2):
+        if len(t) > 1 and k[-1] > k[0]:
+            step, a = np.polyfit(k.astype(np.float64), rel, 1)
+        k = np.rint((rel - a) / step).astype(np.int64)
+        k -= k[0]
+    resid = np.abs(rel - a - k * step)
+    max_res = float(resid.max())
     if len(k) > 1 and np.any(np.diff(k) < 1):
         bad = int(np.nonzero(np.diff(k) < 1)[0][0]) + 1
         raise SyncError(f"camera {token!r}: device timestamps not increasing by whole trigger periods "
@@ -80,7 +96,7 @@ def tick_steps(ticks: np.ndarray, period_us: int, token: str, cfg: SyncConfig) -
         bad = int(np.argmax(resid))
         raise SyncError(f"camera {token!r}: device tick of frame {bad} is {max_res:.0f} µs off the "
                         f"{period_us} µs trigger grid (> max_tick_residual = {cfg.max_tick_residual} periods)")
-    return k, max_res
+    return k, max_res, (step / period_us - 1.0) * 1e6
 
 
 def map_camera_clock(ticks: np.ndarray, switching: MarkerSwitching, t0_us: int, t1_us: int, origin_us: int,
@@ -88,7 +104,7 @@ def map_camera_clock(ticks: np.ndarray, switching: MarkerSwitching, t0_us: int, 
     """OS time of every frame of one camera from its device ticks (N,) µs and
     where its markers switch (`detect_switching`)."""
     cfg = cfg or SyncConfig()
-    k_rel, max_res = tick_steps(ticks, period_us, token, cfg)
+    k_rel, max_res, drift_ppm = tick_steps(ticks, period_us, token, cfg)
     k_on = first_exposure_at_or_after(t0_us, origin_us, period_us, delay_us)
     k_off = first_exposure_at_or_after(t1_us, origin_us, period_us, delay_us)
     expected = k_off - k_on
@@ -108,7 +124,7 @@ def map_camera_clock(ticks: np.ndarray, switching: MarkerSwitching, t0_us: int, 
     offset = int(np.median(os_us - np.asarray(ticks, dtype=np.int64)))
     dropped = int(k_rel[-1] - (len(k_rel) - 1))
     return ClockMapping(k.astype(np.int64), os_us.astype(np.int64), offset, max_res, anchor, measured, expected,
-                        dropped)
+                        dropped, float(drift_ppm))
 
 
 def check_frame_counts(mappings: dict[str, ClockMapping], switchings: dict[str, MarkerSwitching]) -> None:

@@ -91,6 +91,7 @@ class CameraSyncReport:
     - `light_threshold`, `light_separation`: the lit / dark split of its signal.
     - `occluded_lit_frames`: frames classified dark while the markers were on.
     - `max_tick_residual_us`: largest tick deviation from the trigger grid, µs.
+    - `clock_drift_ppm`: the device clock's rate against OS time, ppm.
     """
 
     token: str
@@ -107,6 +108,7 @@ class CameraSyncReport:
     light_separation: float
     occluded_lit_frames: int
     max_tick_residual_us: float
+    clock_drift_ppm: float
 
 
 @dataclass(frozen=True)
@@ -286,7 +288,8 @@ def synchronize(cameras: Mapping[str, CameraStream], pad: PadStream, marker_log:
             dropped_frames=clocks[t].dropped_frames, first_exposure=int(clocks[t].exposure_index[0]),
             last_exposure=int(clocks[t].exposure_index[-1]), anchor=clocks[t].anchor,
             light_threshold=switching[t].threshold, light_separation=switching[t].separation,
-            occluded_lit_frames=switching[t].occluded, max_tick_residual_us=clocks[t].max_residual_us)
+            occluded_lit_frames=switching[t].occluded, max_tick_residual_us=clocks[t].max_residual_us,
+            clock_drift_ppm=clocks[t].clock_drift_ppm)
         for t in tokens)
     err = sel.time_error_us[sel.valid]
     report = SyncReport(reports, max(r.max_tick_residual_us for r in reports), cfg.timeline, sel.period_us,

@@ -100,17 +100,14 @@ def detect_blobs(image: np.ndarray, cfg: BlobDetectionConfig | None = None) -> B
         m = cfg.centroid_margin_px
         x0, y0 = max(x - m, 0), max(y - m, 0)
         x1, y1 = min(x + w + m, img.shape[1]), min(y + h + m, img.shape[0])
-        win = img[y0:y1, x0:x1].astype(np.float64) - bg
-        own = np.zeros(win.shape, bool)
-        own[y - y0:y - y0 + h, x - x0:x - x0 + w] = lab == label
-        use = own | ((win > wing) & (win <= margin))
-        wgt = np.where(use, win, 0.0)
-        total = wgt.sum()
-        if total <= 0:
+        win = img[y0:y1, x0:x1].astype(np.float32) - np.float32(bg)
+        use = (win > wing) & (win <= margin)
+        use[y - y0:y - y0 + h, x - x0:x - x0 + w] |= lab == label
+        mom = cv2.moments(win * use)
+        if mom["m00"] <= 0:
             continue
-        cents.append((x0 + (wgt.sum(axis=0) @ np.arange(x1 - x0)) / total,
-                      y0 + (wgt.sum(axis=1) @ np.arange(y1 - y0)) / total))
-        fluxes.append(total)
+        cents.append((x0 + mom["m10"] / mom["m00"], y0 + mom["m01"] / mom["m00"]))
+        fluxes.append(mom["m00"])
         areas.append(area)
     if not cents:
         return _empty(thr, bg, noise)

@@ -10,7 +10,7 @@ from egopressure.configbase import ConfigBase
 class BlobDetectionConfig(ConfigBase):
     """Finding the markers' light dots in an IR frame (`egopressure.tracking.blobs`)."""
 
-    background_stride: int = Field(4, ge=1)
+    background_stride: int = Field(6, ge=1)
     """Pixel stride of the subsample on which the robust background level
     (median) and noise (1.4826 x MAD) of a frame are estimated."""
     threshold_sigma: float = Field(8.0, gt=0)

@@ -26,16 +26,23 @@ Two paths, both ending in the same verification:
 2. A hypothesis search for every other case (a marker hidden, a spurious
    blob, a layout without the paper's structure, or a view so oblique that a
    rule flips): every 4-subset of blobs in convex position is matched, in
-   cyclic order, against a few well-spread 4-subsets of the layout (a
-   homography keeps convexity and, seen from the upper hemisphere,
-   orientation); each match defines a homography, calibrated cameras prune
-   those that are no rotation, and the rest are scored by how many markers
-   they predict on a blob. The best hypotheses are refined on their inliers.
+   cyclic order, against well-spread 4-subsets of the layout (a homography
+   keeps convexity and, seen from the upper hemisphere, orientation); each
+   match defines a homography, calibrated cameras prune those that are no
+   rotation, and the rest are scored by how many markers they predict on a
+   blob. The best distinct hypotheses are refined on their inliers. The
+   layout subsets escalate: first a few that stay fully visible with as many
+   hidden markers as the blob count suggests, then more, up to every convex
+   subset, until the subsets cover every labelling that could beat the best
+   one found (or tie it, for few markers), within `max_hypotheses`.
 
-Verification: a labelling is accepted only if a homography from the layout
-plane to the (undistorted) image explains all labelled points within
-`verify_tolerance_px`, and, for the search, if no different labelling explains
-as many points. Ambiguous frames are rejected, never guessed.
+Verification: a labelling is accepted only if the best rigid pose of its
+markers (PnP, IPPE, camera above the pad; a homography when no intrinsics are
+given) reprojects every labelled blob within `verify_tolerance_px`, and, for
+the search, if no different labelling explains as many blobs about as well.
+Labellings of few markers (< `unique_markers`) are only accepted after the
+search has seen every rival that could explain as many. Ambiguous frames are
+rejected, never guessed.
 """
 
 from __future__ import annotations
@@ -282,10 +289,17 @@ def marker_rules(layout: MarkerLayout) -> MarkerRules | None:
 # -- homographies -------------------------------------------------------------------
 
 
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross products of (..., 3) vectors (np.cross without its axis shuffling)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def _inv3(A: np.ndarray) -> np.ndarray:
     """Batched inverse of (..., 3, 3) by the adjugate (inf/nan where singular)."""
     a, b, c = A[..., :, 0], A[..., :, 1], A[..., :, 2]
-    bc, ca, ab = np.cross(b, c), np.cross(c, a), np.cross(a, b)
+    bc, ca, ab = _cross3(b, c), _cross3(c, a), _cross3(a, b)
     det = np.sum(a * bc, axis=-1)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.stack([bc, ca, ab], axis=-2) / det[..., None, None]
@@ -466,20 +480,24 @@ def _normalise(points_px: np.ndarray, intr: Intrinsics | None) -> tuple[np.ndarr
 _I3 = np.eye(3)
 
 
-def _verify(model: _LayoutModel, m: np.ndarray, b: np.ndarray, X: np.ndarray, rigid: bool) -> np.ndarray:
-    """Residuals (k,) of labelled points X[b] (normalised / pixel units) under
-    the best rigid pose of markers m (IPPE, camera in front, viewing the
-    plane from its upper side), or under a homography when not `rigid`."""
+def _verify(model: _LayoutModel, m: np.ndarray, b: np.ndarray, X: np.ndarray, rigid: bool,
+            eval_rows: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Residuals of labelled points X[b] (normalised / pixel units) under the
+    best rigid pose of markers m (IPPE, camera in front, viewing the plane from
+    its upper side), or under a homography when not `rigid`. With
+    `eval_rows` = (markers, blobs), the pose is fitted on (m, b) and the
+    residuals are those of `eval_rows`."""
+    em, eb = (m, b) if eval_rows is None else eval_rows
     if not rigid:
         H = fit_homography(model.plane[m], X[b])
-        return np.sqrt(np.sum((apply_homography(H, model.plane[m]) - X[b]) ** 2, axis=1))
+        return np.sqrt(np.sum((apply_homography(H, model.plane[em]) - X[eb]) ** 2, axis=1))
     obj = model.plane3[m]
     img = np.ascontiguousarray(X[b]).reshape(-1, 1, 2)
     try:
         n_sol, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img, _I3, None, flags=cv2.SOLVEPNP_IPPE)
     except cv2.error:
-        return np.full(len(m), np.inf)
-    best = np.full(len(m), np.inf)
+        return np.full(len(em), np.inf)
+    best, best_fit = np.full(len(em), np.inf), np.inf
     for rvec, tvec in zip(rvecs[:n_sol], tvecs[:n_sol]):
         R, _ = cv2.Rodrigues(rvec)
         t = tvec.reshape(3)
@@ -489,10 +507,39 @@ def _verify(model: _LayoutModel, m: np.ndarray, b: np.ndarray, X: np.ndarray, ri
         pc = obj @ R.T + t
         if np.any(pc[:, 2] <= 0):
             continue
-        res = np.sqrt(np.sum((pc[:, :2] / pc[:, 2:] - X[b]) ** 2, axis=1))
-        if np.sqrt(np.mean(res**2)) < np.sqrt(np.mean(best**2)):
-            best = res
+        fit = float(np.sum((pc[:, :2] / pc[:, 2:] - X[b]) ** 2))
+        if fit < best_fit:
+            pe = model.plane3[em] @ R.T + t
+            with np.errstate(divide="ignore", invalid="ignore"):
+                best = np.sqrt(np.sum((pe[:, :2] / pe[:, 2:] - X[eb]) ** 2, axis=1))
+            best, best_fit = np.where(np.isfinite(best), best, np.inf), fit
     return best
+
+
+def _verified(model: _LayoutModel, m: np.ndarray, b: np.ndarray, X: np.ndarray, tol: float, rigid: bool,
+              min_markers: int):
+    """Accept a labelling: every residual within `tol`, and a point with a
+    conspicuous residual (> tol / 2) must also be predicted within `tol` by
+    the pose of the others (a spurious blob in place of a hidden marker can
+    pull the fit towards itself). Such points are dropped, at most twice.
+    Returns (m, b, residuals) or None."""
+    for _ in range(3):
+        if len(m) < min_markers:
+            return None
+        res = _verify(model, m, b, X, rigid)
+        if res.max() > tol:
+            worst = int(np.argmax(res))
+            m, b = np.delete(m, worst), np.delete(b, worst)
+            continue
+        worst = int(np.argmax(res))
+        if res[worst] <= tol / 2 or len(m) <= min_markers:
+            return m, b, res
+        others = np.arange(len(m)) != worst
+        loo = _verify(model, m[others], b[others], X, rigid, (m[[worst]], b[[worst]]))
+        if loo[0] <= tol:
+            return m, b, res
+        m, b = m[others], b[others]
+    return None
 
 
 def _accept(m, b, points_px, layout, rms_px, method) -> MarkerIdentification:
@@ -539,9 +586,9 @@ def identify_markers(points_px: np.ndarray, layout: MarkerLayout, intrinsics: In
         if roles is not None:
             m = np.array([model.rules.roles[r] for r in PAPER_ROLES])
             b = np.array([roles[r] for r in PAPER_ROLES])
-            res = _verify(model, m, b, X, intrinsics is not None)
-            if res.max() <= tol:
-                return _accept(m, b, P, layout, np.sqrt(np.mean(res**2)) * scale, "rules")
+            out = _verified(model, m, b, X, tol, intrinsics is not None, len(layout))
+            if out is not None:
+                return _accept(out[0], out[1], P, layout, np.sqrt(np.mean(out[2] ** 2)) * scale, "rules")
 
     # 2. the verified hypothesis search
     return _search(P, X, scale, layout, model, intrinsics is not None, cfg)
@@ -569,7 +616,7 @@ def _unique_match(pred: np.ndarray, X: np.ndarray, tol: float) -> tuple[np.ndarr
 def _refine(m: np.ndarray, b: np.ndarray, model: _LayoutModel, Xc: np.ndarray, tol: float, rigid: bool,
             cfg: IdentificationConfig):
     """Grow a hypothesis: fit a homography on its matches, re-match within
-    `tol` (a few rounds), then verify (dropping the worst point at most twice).
+    `tol` (a few rounds), then verify (`_verified`).
     Returns (marker rows, blob rows, residuals) or None."""
     for _ in range(3):
         if len(m) < 4:
@@ -579,15 +626,7 @@ def _refine(m: np.ndarray, b: np.ndarray, model: _LayoutModel, Xc: np.ndarray, t
         if np.array_equal(m2, m) and np.array_equal(b2, b):
             break
         m, b = m2, b2
-    for _ in range(3):
-        if len(m) < cfg.min_markers:
-            return None
-        res = _verify(model, m, b, Xc, rigid)
-        if res.max() <= tol:
-            return m, b, res
-        worst = np.argmax(res)
-        m, b = np.delete(m, worst), np.delete(b, worst)
-    return None
+    return _verified(model, m, b, Xc, tol, rigid, cfg.min_markers)
 
 
 def _search(P, X, scale, layout, model: _LayoutModel, rigid: bool, cfg: IdentificationConfig) -> MarkerIdentification:
@@ -669,7 +708,12 @@ def _search_stage(Bimg, basis: _BasisSet, model: _LayoutModel, Xc, search_tol, t
     order = order[count[order] >= cfg.min_markers]
     if len(order) == 0:
         return
-    _, first = np.unique(keys[order], axis=0, return_index=True)
+    # distinct labellings, each row encoded as one integer (blob + 1 in base n + 1)
+    if N * np.log2(n + 1) < 62:
+        code = (keys[order] + 1) @ ((n + 1) ** np.arange(N, dtype=np.int64))
+        _, first = np.unique(code, return_index=True)
+    else:
+        _, first = np.unique(keys[order], axis=0, return_index=True)
     labelled = [np.full(N, -1) for _ in finals]
     for arr, (_, _, m, b) in zip(labelled, finals.values()):
         arr[m] = b

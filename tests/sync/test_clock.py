@@ -81,3 +81,17 @@ def test_ticks_off_the_trigger_grid_or_not_increasing():
     bad[7] = bad[6]
     with pytest.raises(SyncError, match="camera 'd': device timestamps not increasing"):
         map_camera_clock(bad, sw, ORIGIN + 7 * P, ORIGIN + 14 * P + 500, ORIGIN, P, DELAY, "d")
+
+
+def test_device_clock_drift_is_absorbed():
+    """A device clock 200 ppm fast drifts by ~7 ms over 1000 frames: still every
+    frame lands on its exposure, and the drift is measured."""
+    k = np.r_[2:500, 503:1000]
+    ticks = (ORIGIN + k * P + DELAY) * (1 + 200e-6) - 123456789
+    lit = np.isin(k, np.arange(10, 990))
+    idx = np.nonzero(lit)[0]
+    sw = MarkerSwitching(lit, 0.5, 10.0, int(idx[0]), int(idx[-1]), int(idx[-1] + 1), 0)
+    t0, t1 = ORIGIN + 9 * P + 1000, ORIGIN + 989 * P + 1000
+    m = map_camera_clock(np.rint(ticks).astype(np.int64), sw, t0, t1, ORIGIN, P, DELAY, "1")
+    assert np.array_equal(m.exposure_index, k) and m.dropped_frames == 3
+    assert m.clock_drift_ppm == pytest.approx(200, abs=1) and m.max_residual_us < 2
