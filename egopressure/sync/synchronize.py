@@ -131,12 +131,17 @@ class SyncReport:
         return next(c for c in self.cameras if c.token == token)
 
     def to_json(self) -> dict:
+        """Plain JSON (non-finite numbers, e.g. the separation of noise-free levels, as null)."""
+
+        def num(v):
+            return v if not isinstance(v, float) or np.isfinite(v) else None
+
         return {
-            "cameras": {c.token: {k: v for k, v in c.__dict__.items() if k != "token"} for c in self.cameras},
+            "cameras": {c.token: {k: num(v) for k, v in c.__dict__.items() if k != "token"} for c in self.cameras},
             "max_tick_residual_us": self.max_tick_residual_us,
             "timeline": self.timeline,
             "pad_period_us": self.pad_period_us,
-            "pad_max_time_error_us": self.pad_max_time_error_us,
+            "pad_max_time_error_us": num(self.pad_max_time_error_us),
             "frames_without_pressure": self.frames_without_pressure,
         }
 

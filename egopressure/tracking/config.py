@@ -47,6 +47,11 @@ class IdentificationConfig(ConfigBase):
     """Largest distance (pixels, undistorted) of any labelled blob from its
     marker reprojected by the best rigid pose of the labelling (PnP, IPPE), or
     by a homography without intrinsics: the acceptance test of a labelling."""
+    conspicuous_fraction: float = Field(0.5, gt=0, le=1)
+    """A labelled blob whose residual exceeds this fraction of
+    `verify_tolerance_px` must also be predicted within the tolerance by the
+    pose of the other blobs (leave-one-out), else it is dropped: a spurious
+    blob near a hidden marker's place can pull the fit towards itself."""
     search_tolerance_px: float = Field(4.0, gt=0)
     """Distance (pixels) within which a marker predicted by a 4-point hypothesis
     counts as found on a blob, before refinement."""

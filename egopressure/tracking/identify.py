@@ -60,6 +60,10 @@ from egopressure.tracking.config import IdentificationConfig
 
 PAPER_ROLES: tuple[str, ...] = ("M", "0", "2", "4", "L", "3", "5", "1", "R")
 """The roles of the paper's program, in the order it assigns them."""
+COLLINEAR_TOL = 1e-3
+"""Deriving the rules from a layout: markers within this fraction of the
+layout's diameter from the line M-0 count as aligned with it (positions are
+exact there; in images the program takes the two closest instead)."""
 
 
 # -- results -------------------------------------------------------------------
@@ -190,7 +194,7 @@ def run_rule_program(points: np.ndarray, rules: MarkerRules | None = None,
     t = (P[cand] - P[m]) @ u
     dist = _line_distance(P[cand], P[m], u)
     if rules is None:
-        tol = collinear_tol if collinear_tol is not None else 1e-3 * float(D.max())
+        tol = collinear_tol if collinear_tol is not None else COLLINEAR_TOL * float(D.max())
         aligned = cand[dist <= tol]
         if len(aligned) != 2:
             raise RuleFailure(f"{len(aligned)} markers aligned with M-0 (the program needs 2)")
@@ -517,12 +521,12 @@ def _verify(model: _LayoutModel, m: np.ndarray, b: np.ndarray, X: np.ndarray, ri
 
 
 def _verified(model: _LayoutModel, m: np.ndarray, b: np.ndarray, X: np.ndarray, tol: float, rigid: bool,
-              min_markers: int):
+              min_markers: int, conspicuous: float):
     """Accept a labelling: every residual within `tol`, and a point with a
-    conspicuous residual (> tol / 2) must also be predicted within `tol` by
-    the pose of the others (a spurious blob in place of a hidden marker can
-    pull the fit towards itself). Such points are dropped, at most twice.
-    Returns (m, b, residuals) or None."""
+    conspicuous residual (> conspicuous x tol) must also be predicted within
+    `tol` by the pose of the others (a spurious blob in place of a hidden
+    marker can pull the fit towards itself). Failing points are dropped, at
+    most twice. Returns (m, b, residuals) or None."""
     for _ in range(3):
         if len(m) < min_markers:
             return None
@@ -532,7 +536,7 @@ def _verified(model: _LayoutModel, m: np.ndarray, b: np.ndarray, X: np.ndarray, 
             m, b = np.delete(m, worst), np.delete(b, worst)
             continue
         worst = int(np.argmax(res))
-        if res[worst] <= tol / 2 or len(m) <= min_markers:
+        if res[worst] <= conspicuous * tol or len(m) <= min_markers:
             return m, b, res
         others = np.arange(len(m)) != worst
         loo = _verify(model, m[others], b[others], X, rigid, (m[[worst]], b[[worst]]))
@@ -586,7 +590,7 @@ def identify_markers(points_px: np.ndarray, layout: MarkerLayout, intrinsics: In
         if roles is not None:
             m = np.array([model.rules.roles[r] for r in PAPER_ROLES])
             b = np.array([roles[r] for r in PAPER_ROLES])
-            out = _verified(model, m, b, X, tol, intrinsics is not None, len(layout))
+            out = _verified(model, m, b, X, tol, intrinsics is not None, len(layout), cfg.conspicuous_fraction)
             if out is not None:
                 return _accept(out[0], out[1], P, layout, np.sqrt(np.mean(out[2] ** 2)) * scale, "rules")
 
@@ -626,7 +630,7 @@ def _refine(m: np.ndarray, b: np.ndarray, model: _LayoutModel, Xc: np.ndarray, t
         if np.array_equal(m2, m) and np.array_equal(b2, b):
             break
         m, b = m2, b2
-    return _verified(model, m, b, Xc, tol, rigid, cfg.min_markers)
+    return _verified(model, m, b, Xc, tol, rigid, cfg.min_markers, cfg.conspicuous_fraction)
 
 
 def _search(P, X, scale, layout, model: _LayoutModel, rigid: bool, cfg: IdentificationConfig) -> MarkerIdentification:

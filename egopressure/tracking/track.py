@@ -127,8 +127,6 @@ def track_head(ir_frames: FrameSource, calibration: CameraCalibration, layout: M
     Returns a `HeadTrack` with one entry per timeline frame.
     """
     cfg = cfg or TrackingConfig()
-    if calibration.depth is None:
-        raise ValueError(f"camera {calibration.token!r}: no depth/IR intrinsics for head tracking")
     n_src = len(ir_frames)
     fi = np.arange(n_src, dtype=np.int64) if frame_index is None else np.asarray(frame_index, dtype=np.int64)
     if fi.ndim != 1:

@@ -15,7 +15,7 @@ from egopressure.rig.camera import CAMERA_TOKENS, CameraCalibration, Intrinsics,
 from egopressure.rig.markers import MarkerLayout, default_marker_layout
 from egopressure.rig.pad import GRID_COLS, GRID_ROWS, PAD_SENSOR_DELAY_US
 from egopressure.sync import CameraStream, PadStream
-from tracking.marker_synth import EGO_COLOR, IRScene, ego_calibration, ego_path, render_ir, small_rotation, view_pose
+from tracking.marker_synth import IRScene, ego_calibration, ego_path, render_ir, small_rotation, view_pose
 
 PERIOD_US = 33333
 PAD_PERIOD_US = 1e6 / 120.0

@@ -169,3 +169,9 @@ def test_bad_marker_log(session):
     log = dataclasses.replace(session.log, t1_us=session.log.t0_us - 1)
     with pytest.raises(SyncError, match="marker log"):
         synchronize(session.cameras, session.pad, log, session.layout)
+
+
+def test_report_json_is_strict(result):
+    from egopressure.configbase import canonical_json
+
+    assert canonical_json(result.report.to_json())  # no NaN / inf

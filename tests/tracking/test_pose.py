@@ -17,8 +17,6 @@ def test_exact_projections_give_the_exact_pose(method, view):
     lay = default_marker_layout()
     R, T = view_pose(*view)
     uv = project_points(lay.positions, R, T, EGO_IR)
-    if method == "iterative":  # needs no init but a sensible problem; all 9 points
-        pass
     sol = solve_pnp(lay.positions, uv, EGO_IR, PoseConfig(method=method))
     assert sol is not None
     R_e, T_e, err = sol
@@ -65,8 +63,7 @@ def test_failed_identification_gives_no_pose():
 
 
 def test_pose_from_below_the_pad_is_refused():
-    """Both IPPE solutions for a camera under the pad are 'above' the marker
-    plane as seen from its other side: the solver must not return them."""
+    """A camera under the pad: PnP must never return a pose below the pad."""
     lay = default_marker_layout()
     R, T = view_pose(0, 60, 0.5, 0)
     flip = np.diag([1.0, -1.0, -1.0])  # mirror the world through the pad plane
