@@ -44,9 +44,6 @@ class SyncConfig(ConfigBase):
     """Largest deviation of a device tick from the trigger grid it is rounded
     to, as a fraction of the trigger period; beyond, the camera's clock is
     inconsistent with the trigger and sync fails."""
-    gap_factor: float = Field(1.5, gt=1)
-    """A device-clock step above gap_factor x trigger period counts as dropped
-    frames (reported; dropped frames stay gaps on the timeline)."""
 
     # -- timeline ------------------------------------------------------------------
     timeline: Literal["markers", "common"] = "markers"
