@@ -1,7 +1,8 @@
 """Forward+backward time per batch and parameter counts of the pressure models
 on this machine (CPU unless a GPU is present), at realistic input sizes:
 
-- PressureVisionNet (+ 2.5D keypoints): 384 x 480 (H x W) image crops, the
+- PressureVisionNet (+ 2.5D keypoints, light presets; the paper preset differs
+  from RGB only in the first conv): 384 x 480 (H x W) image crops, the
   paper's 480 x 384 input, loss = force-class cross-entropy.
 - PressureFormer: 256 x 192 hand crops (HaMeR's ViT input), 778 vertices,
   224 x 224 UV map, loss = w1 * L_c (no renderer: L_p not included).
@@ -36,7 +37,6 @@ ENTRIES = [
     ("pressure_vision_net", "paper"),
     ("pressure_vision_net", "light"),
     ("pressure_vision_net", "mobile"),
-    ("pressure_vision_net_keypoints", "paper"),
     ("pressure_vision_net_keypoints", "light"),
     ("pressure_vision_net_keypoints", "mobile"),
     ("pressure_former", "tiny"),
