@@ -76,11 +76,12 @@ class HandTensors:
 
     @classmethod
     def from_model(cls, model: HandModel, device=None, dtype=torch.float32) -> "HandTensors":
+        # np.array copies: the model's arrays are read-only.
         def f(a):
-            return torch.as_tensor(np.asarray(a), dtype=dtype, device=device)
+            return torch.as_tensor(np.array(a), dtype=dtype, device=device)
 
         def i(a):
-            return torch.as_tensor(np.asarray(a), dtype=torch.long, device=device)
+            return torch.as_tensor(np.array(a), dtype=torch.long, device=device)
 
         v = model.num_vertices
         return cls(
@@ -212,7 +213,8 @@ class HandLayer(torch.nn.Module):
 
     @property
     def faces(self) -> Tensor:
-        return torch.as_tensor(self.model.faces, dtype=torch.long)
+        """(1538, 3) int64 faces on the CPU."""
+        return torch.as_tensor(np.array(self.model.faces), dtype=torch.long)
 
     def forward(self, betas: Tensor, full_pose: Tensor | None = None, *, global_orient: Tensor | None = None,
                 pca: Tensor | None = None, transl: Tensor | None = None,

@@ -131,8 +131,8 @@ def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 def _as_torch(vertices, faces):
     is_np = not torch.is_tensor(vertices)
-    v = torch.as_tensor(np.asarray(vertices, dtype=np.float64)) if is_np else vertices
-    f = torch.as_tensor(np.asarray(faces), dtype=torch.long, device=v.device) if not torch.is_tensor(faces) \
+    v = torch.as_tensor(np.array(vertices, dtype=np.float64)) if is_np else vertices
+    f = torch.as_tensor(np.array(faces), dtype=torch.long, device=v.device) if not torch.is_tensor(faces) \
         else faces.to(device=v.device, dtype=torch.long)
     return v, f, is_np
 

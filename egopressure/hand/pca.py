@@ -25,7 +25,7 @@ def pca_to_articulation(coeffs, components):
     n = coeffs.shape[-1]
     _check_n(components, n)
     if torch.is_tensor(coeffs):
-        comp = torch.as_tensor(np.asarray(components) if not torch.is_tensor(components) else components,
+        comp = torch.as_tensor(np.array(components) if not torch.is_tensor(components) else components,
                                dtype=coeffs.dtype, device=coeffs.device)
         return coeffs @ comp[:n]
     return np.asarray(coeffs) @ np.asarray(components)[:n]
@@ -37,7 +37,7 @@ def articulation_to_pca(articulation, components, n: int):
     if articulation.shape[-1] != components.shape[1]:
         raise ValueError(f"articulation must have shape (..., {components.shape[1]}), got {tuple(articulation.shape)}")
     if torch.is_tensor(articulation):
-        comp = torch.as_tensor(np.asarray(components) if not torch.is_tensor(components) else components,
+        comp = torch.as_tensor(np.array(components) if not torch.is_tensor(components) else components,
                                dtype=articulation.dtype, device=articulation.device)[:n]
         # min ||c C - a||: c = a C^T (C C^T)^-1, solved without forming the inverse.
         gram = comp @ comp.T

@@ -687,6 +687,9 @@ def _skinning_weights(verts: np.ndarray, slots: list[_Slot], sk: _Skeleton, face
     w /= w.sum(axis=1, keepdims=True)
     w = mesh_graph_laplacian_smooth(w, faces, iterations=3, step=0.5)
     w[w < 1e-6] = 0.0
+    # The open wrist loop moves rigidly with the wrist (a sleeve can attach there).
+    wrist_ring = [v for v, sl in enumerate(slots) if sl.piece == "palm" and sl.key[1] == 0]
+    w[wrist_ring] = np.eye(16)[0]
     return w / w.sum(axis=1, keepdims=True)
 
 
