@@ -46,8 +46,8 @@ from egopressure.synth.scene import DEVICE_THICKNESS_M, over_device, over_frame,
 
 UV_SIZE = 224
 """Side of the pressure UV map, texels."""
-FRAME_CLEARANCE_M = 0.001
-"""Minimum height of the hand above the marker frame's top, metres."""
+FRAME_CLEARANCE_M = 0.0
+"""Minimum height of the hand above the marker frame's top, metres (0: it may rest on it)."""
 STIFFNESS_KPA = (6.0, 2.0)
 """Soft-tissue stiffness: pressure = a * d + b * d^2 kPa for a penetration d in mm."""
 
@@ -128,7 +128,7 @@ def penetration(vertices: np.ndarray) -> np.ndarray:
 
 
 def deform_on_pad(vertices: np.ndarray, normals: np.ndarray, falloff_m: float = 0.006,
-                  min_normal_z: float = 0.2) -> np.ndarray:
+                  min_normal_z: float = 0.05) -> np.ndarray:
     """Soft-tissue flattening of one hand (V, 3) against the pad: the
     per-vertex displacement (V,) metres along `normals` (V, 3).
 

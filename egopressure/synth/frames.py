@@ -134,7 +134,9 @@ def mesh_layer(job: FrameJob) -> MeshLayer:
         verts, faces, normals, albedo, ir = job.hand_vertices, job.hand_faces, hn, job.hand_albedo, job.hand_ir_albedo
     is_hand = np.zeros(len(faces), bool)
     is_hand[:len(job.hand_faces)] = True
-    return MeshLayer(verts, faces, normals, albedo, ir, is_hand, cull=~is_hand)
+    # The sleeve closes the wrist opening: every face may then be back-face culled.
+    cull = np.full(len(faces), len(job.sleeve_vertices) > 0)
+    return MeshLayer(verts, faces, normals, albedo, ir, is_hand, cull=cull)
 
 
 def render_frame(ctx: RenderContext, job: FrameJob) -> dict[str, CameraFrame]:

@@ -233,7 +233,7 @@ def _gesture_library() -> dict[str, GestureSpec]:
                         _press_keys(pinch_open, pitch=10.0, roll=8.0, pose_end=pinch_closed)))
         add(GestureSpec(f"press_palm_{suffix}", "press palm", "palm", (0.0, 0.02), force,
                         _press_keys(palm, pitch=-4.0)))
-        add(GestureSpec(f"press_palm_and_fingers_{suffix}", "press palm-and-fingers", "middle_mcp", (0.0, 0.0),
+        add(GestureSpec(f"press_palm_and_fingers_{suffix}", "press palm-and-fingers", "middle_mcp", (0.0, -0.005),
                         force, _press_keys(flat, pitch=2.5)))
         add(GestureSpec(f"press_fingers_{suffix}", "press fingers", "fingertips", (0.0, -0.01), force,
                         _press_keys(fingers, pitch=14.0)))

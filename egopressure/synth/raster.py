@@ -143,33 +143,36 @@ def rasterize(samples: np.ndarray, tri_plane: np.ndarray, tri_out: np.ndarray, d
     lo, hi = _clipped_box(O, margin, W, H)
     size = hi - lo + 1
     ok = (size > 0).all(axis=1)
-    P, B, lo, size, fid = P[ok], B[ok], lo[ok], size[ok], fid[ok]
+    if not ok.all():
+        P, B, lo, size, fid = P[ok], B[ok], lo[ok], size[ok], fid[ok]
     if len(fid) == 0:
         return empty_fragments(H, W)
+    # Barycentrics b1, b2 as affine functions of the sample position, per (sub)face.
     p0 = P[:, 0]
     e1, e2 = P[:, 1] - p0, P[:, 2] - p0
-    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    inv = 1.0 / (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    c1 = np.stack([e2[:, 1] * inv, -e2[:, 0] * inv], axis=1)  # b1 = c1 . (s - p0)
+    c2 = np.stack([-e1[:, 1] * inv, e1[:, 0] * inv], axis=1)  # b2 = c2 . (s - p0)
     w = size[:, 0]
     n = w * size[:, 1]
     total = int(n.sum())
     sub = np.repeat(np.arange(len(fid)), n)
-    start = np.repeat(np.cumsum(n) - n, n)
-    local = np.arange(total, dtype=np.int64) - start
+    local = np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(n) - n, n)
     wr = w[sub]
-    u = lo[sub, 0] + local % wr
-    v = lo[sub, 1] + local // wr
-    s = samples[v, u]
-    inv = 1.0 / det[sub]
-    d = s - p0[sub]
-    E1, E2 = e1[sub], e2[sub]
-    b1 = (d[:, 0] * E2[:, 1] - d[:, 1] * E2[:, 0]) * inv
-    b2 = (E1[:, 0] * d[:, 1] - E1[:, 1] * d[:, 0]) * inv
-    b0 = 1.0 - b1 - b2
-    inside = (b0 >= 0) & (b1 >= 0) & (b2 >= 0)
+    v = local // wr
+    u = lo[sub, 0] + (local - v * wr)
+    v += lo[sub, 1]
+    pid = v * W + u
+    s = samples.reshape(-1, 2)[pid]
+    dx = s[:, 0] - p0[sub, 0]
+    dy = s[:, 1] - p0[sub, 1]
+    b1 = c1[sub, 0] * dx + c1[sub, 1] * dy
+    b2 = c2[sub, 0] * dx + c2[sub, 1] * dy
+    inside = (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1.0)
     if not inside.any():
         return empty_fragments(H, W)
-    sub, u, v = sub[inside], u[inside], v[inside]
-    bs = np.stack([b0[inside], b1[inside], b2[inside]], axis=1)
+    sub, pid, b1, b2 = sub[inside], pid[inside], b1[inside], b2[inside]
+    bs = np.stack([1.0 - b1 - b2, b1, b2], axis=1)
     b = np.einsum("nk,nkj->nj", bs, B[sub])  # screen-space barycentrics of the original face
     face = fid[sub]
     zf = depth[faces[face]]
@@ -179,11 +182,14 @@ def rasterize(samples: np.ndarray, tri_plane: np.ndarray, tri_out: np.ndarray, d
         b = bw * z[:, None]
     else:
         z = (b * zf).sum(axis=1)
-    pid = v * W + u
-    order = np.lexsort((z, pid))
+    # Z-buffer: sort by pixel, then depth (one argsort of a combined key), keep the first per pixel.
+    zmin, zmax = float(z.min()), float(z.max())
+    key = pid + (z - zmin) * (0.999 / (zmax - zmin) if zmax > zmin else 0.0)
+    order = np.argsort(key, kind="stable")
     ps = pid[order]
-    first = np.ones(len(ps), dtype=bool)
-    first[1:] = ps[1:] != ps[:-1]
+    first = np.empty(len(ps), dtype=bool)
+    first[0] = True
+    np.not_equal(ps[1:], ps[:-1], out=first[1:])
     sel = order[first]
     face_img = np.full(H * W, -1, np.int32)
     bary_img = np.zeros((H * W, 3), np.float32)
@@ -196,12 +202,9 @@ def rasterize(samples: np.ndarray, tri_plane: np.ndarray, tri_out: np.ndarray, d
 
 def _clipped_box(O: np.ndarray, margin: float, W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
     """Pixel-centre bounding boxes (lo, hi) (F, 2) int of triangles O (F, 3, 2), clipped to the image."""
-    lo = np.floor(O.min(axis=1) - margin + 1.0)  # first pixel centre >= min - margin
-    hi = np.floor(O.max(axis=1) + margin)
-    lo = np.maximum(np.nan_to_num(lo, nan=0.0, posinf=W, neginf=0), 0).astype(np.int64)
-    hi = np.nan_to_num(hi, nan=-1.0, posinf=W, neginf=-1).astype(np.int64)
-    hi[:, 0] = np.minimum(hi[:, 0], W - 1)
-    hi[:, 1] = np.minimum(hi[:, 1], H - 1)
+    big = float(max(W, H) + 10)
+    lo = np.clip(np.floor(O.min(axis=1) - margin + 1.0), 0, big).astype(np.int64)  # first centre >= min - margin
+    hi = np.clip(np.floor(O.max(axis=1) + margin), -1, [W - 1, H - 1]).astype(np.int64)
     return lo, hi
 
 

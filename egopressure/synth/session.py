@@ -280,7 +280,9 @@ def simulate_session(out_dir: str | os.PathLike, cfg: SimConfig | None = None,
     (gt / "participants.json").write_text(json.dumps(
         {"participants": [parts[i].info.to_json(list(cfg.hands)) for i in sorted(parts)]}, indent=2) + "\n",
         encoding="utf-8")
-    (gt / "sim_config.json").write_text(canonical_json(cfg.model_dump(mode="json")) + "\n", encoding="utf-8")
+    # The resolved config minus `workers` (how to run, which the output does not depend on).
+    (gt / "sim_config.json").write_text(canonical_json(cfg.model_dump(mode="json", exclude={"workers"})) + "\n",
+                                        encoding="utf-8")
     return writer.finish()
 
 
