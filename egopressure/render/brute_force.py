@@ -22,6 +22,7 @@ from egopressure.render.rasterize import (
     _empty_selection,
     evaluate_fragments,
     select_nearest,
+    selection_key,
     setup_faces,
 )
 
@@ -44,6 +45,7 @@ def select_brute_force(setup: FaceSetup, settings: RasterSettings) -> Selection:
         ids = torch.arange(img * f_count, (img + 1) * f_count, device=device)
         cand = torch.where(setup.valid[img], ids, torch.full_like(ids, pad))
         box = setup.bbox[cand]  # (F, 4)
+        offset = setup.key_offset[cand][None, :]
         cf = torch.where(setup.valid[img][:, None, None], coef[img], setup.coef[pad]).permute(1, 2, 0)  # (4, 3, F)
         for s in range(0, pixels, chunk):
             p = torch.arange(s, min(s + chunk, pixels), device=device)
@@ -54,7 +56,8 @@ def select_brute_force(setup: FaceSetup, settings: RasterSettings) -> Selection:
             in_box = (col >= box[:, 0]) & (col <= box[:, 1]) & (row >= box[:, 2]) & (row <= box[:, 3])
             val[0] = torch.where(in_box, val[0], torch.full_like(val[0], _PAD_EDGE))
             min_edge = torch.minimum(torch.minimum(val[0], val[1]), val[2])
-            face, inside = select_nearest(val[3], min_edge, cand[None, :], k, r)
+            key = selection_key(val, min_edge, offset) if r > 0 else val[3]
+            face, inside = select_nearest(key, min_edge, cand[None, :], k, r)
             out.face[img * pixels + p] = face
             out.inside[img * pixels + p] = inside
     return out

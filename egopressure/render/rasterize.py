@@ -52,6 +52,9 @@ from egopressure.render.fragments import Fragments
 
 _PAD_EDGE = -1e30
 """Edge-function offset of padding candidates: never covers a pixel."""
+_TIE_BREAK_PX = 1e-3
+"""Largest bias (pixels) by which ties in the distance of blurred faces are
+broken by face index."""
 
 
 @dataclass(frozen=True)
@@ -117,7 +120,10 @@ class FaceSetup:
     valid: (I, F) bool, the face survived culling.
     coef: (I * F + 1, 4, 3) detached (a, b, c) of the functions a x + b y + c:
         three edge distances (pixels, positive inside) and the depth key; the
-        last row is a padding face that covers nothing.
+        last row is a padding face that covers nothing. The plane key is
+        exact inside the face (hard mode).
+    key_offset: (I * F + 1,) detached, per face: larger than any depth key
+        (see `selection_key`), plus a tie-breaking bias below 1e-3 pixels.
     bbox: (I * F + 1, 4) long, first/last pixel column, first/last pixel
         row of the face box grown by the blur radius, clamped to the image
         (pixels outside it are never selected, which bounds the conservative
@@ -131,6 +137,7 @@ class FaceSetup:
     face_z: Tensor
     valid: Tensor
     coef: Tensor
+    key_offset: Tensor
     bbox: Tensor
     is_perspective: bool
 
@@ -216,6 +223,13 @@ def setup_faces(verts: Tensor, faces: Tensor, cameras: Cameras, settings: Raster
         key = torch.where(valid[..., None], key, torch.zeros_like(key))
         coef = torch.cat([edges, key[..., None, :]], dim=-2).reshape(i_count * f_count, 4, 3)
         coef = torch.cat([coef, _padding_coef(coef)], dim=0)
+        # Depth keys lie in (-max |key|, max |key|): the offset is beyond all of them.
+        key_scale = (1.0 / safe_z if cameras.is_perspective else z_opp).abs()
+        base = 1.0 + 2.0 * torch.where(valid[..., None], key_scale, 0.0).amax() if valid.numel() else fx.new_ones(())
+        # Faces that share the edge or vertex nearest to a pixel tie in distance:
+        # a sub-pixel bias by face index orders them the same way on every path.
+        tie = (torch.arange(f_count, device=fx.device, dtype=fx.dtype) / max(f_count, 1)) * _TIE_BREAK_PX
+        key_offset = torch.cat([(base + tie).expand(i_count, f_count).reshape(-1), base.reshape(1)])
 
         # Pixel boxes: pixel j has its centre at j + 0.5.
         big = float(max(h, w) + 2)
@@ -229,7 +243,7 @@ def setup_faces(verts: Tensor, faces: Tensor, cameras: Cameras, settings: Raster
         bbox = torch.stack([j0, j1, i0, i1], dim=-1).reshape(i_count * f_count, 4)
         bbox = torch.cat([bbox, bbox.new_tensor([[1, 0, 1, 0]])])  # the padding face's box is empty
 
-    return FaceSetup(b, n, (h, w), face_xy, face_z, valid, coef, bbox, cameras.is_perspective)
+    return FaceSetup(b, n, (h, w), face_xy, face_z, valid, coef, key_offset, bbox, cameras.is_perspective)
 
 
 def _padding_coef(like: Tensor) -> Tensor:
@@ -258,6 +272,21 @@ def _empty_selection(setup: FaceSetup, k: int, device) -> Selection:
     p = setup.num_images * h * w
     return Selection(torch.full((p, k), -1, dtype=torch.long, device=device),
                      torch.zeros((p, k), dtype=torch.bool, device=device))
+
+
+def selection_key(vals: Tensor, min_edge: Tensor, offset: Tensor) -> Tensor:
+    """The ordering key of (pixel, face) pairs, smaller = first.
+
+    Faces that cover the pixel come first, nearest first (the plane's depth
+    key at the pixel: -1 / depth for pinhole views, depth for the pad
+    camera). Then, in soft mode, the faces within the blur radius, nearest to
+    the pixel in the image first (by the distance beyond their edge lines, a
+    lower bound of the distance to the face): the faces that cover it most.
+    `offset` (larger than any depth key) keeps them behind the covering ones.
+
+    vals: (4, ...) the three edge distances and the plane key; min_edge: (...).
+    """
+    return torch.where(min_edge >= 0, vals[3], offset - min_edge)
 
 
 def select_nearest(key: Tensor, min_edge: Tensor, cand: Tensor, k: int, radius: float) -> tuple[Tensor, Tensor]:
@@ -353,7 +382,8 @@ def select_tiled(setup: FaceSetup, settings: RasterSettings) -> Selection:
         by[0] = _outside_box(by[0], py[:, :, None], box[:, None, :, 2], box[:, None, :, 3])
         val = ax[:, :, None, :, :] + by[:, :, :, None, :]  # (4, C, Ty, Tx, M)
         min_edge = torch.minimum(torch.minimum(val[0], val[1]), val[2])
-        face, inside = select_nearest(val[3], min_edge, cand[:, None, None, :], k, r)  # (C, Ty, Tx, K)
+        key = selection_key(val, min_edge, setup.key_offset[cand][:, None, None, :]) if r > 0 else val[3]
+        face, inside = select_nearest(key, min_edge, cand[:, None, None, :], k, r)  # (C, Ty, Tx, K)
         in_image = (py < h)[:, :, None] & (px < w)[:, None, :]
         pix = ((img[:, None] * h + py)[:, :, None] * w + px[:, None, :])[in_image]
         out.face[pix] = face[in_image]

@@ -1,10 +1,18 @@
 """Shaders: `Fragments` -> images.
 
 Every shader is called as `shader(fragments, faces, **inputs)` and returns
-(B, N, H, W) for scalar images or (B, N, H, W, C) for features. Coverage of
-a fragment is the soft edge D = sigmoid(-dists / sigma) (SoftRas / PyTorch3D),
-with sigma in pixels^2 (default: the rasterizer's `blur_sigma`; 0 = hard, D =
-1 inside the face and 0 outside).
+(B, N, H, W) for scalar images or (B, N, H, W, C) for features. sigma is in
+pixels^2 (default: the rasterizer's `blur_sigma`; 0 = hard: D = 1 inside the
+face and 0 outside). The coverage D of one fragment follows one of two edge
+models:
+
+- "softras" (SoftRas / PyTorch3D): D = sigmoid(-dists / sigma), 0.5 on the
+  edge, > 0.5 inside. Inside a mesh whose faces are only a few pixels wide
+  every pixel is near some face edge, so alpha stays a little below 1 there
+  unless K is large or sigma small.
+- "dibr" (DIB-R, the renderer the paper uses): D = 1 for a face that covers
+  the pixel centre, exp(-d^2 / sigma) outside it: interiors are exactly
+  opaque and gradients come from the pixels around the silhouette.
 
 Blending modes of depth and features:
 
@@ -13,8 +21,9 @@ Blending modes of depth and features:
   interpolated depth (DIB-R's foreground), and the inputs (features,
   textures) at covered pixels.
 - "soft": front-to-back compositing over the K fragments, weight of slot k
-  w_k = D_k prod_{j<k} (1 - D_j), plus (1 - alpha) x background; gradients
-  also reach the silhouette edges.
+  w_k = D_k prod_{j in front of k} (1 - D_j), plus (1 - alpha) x background;
+  gradients also reach the silhouette edges. Uses the "dibr" edge by default
+  so that interiors are not mixed with the faces behind them.
 """
 
 from __future__ import annotations
@@ -30,6 +39,7 @@ from egopressure.render.fragments import Fragments
 from egopressure.render.texture import interpolate_face_values, sample_texture_bilinear
 
 BlendMode = Literal["hard", "soft"]
+EdgeModel = Literal["softras", "dibr"]
 
 
 class Shader(Protocol):
@@ -43,53 +53,74 @@ def _sigma(fragments: Fragments, sigma: float | None) -> float:
     return s
 
 
-def log_transmittance(fragments: Fragments, sigma: float) -> Tensor:
-    """log(1 - D) per slot, (B, N, H, W, K); 0 for empty slots, -inf where a
-    hard (sigma = 0) face covers the pixel."""
-    valid = fragments.valid
+def _check_edge(edge: str) -> str:
+    if edge not in ("softras", "dibr"):
+        raise ValueError(f"edge must be 'softras' or 'dibr', got {edge!r}")
+    return edge
+
+
+def edge_coverage(fragments: Fragments, sigma: float, edge: EdgeModel = "softras") -> tuple[Tensor, Tensor]:
+    """Coverage D and log(1 - D) per slot, both (B, N, H, W, K); D = 0 and
+    log(1 - D) = 0 for empty slots, log(1 - D) = -inf where D = 1."""
+    valid, dists = fragments.valid, fragments.dists
+    zero = torch.zeros_like(dists)
+    hit = fragments.inside & valid
     if sigma == 0:
-        hit = fragments.inside & valid
-        return torch.where(hit, -math.inf, 0.0).to(fragments.zbuf.dtype)
-    # 1 - sigmoid(-d / s) = sigmoid(d / s): stable in log space.
-    return torch.where(valid, F.logsigmoid(fragments.dists / sigma), torch.zeros_like(fragments.dists))
+        return hit.to(dists.dtype), torch.where(hit, -math.inf, zero)
+    if _check_edge(edge) == "softras":
+        # 1 - sigmoid(-d / s) = sigmoid(d / s): stable in log space.
+        return (torch.where(valid, torch.sigmoid(-dists / sigma), zero),
+                torch.where(valid, F.logsigmoid(dists / sigma), zero))
+    # "dibr": opaque inside; outside exp(-d / s). Clamp so the unused branch
+    # of `where` stays finite (its gradient is multiplied by 0).
+    x = dists.clamp_min(1e-12) / sigma
+    outside = valid & ~fragments.inside
+    d = torch.where(hit, 1.0, torch.where(outside, torch.exp(-x), zero))
+    log_1m = torch.where(hit, -math.inf, torch.where(outside, torch.log(-torch.expm1(-x)), zero))
+    return d, log_1m
 
 
-def coverage(fragments: Fragments, sigma: float) -> Tensor:
-    """D per slot, (B, N, H, W, K) in [0, 1]; 0 for empty slots."""
-    if sigma == 0:
-        return (fragments.inside & fragments.valid).to(fragments.zbuf.dtype)
-    return torch.where(fragments.valid, torch.sigmoid(-fragments.dists / sigma), torch.zeros_like(fragments.dists))
+def compositing_weights(fragments: Fragments, sigma: float, edge: EdgeModel = "dibr") -> tuple[Tensor, Tensor]:
+    """Front-to-back weights w_k = D_k prod_{j in front of k} (1 - D_j),
+    (B, N, H, W, K), and the transmittance left for the background,
+    (B, N, H, W).
 
-
-def compositing_weights(fragments: Fragments, sigma: float) -> tuple[Tensor, Tensor]:
-    """Front-to-back weights w_k = D_k prod_{j<k}(1 - D_j), (B, N, H, W, K),
-    and the transmittance left for the background, (B, N, H, W)."""
-    log_t = log_transmittance(fragments, sigma)
-    if sigma == 0:  # exact for the hard case, where log_t is 0 or -inf
-        d = coverage(fragments, sigma)
-        before = torch.cumsum(d, dim=-1) - d
-        w = d * (before == 0)
-        return w, 1 - w.sum(-1)
-    cum = torch.cumsum(log_t, dim=-1)
-    t_before = torch.exp(F.pad(cum[..., :-1], (1, 0)))  # exclusive product of (1 - D_j)
-    w = coverage(fragments, sigma) * t_before
-    return w, torch.exp(cum[..., -1])
+    Faces that cover the pixel are in front of the blurred ones (DIB-R: a
+    covered pixel shows its surface, only the pixels around the silhouette are
+    soft; with the "dibr" edge a covered pixel gets exactly the z-buffer);
+    within each group the nearer depth is in front (ties by slot). The
+    weights do not depend on the slot order and are continuous when two
+    depths cross."""
+    d, log_1m = edge_coverage(fragments, sigma, edge)
+    rest = torch.exp(log_1m.sum(-1))
+    k = d.shape[-1]
+    if k == 1:
+        return d, rest
+    z = torch.where(fragments.valid, fragments.zbuf.detach(), math.inf)
+    g = (~fragments.inside).to(torch.int8)  # 0: covers the pixel, 1: blurred
+    slot = torch.arange(k, device=z.device)
+    zj, zk, gj, gk = z[..., None, :], z[..., :, None], g[..., None, :], g[..., :, None]
+    # in_front[..., k, j]: slot j is in front of slot k.
+    nearer = (zj < zk) | ((zj == zk) & (slot[None, :] < slot[:, None]))
+    in_front = (gj < gk) | ((gj == gk) & nearer)
+    t_before = torch.exp(torch.where(in_front, log_1m[..., None, :], 0.0).sum(-1))
+    return d * t_before, rest
 
 
 class SoftSilhouetteShader:
     """Soft silhouette alpha = 1 - prod_k (1 - D_k), (B, N, H, W) in [0, 1].
 
     sigma: pixels^2 (None: the rasterizer's `blur_sigma`; it should not
-    exceed it, or faces the rasterizer dropped would have counted)."""
+    exceed it, or faces the rasterizer dropped would have counted).
+    edge: "softras" (D = sigmoid(-dists / sigma), the default) or "dibr"
+    (covered pixels are 1, the falloff outside is exp(-d^2 / sigma))."""
 
-    def __init__(self, sigma: float | None = None) -> None:
-        self.sigma = sigma
+    def __init__(self, sigma: float | None = None, edge: EdgeModel = "softras") -> None:
+        self.sigma, self.edge = sigma, _check_edge(edge)
 
     def __call__(self, fragments: Fragments, faces: Tensor | None = None, **_) -> Tensor:
-        s = _sigma(fragments, self.sigma)
-        if s == 0:
-            return (fragments.inside & fragments.valid).any(-1).to(fragments.zbuf.dtype)
-        return 1 - torch.exp(log_transmittance(fragments, s).sum(-1))
+        _, log_1m = edge_coverage(fragments, _sigma(fragments, self.sigma), self.edge)
+        return 1 - torch.exp(log_1m.sum(-1))
 
 
 class HardSilhouetteShader:
@@ -108,23 +139,24 @@ class DepthShader:
     coverage, plus (1 - alpha) x `background`; with background 0 it fades to
     0 across the soft edge."""
 
-    def __init__(self, mode: BlendMode = "hard", background: float = 0.0, sigma: float | None = None) -> None:
+    def __init__(self, mode: BlendMode = "hard", background: float = 0.0, sigma: float | None = None,
+                 edge: EdgeModel = "dibr") -> None:
         if mode not in ("hard", "soft"):
             raise ValueError(f"DepthShader: mode must be 'hard' or 'soft', got {mode!r}")
-        self.mode, self.background, self.sigma = mode, float(background), sigma
+        self.mode, self.background, self.sigma, self.edge = mode, float(background), sigma, _check_edge(edge)
 
     def __call__(self, fragments: Fragments, faces: Tensor | None = None, **_) -> Tensor:
         if self.mode == "hard":
             first, covered = fragments.nearest_inside()
             z = torch.gather(fragments.zbuf, -1, first[..., None])[..., 0]
             return torch.where(covered, z, torch.full_like(z, self.background))
-        w, rest = compositing_weights(fragments, _sigma(fragments, self.sigma))
+        w, rest = compositing_weights(fragments, _sigma(fragments, self.sigma), self.edge)
         z = torch.where(fragments.valid, fragments.zbuf, torch.zeros_like(fragments.zbuf))
         return (w * z).sum(-1) + rest * self.background
 
 
-def _blend(fragments: Fragments, mode: BlendMode, sigma: float | None, background: float, channels: int,
-           lookup) -> Tensor:
+def _blend(fragments: Fragments, mode: BlendMode, sigma: float | None, edge: EdgeModel, background: float,
+           channels: int, lookup) -> Tensor:
     """Shade with `lookup(face (Q,), bary (Q, 3), frame (Q,)) -> (Q, C)` at the
     hard pixels or every filled slot, then blend into (B, N, H, W, C)."""
     b, n, h, w, k = fragments.pix_to_face.shape
@@ -145,7 +177,7 @@ def _blend(fragments: Fragments, mode: BlendMode, sigma: float | None, backgroun
                   slot // (per_frame * k))
     dense = torch.zeros((b * per_frame * k, channels), dtype=vals.dtype, device=device)
     dense = dense.index_put((slot,), vals).reshape(b, n, h, w, k, channels)
-    wgt, rest = compositing_weights(fragments, _sigma(fragments, sigma))
+    wgt, rest = compositing_weights(fragments, _sigma(fragments, sigma), edge)
     return (wgt[..., None] * dense).sum(-2) + rest[..., None].to(dtype) * background
 
 
@@ -162,8 +194,9 @@ class FeatureShader:
     vertex colours or vertex normals; `background` where nothing is drawn."""
 
     def __init__(self, features: Tensor | None = None, mode: BlendMode = "hard", background: float = 0.0,
-                 sigma: float | None = None) -> None:
+                 sigma: float | None = None, edge: EdgeModel = "dibr") -> None:
         self.features, self.mode, self.background, self.sigma = features, mode, float(background), sigma
+        self.edge = _check_edge(edge)
 
     def __call__(self, fragments: Fragments, faces: Tensor, features: Tensor | None = None, **_) -> Tensor:
         feats = self.features if features is None else features
@@ -184,7 +217,7 @@ class FeatureShader:
             vals = feats.reshape(-1, feats.shape[-1])[frame[:, None] * nv + vidx]  # (Q, 3, C)
             return interpolate_face_values(vals, bary.to(vals.dtype))
 
-        return _blend(fragments, self.mode, self.sigma, self.background, feats.shape[-1], lookup)
+        return _blend(fragments, self.mode, self.sigma, self.edge, self.background, feats.shape[-1], lookup)
 
 
 class TextureShader:
@@ -199,13 +232,14 @@ class TextureShader:
     texture with `img.permute(2, 0, 1)[None]`."""
 
     def __init__(self, uv: Tensor, uv_faces: Tensor, texture: Tensor | None = None, mode: BlendMode = "hard",
-                 background: float = 0.0, sigma: float | None = None) -> None:
+                 background: float = 0.0, sigma: float | None = None, edge: EdgeModel = "dibr") -> None:
         if uv.ndim != 2 or uv.shape[-1] != 2:
             raise ValueError(f"TextureShader: uv must be (Nuv, 2), got {tuple(uv.shape)}")
         if uv_faces.ndim != 2 or uv_faces.shape[-1] != 3:
             raise ValueError(f"TextureShader: uv_faces must be (F, 3), got {tuple(uv_faces.shape)}")
         self.uv, self.uv_faces = uv, uv_faces.long()
         self.texture, self.mode, self.background, self.sigma = texture, mode, float(background), sigma
+        self.edge = _check_edge(edge)
 
     def __call__(self, fragments: Fragments, faces: Tensor | None = None, texture: Tensor | None = None,
                  uv: Tensor | None = None, **_) -> Tensor:
@@ -224,4 +258,4 @@ class TextureShader:
             q_uv = interpolate_face_values(face_uv, bary.to(uv.dtype))
             return sample_texture_bilinear(tex, q_uv, frame if tex.shape[0] > 1 else None)
 
-        return _blend(fragments, self.mode, self.sigma, self.background, tex.shape[1], lookup)
+        return _blend(fragments, self.mode, self.sigma, self.edge, self.background, tex.shape[1], lookup)

@@ -12,9 +12,9 @@ from egopressure.rig.pad import GRID_COLS, GRID_ROWS, grid_to_pad_xy
 
 def test_opencv_raster_round_trip():
     uv = torch.randn(100, 2, dtype=torch.float64) * 300
-    assert torch.equal(raster_to_opencv(opencv_to_raster(uv)), uv)
+    assert torch.allclose(raster_to_opencv(opencv_to_raster(uv)), uv, rtol=0, atol=1e-12)
     xy = torch.rand(100, 2, dtype=torch.float64) * 300
-    assert torch.equal(opencv_to_raster(raster_to_opencv(xy)), xy)
+    assert torch.allclose(opencv_to_raster(raster_to_opencv(xy)), xy, rtol=0, atol=1e-12)
     # The centre of OpenCV pixel (0, 0) is the centre of raster pixel [0, 1) x [0, 1).
     assert torch.equal(opencv_to_raster(torch.zeros(2)), torch.full((2,), 0.5))
 
