@@ -3,6 +3,51 @@ ingest:
   workers: 2
   compression: lzf
   gap_factor: 1.5
+sync:
+  marker_window_px: 3
+  marker_ring_px: 4
+  min_lit_markers: 3
+  edge_margin_px: 2
+  spot_radius_px: 3
+  spot_pixels: 4
+  min_separation: 6.0
+  max_tick_residual: 0.25
+  timeline: markers
+  pad_mode: nearest
+  pad_max_offset: 1.0
+  noise_floor_kpa: 0.5
+tracking:
+  blobs:
+    background_stride: 6
+    threshold_sigma: 8.0
+    peak_fraction: 0.3
+    min_area_px: 3
+    max_area_px: 400
+    max_aspect_ratio: 2.0
+    min_fill_ratio: 0.4
+    centroid_margin_px: 2
+    max_blobs: 32
+  identification:
+    min_markers: 4
+    verify_tolerance_px: 1.5
+    conspicuous_fraction: 0.5
+    search_tolerance_px: 4.0
+    max_rotation_defect: 0.15
+    basis_quadruples: 40
+    unique_markers: 6
+    max_hypotheses: 60000
+    ambiguity_ratio: 2.0
+    min_quad_shape: 0.02
+    max_candidates: 14
+    max_refinements: 8
+    refine_slack: 2
+  pose:
+    method: ippe
+    refine: true
+    max_reprojection_error_px: 1.0
+  interpolation:
+    enabled: true
+    max_gap_frames: 30
 runtime:
   dask_address: null
   n_workers: 2

@@ -24,6 +24,8 @@ from pydantic import Field, ValidationError
 
 from egopressure.configbase import ConfigBase, canonical_json, content_hash
 from egopressure.io.ingest import IngestConfig
+from egopressure.sync.config import SyncConfig
+from egopressure.tracking.config import TrackingConfig
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "configs"
@@ -62,6 +64,8 @@ class PipelineConfig(ConfigBase):
     """Every stage's config."""
 
     ingest: IngestConfig = Field(default_factory=IngestConfig)
+    sync: SyncConfig = Field(default_factory=SyncConfig)
+    tracking: TrackingConfig = Field(default_factory=TrackingConfig)
     runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)
 
     def section(self, name: str) -> ConfigBase:

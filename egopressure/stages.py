@@ -39,6 +39,9 @@ STAGES: dict[str, StageEntry] = {
     e.name: e
     for e in [
         StageEntry("ingest", "egopressure.io.ingest:run_ingest", "ingest", ("raw",), "egopressure.io.ingest:STAGE"),
+        StageEntry("sync", "egopressure.sync.stage:run_sync", "sync", ("ingest",), "egopressure.sync.stage:STAGE"),
+        StageEntry("tracking", "egopressure.tracking.stage:run_tracking", "tracking", ("ingest", "sync"),
+                   "egopressure.tracking.stage:STAGE"),
     ]
 }
 

@@ -47,7 +47,10 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
     def opts(t):
         return t.with_options(result_storage=ws.results_dir, retries=cfg.runtime.task_retries)
 
-    ingest = opts(T.ingest)
+    def section(stage: str) -> dict:
+        return cfg.section(stage).model_dump(mode="json")
+
+    ingest, sync, tracking = opts(T.ingest), opts(T.sync), opts(T.tracking)
     record = RunRecord()
     chains: dict[str, dict[str, Any]] = {}
     seq_runs = {}
@@ -58,8 +61,10 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
         common = dict(store_root=str(ws.store_root), sequence=name, mlflow=seq_runs[name], torch_threads=threads)
         with tags(f"sequence:{name}", f"participant:{seq.meta.participant_id}"):
             f = {}
-            f["ingest"] = ingest.submit(upstream={"raw": raw_ref(session, name)},
-                                        cfg=cfg.ingest.model_dump(mode="json"), **common)
+            f["ingest"] = ingest.submit(upstream={"raw": raw_ref(session, name)}, cfg=section("ingest"), **common)
+            f["sync"] = sync.submit(upstream={"ingest": f["ingest"]}, cfg=section("sync"), **common)
+            f["tracking"] = tracking.submit(upstream={"ingest": f["ingest"], "sync": f["sync"]},
+                                            cfg=section("tracking"), **common)
         chains[name] = f
 
     failed = []

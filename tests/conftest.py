@@ -16,3 +16,29 @@ def tiny_session(tmp_path):
     from tiny_session import write_tiny_session
 
     return write_tiny_session(tmp_path / "session")
+
+
+@pytest.fixture(scope="session")
+def sim_session_dir(tmp_path_factory):
+    """A tiny simulated session (rig simulator 'tiny' preset: calibration +
+    one gesture, 16 frames each), generated once per test session. Read-only:
+    tests that modify it use `sim_session`."""
+    from egopressure.synth.config import sim_preset
+    from egopressure.synth.session import simulate_session
+
+    out = tmp_path_factory.mktemp("sim") / "session"
+    simulate_session(out, sim_preset("tiny"))
+    return out
+
+
+@pytest.fixture
+def sim_session(sim_session_dir, tmp_path):
+    """A private copy of the tiny simulated session (with its ground truth)."""
+    import shutil
+
+    dst = tmp_path / "session"
+    shutil.copytree(sim_session_dir, dst)
+    gt = sim_session_dir.parent / (sim_session_dir.name + ".groundtruth")
+    if gt.is_dir():
+        shutil.copytree(gt, tmp_path / (dst.name + ".groundtruth"))
+    return dst

@@ -11,7 +11,10 @@ from flows.process_session import run_process_session
 # A harmless config change per stage, to test per-stage invalidation.
 CHANGE = {
     "ingest": "ingest.gap_factor=1.6",
+    "sync": "sync.pad_mode=linear",
+    "tracking": "tracking.pose.max_reprojection_error_px=0.9",
 }
+SEQS = ["p_001_calibration_routine_right", "p_001_index_press_high_right"]
 
 
 def _write_ids(ws: Workspace) -> dict:
@@ -22,11 +25,12 @@ def _ran(rows):
     return sorted((r["sequence"], r["stage"]) for r in rows if r["status"] == "ran")
 
 
-def test_incremental_reruns_count_real_executions(prefect_server, tiny_session, tmp_path):
+def test_incremental_reruns_count_real_executions(prefect_server, sim_session, tmp_path):
+    tiny_session = sim_session
     ws_dir = tmp_path / "ws"
     ws = Workspace(ws_dir)
     base = ["runtime.n_workers=2"]
-    seqs = ["p_001_calibration_routine_right", "p_001_press_palm_low_right"]
+    seqs = SEQS
     everything = sorted((s, st) for s in seqs for st in STAGES)
 
     rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base))
@@ -52,13 +56,14 @@ def test_incremental_reruns_count_real_executions(prefect_server, tiny_session, 
     ir = tiny_session / seqs[1] / "cam-3" / "ir" / "000002.png"
     import cv2
     img = cv2.imread(str(ir), -1)
-    img[0, 0] ^= 1
+    img[0, 0] ^= 1  # one IR count in one pixel: new content, same outcome
     cv2.imwrite(str(ir), img)
     rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base + [CHANGE[target]]))
     assert _ran(rows) == sorted((seqs[1], st) for st in STAGES)
 
 
-def test_mlflow_records_one_run_per_flow_and_nested_per_sequence(prefect_server, tiny_session, tmp_path):
+def test_mlflow_records_one_run_per_flow_and_nested_per_sequence(prefect_server, sim_session_dir, tmp_path):
+    tiny_session = sim_session_dir
     from mlflow.tracking import MlflowClient
 
     ws = tmp_path / "ws"
@@ -76,13 +81,14 @@ def test_mlflow_records_one_run_per_flow_and_nested_per_sequence(prefect_server,
     for child in children:
         assert child.data.tags["mlflow.parentRunId"] == parent.info.run_id
         assert child.data.tags["participant"] == "p_001"
-        assert child.data.metrics["ingest/frames_d"] == 5    # stage summary metrics
+        assert child.data.metrics["ingest/frames_d"] > 0     # stage summary metrics
+        assert child.data.metrics["tracking/tracked_share"] > 0.9
         assert child.data.params["ingest.compression"] == "lzf"
-    assert {c.data.tags["sequence"] for c in children} == {"p_001_calibration_routine_right",
-                                                          "p_001_press_palm_low_right"}
+    assert {c.data.tags["sequence"] for c in children} == set(SEQS)
 
 
-def test_local_cluster_with_two_worker_processes(prefect_server, mlflow_server, tiny_session, tmp_path):
+def test_local_cluster_with_two_worker_processes(prefect_server, mlflow_server, sim_session_dir, tmp_path):
+    tiny_session = sim_session_dir
     import os
 
     ws = tmp_path / "ws"
@@ -97,5 +103,5 @@ def test_local_cluster_with_two_worker_processes(prefect_server, mlflow_server, 
 
     client = MlflowClient(mlflow_server.url)
     runs = client.search_runs([client.get_experiment_by_name("egopressure").experiment_id],
-                              filter_string="tags.session = 'tiny-0'")
+                              filter_string="tags.session = 'synthetic-session'")
     assert len(runs) >= 3 and all(r.info.status == "FINISHED" for r in runs)
