@@ -73,6 +73,8 @@ class HandTensors:
     hands_components: Tensor
     tip_vertex_ids: Tensor
     keypoint_index: Tensor
+    levels: tuple = ()
+    """((joint ids, parent ids), ...) per depth of the tree: one batched matmul each."""
 
     @classmethod
     def from_model(cls, model: HandModel, device=None, dtype=torch.float32) -> "HandTensors":
@@ -95,6 +97,7 @@ class HandTensors:
             hands_components=f(model.hands_components),
             tip_vertex_ids=i(model.tip_vertex_ids),
             keypoint_index=i(anatomy.KEYPOINT_ORDER),
+            levels=tuple((i(lv), i(model.parents[lv])) for lv in _tree_levels(np.asarray(model.parents))),
         )
 
 
@@ -125,32 +128,33 @@ def _tree_levels(parents: np.ndarray) -> list[np.ndarray]:
     return [np.nonzero(depth == d)[0] for d in range(1, depth.max() + 1)]
 
 
-def batch_rigid_transform(rot_mats: Tensor, joints: Tensor, parents: Tensor) -> tuple[Tensor, Tensor]:
+def batch_rigid_transform(rot_mats: Tensor, joints: Tensor, parents: Tensor,
+                          levels: tuple | None = None) -> tuple[Tensor, Tensor]:
     """Forward kinematics along the tree.
 
     rot_mats (B, J, 3, 3) local rotations, joints (B, J, 3) rest joints,
-    parents (J,) with -1 at the root. Returns posed joints (B, J, 3) and the
-    transforms relative to the rest pose (B, J, 4, 4) (``G_j`` with the rest
-    joint subtracted, as smplx's ``rel_transforms``).
+    parents (J,) with -1 at the root; ``levels`` (from ``HandTensors``) saves
+    recomputing the tree's depth levels. Returns posed joints (B, J, 3) and the
+    transforms relative to the rest pose (B, J, 3, 4) (``G_j`` with the rest
+    joint subtracted, smplx's ``rel_transforms`` without the constant last row).
     """
-    bsz, nj = joints.shape[:2]
-    par = parents.detach().cpu().numpy()
+    if levels is None:
+        par = parents.detach().cpu().numpy()
+        dev = joints.device
+        levels = tuple((torch.as_tensor(lv, device=dev), torch.as_tensor(par[lv], device=dev))
+                       for lv in _tree_levels(par))
     rel = joints.clone()
-    rel[:, 1:] = joints[:, 1:] - joints[:, par[1:]]
-    local = torch.zeros(bsz, nj, 4, 4, dtype=joints.dtype, device=joints.device)
-    local[:, :, :3, :3] = rot_mats
-    local[:, :, :3, 3] = rel
-    local[:, :, 3, 3] = 1.0
-    out = local  # the root's global transform is its local one
-    for level in _tree_levels(par):
-        lv = torch.as_tensor(level, device=joints.device)
-        pv = torch.as_tensor(par[level], device=joints.device)
-        out = out.index_copy(1, lv, out.index_select(1, pv) @ local.index_select(1, lv))
-    posed = out[:, :, :3, 3]
-    offset = (out[:, :, :3, :3] @ joints.unsqueeze(-1)).squeeze(-1)
-    rel_tf = out.clone()
-    rel_tf[:, :, :3, 3] = posed - offset
-    return posed, rel_tf
+    for lv, pv in levels:
+        rel[:, lv] = joints[:, lv] - joints[:, pv]
+    top = torch.cat([rot_mats, rel.unsqueeze(-1)], dim=-1)  # (B, J, 3, 4)
+    bottom = top.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(*top.shape[:2], 1, 4)
+    local = torch.cat([top, bottom], dim=-2)  # (B, J, 4, 4)
+    glob = local  # the root's global transform is its local one
+    for lv, pv in levels:
+        glob = glob.index_copy(1, lv, glob.index_select(1, pv) @ local.index_select(1, lv))
+    rot, posed = glob[..., :3, :3], glob[..., :3, 3]
+    offset = (rot @ joints.unsqueeze(-1)).squeeze(-1)
+    return posed, torch.cat([rot, (posed - offset).unsqueeze(-1)], dim=-1)
 
 
 def lbs(betas: Tensor, full_pose: Tensor, t: HandTensors) -> tuple[Tensor, Tensor]:
@@ -159,15 +163,16 @@ def lbs(betas: Tensor, full_pose: Tensor, t: HandTensors) -> tuple[Tensor, Tenso
     No translation, no displacement; identical in maths to ``smplx.lbs.lbs``.
     """
     bsz = betas.shape[0]
-    v_shaped = t.v_template + torch.einsum("bl,vcl->bvc", betas, t.shapedirs)
-    joints = torch.einsum("jv,bvc->bjc", t.J_regressor, v_shaped)
+    nv = t.v_template.shape[0]
+    v_shaped = t.v_template + (betas @ t.shapedirs.view(nv * 3, -1).T).view(bsz, nv, 3)
+    joints = t.J_regressor @ v_shaped
     rot = batch_rodrigues(full_pose.reshape(-1, 3)).view(bsz, -1, 3, 3)
     eye = torch.eye(3, dtype=betas.dtype, device=betas.device)
     pose_feature = (rot[:, 1:] - eye).reshape(bsz, -1)
-    v_posed = v_shaped + (pose_feature @ t.posedirs).view(bsz, -1, 3)
-    posed_joints, rel_tf = batch_rigid_transform(rot, joints, t.parents)
-    tf = torch.einsum("vj,bjmn->bvmn", t.weights, rel_tf)
-    verts = (tf[..., :3, :3] @ v_posed.unsqueeze(-1)).squeeze(-1) + tf[..., :3, 3]
+    v_posed = v_shaped + (pose_feature @ t.posedirs).view(bsz, nv, 3)
+    posed_joints, rel_tf = batch_rigid_transform(rot, joints, t.parents, t.levels or None)
+    tf = (t.weights @ rel_tf.reshape(bsz, -1, 12)).view(bsz, nv, 3, 4)
+    verts = (tf[..., :3] @ v_posed.unsqueeze(-1)).squeeze(-1) + tf[..., 3]
     return verts, posed_joints
 
 

@@ -74,10 +74,10 @@ NAMED_POSE_ANGLES: dict[str, np.ndarray] = {
         (15, 10, 0, 15, 10)),
     "index_point": pose_angles(
         {"index": (5, 0, 5, 0), "middle": (70, 0, 85, 45), "ring": (70, 0, 85, 45), "pinky": (70, 0, 85, 45)},
-        (30, 20, 0, 30, 20)),
+        (27, 22, 0, 30, 20)),
     "pinch": pose_angles(
         {"index": (63, 0, 43, 37), "middle": (30, 0, 40, 20), "ring": (35, 0, 45, 20), "pinky": (40, 0, 45, 20)},
-        (34, 21, -5, 13, 34)),
+        (31, 23, -5, 14, 34)),
     "cupped": pose_angles(
         {"index": (30, 3, 25, 15), "middle": (30, 0, 25, 15), "ring": (30, -2, 25, 15), "pinky": (30, -5, 25, 15)},
         (20, 15, 0, 15, 15)),
@@ -109,7 +109,7 @@ def angles_to_articulation(angles_deg: np.ndarray) -> np.ndarray:
     # first, abduction in the middle (|abduction| < 90 deg keeps the inverse unique).
     local = Rotation.from_euler("YZX", flat.reshape(-1, 3), degrees=True).as_matrix()
     local = local.reshape(-1, 15, 3, 3)
-    world = np.einsum("jab,njbc,jcd->njad", frames.transpose(0, 2, 1), local, frames)
+    world = frames.transpose(0, 2, 1)[None] @ local @ frames[None]
     aa = Rotation.from_matrix(world.reshape(-1, 3, 3)).as_rotvec()
     return aa.reshape(*lead, 45)
 
@@ -122,7 +122,7 @@ def articulation_to_angles(articulation: np.ndarray) -> np.ndarray:
     lead = aa.shape[:-1]
     frames = anatomy.joint_frames()[1:]
     world = Rotation.from_rotvec(aa.reshape(-1, 3)).as_matrix().reshape(-1, 15, 3, 3)
-    local = np.einsum("jab,njbc,jdc->njad", frames, world, frames)
+    local = frames[None] @ world @ frames.transpose(0, 2, 1)[None]
     yzx = Rotation.from_matrix(local.reshape(-1, 3, 3)).as_euler("YZX", degrees=True)
     return yzx.reshape(*lead, 15, 3)
 

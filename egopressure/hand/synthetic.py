@@ -9,14 +9,19 @@ Canonical frame (rest pose, metres; the same axes as MANO's own files)
 Right hand, flat, fingers together but slightly fanned, thumb abducted ~37 deg
 in the palm plane:
 
-- wrist joint (joint 0) at the origin; the open wrist boundary loop lies in the
-  plane x = +0.006 m;
-- fingers point along **-x** (middle fingertip at x ~ -0.186 m);
-- **+y is dorsal** (back of the hand, nails); the **palm faces -y**; the palmar
-  surface of the flat hand is at y ~ -0.013 .. -0.019 m, the fingers' palmar
-  pads at y ~ -0.009 m;
-- **+z is radial**: thumb at +z (tip at z ~ +0.079 m), little finger at -z
-  (palm edge at z ~ -0.044 m).
+- wrist joint (joint 0) at the origin; the open wrist boundary loop lies in
+  the plane x = +0.006 m (z in [-0.027, 0.026], y in [-0.020, 0.015]);
+- fingers point along **-x**: middle fingertip (tip vertex) at x = -0.1865 m,
+  so the hand is 18.65 cm from the wrist joint; palm 8.6 cm broad across the
+  knuckles (x ~ -0.085), 2.7 cm thick at mid-palm;
+- **+y is dorsal** (back of the hand, nails; dorsal palm surface up to
+  y ~ +0.014 m); the **palm faces -y**: palmar palm surface at y ~ -0.014 ..
+  -0.020 m, finger pads at y ~ -0.006 .. -0.009 m. The rest thumb hangs
+  palmar of the palm (its pad reaches y ~ -0.033 m), as in MANO's rest pose,
+  so a flat palm-down hand touches with the thumb first unless the thumb is
+  lifted (CMC extension, negative flexion);
+- **+z is radial**: thumb at +z (tip vertex at z ~ +0.072 m), little finger
+  at -z (palm edge at z ~ -0.047 m).
 
 To lay the flat right hand palm-down on a surface whose outward normal is
 ``n``, rotate canonical -y onto -n (the palm) and -x onto the desired finger
@@ -57,7 +62,7 @@ mean by central differences of the generator):
    widths following, +5 %;
 3. palm thickness: dorsal-palmar (y) scale of the palm, +8 %;
 4. finger girth: finger and thumb cross-sections, +7 %;
-5. thumb length: thumb segments from the CMC joint, +6 %;
+5. thumb length: thumb phalanges +6 % (the metacarpal +3 %);
 6. palm length: wrist-to-knuckle distance (fingers and thumb move along), +5 %;
 7. finger taper: distal narrowing of the fingers, +40 % of the taper;
 8. little-finger length: the pinky's phalanges, +6 %;
@@ -114,7 +119,7 @@ SHAPE_DIRECTIONS: tuple[tuple[str, float, str], ...] = (
     ("palm_width", 0.05, "hand breadth: lateral scale of palm, finger spacing and widths"),
     ("palm_thickness", 0.08, "dorsal-palmar thickness of the palm"),
     ("finger_thickness", 0.07, "girth of fingers and thumb"),
-    ("thumb_length", 0.06, "length of the thumb from its CMC joint"),
+    ("thumb_length", 0.06, "length of the thumb phalanges (the metacarpal at half the rate)"),
     ("palm_length", 0.05, "wrist-to-knuckle length of the palm"),
     ("finger_taper", 0.40, "distal narrowing of the fingers"),
     ("pinky_length", 0.06, "length of the little finger"),
@@ -125,7 +130,7 @@ SHAPE_DIRECTIONS: tuple[tuple[str, float, str], ...] = (
 FINGERS_ULNAR_TO_RADIAL = ("pinky", "ring", "middle", "index")
 
 # Palm rows: distance s along the hand (m) and number of columns (incl. rims).
-_PALM_ROW_S = np.array([-0.006, 0.004, 0.0152, 0.0264, 0.0376, 0.0488, 0.0600, 0.0700, 0.0790, 0.0870])
+_PALM_ROW_S = np.array([-0.006, 0.002, 0.0122, 0.0224, 0.0326, 0.0428, 0.0530, 0.0650, 0.0765, 0.0870])
 _PALM_ROW_N = (9, 11, 13, 13, 13, 15, 15, 17, 17, 17)
 _THUMB_ROWS = (1, 6)  # palm rows whose radial rims bound the thumb's base
 _FINGER_ROWS = 12
@@ -135,12 +140,14 @@ _FINGER_ALIGN = {7: 0.4, 8: 0.75, 9: 1.0}  # palm rows whose columns follow the 
 
 # Palm outline and thickness tables over s (mean shape).
 _PALM_KNOTS = np.array([-0.006, 0.004, 0.020, 0.040, 0.060, 0.075, 0.087, 0.100])
-_PALM_ZU = np.array([-0.0265, -0.0300, -0.0355, -0.0400, -0.0425, -0.0435, -0.0425, -0.0400])
-_PALM_ZR = np.array([0.0255, 0.0280, 0.0315, 0.0345, 0.0375, 0.0395, 0.0400, 0.0370])
+_PALM_ZU = np.array([-0.0265, -0.0300, -0.0360, -0.0405, -0.0435, -0.0450, -0.0445, -0.0410])
+_PALM_ZR = np.array([0.0255, 0.0280, 0.0315, 0.0345, 0.0380, 0.0405, 0.0412, 0.0380])
 _PALM_YC = np.array([-0.0010, -0.0015, -0.0020, -0.0020, -0.0015, -0.0008, 0.0, 0.0])
-_PALM_HD = np.array([0.0150, 0.0145, 0.0135, 0.0125, 0.0115, 0.0105, 0.0100, 0.0090])
-_PALM_HP = np.array([0.0170, 0.0170, 0.0160, 0.0150, 0.0140, 0.0132, 0.0128, 0.0110])
+_PALM_HD = np.array([0.0160, 0.0156, 0.0146, 0.0135, 0.0124, 0.0113, 0.0108, 0.0097])
+_PALM_HP = np.array([0.0185, 0.0187, 0.0176, 0.0165, 0.0152, 0.0138, 0.0128, 0.0110])
 
+_NAIL_FLATTEN = 0.10  # the nail plate lowers the dorsal crest by 10 % ...
+_NAIL_SHOULDER = 0.22  # ... and raises its shoulders by 22 %: a flat plate, not a round top
 _FINGER_W0 = {"index": 0.0093, "middle": 0.0096, "ring": 0.0089, "pinky": 0.0079}
 _FINGER_WEB_U = {"index": 0.016, "middle": 0.016, "ring": 0.015, "pinky": 0.012}
 
@@ -208,9 +215,12 @@ class _Skeleton:
         cmc = pts[0].copy()
         cmc[0] *= p.palm_length
         cmc[2] *= p.palm_width
-        rel = (pts - pts[0]) * p.thumb_length
-        rel[:, 0] *= 1.0 + 0.5 * (p.palm_length - 1.0)
-        self.thumb = cmc + rel  # (4, 3) CMC, MCP, IP, tip
+        seg = np.diff(pts, axis=0)  # metacarpal, proximal, distal
+        seg[0, 0] *= 1.0 + 0.5 * (p.palm_length - 1.0)
+        # Thumb length acts on the phalanges and, at half the rate, the metacarpal
+        # (the metacarpal is buried in the thenar; keeps the web well formed).
+        seg *= np.array([1.0 + 0.5 * (p.thumb_length - 1.0), p.thumb_length, p.thumb_length])[:, None]
+        self.thumb = cmc + np.concatenate([np.zeros((1, 3)), np.cumsum(seg, axis=0)])  # (4, 3) CMC, MCP, IP, tip
 
     def joints(self) -> np.ndarray:
         j = np.zeros((16, 3))
@@ -230,14 +240,16 @@ def _finger_profile(name, u, sk: _Skeleton):
     w0 = _FINGER_W0[name] * p.finger_thickness * p.palm_width
     taper = 0.20 * p.finger_taper
     w = w0 * (1.0 - taper * u / big) * (1.0 + 0.05 * _gauss(u - lp, 0.004) + 0.04 * _gauss(u - lp - lm, 0.0035))
-    hd = 0.80 * w + p.finger_thickness * (0.0007 * _gauss(u - lp, 0.003) + 0.0005 * _gauss(u - lp - lm, 0.003))
-    pads = (0.0010 * _gauss(u - 0.5 * (lp + _FINGER_WEB_U[name]), 0.008)
-            + 0.0008 * _gauss(u - (lp + 0.5 * lm), 0.006)
-            + 0.0012 * _gauss(u - (big - 0.008), 0.005))
+    hd = 0.83 * w + p.finger_thickness * (0.0007 * _gauss(u - lp, 0.003) + 0.0005 * _gauss(u - lp - lm, 0.003))
+    pads = (0.0012 * _gauss(u - 0.5 * (lp + _FINGER_WEB_U[name]), 0.008)
+            + 0.0009 * _gauss(u - (lp + 0.5 * lm), 0.006)
+            + 0.0016 * _gauss(u - (big - 0.008), 0.005))
     creases = 0.0006 * _gauss(u - lp, 0.002) + 0.0005 * _gauss(u - lp - lm, 0.002)
-    hp = 0.88 * w + p.pad_fullness * pads - creases
-    nail = 1.0 + 0.12 * _smoothstep((u - (lp + lm + 0.004)) / 0.003)
-    return w, hd, hp, nail
+    hp = 0.90 * w + p.pad_fullness * pads - creases
+    # Nail plate on the distal phalanx: a flatter, boxier dorsal side.
+    plate = _smoothstep((u - (lp + lm + 0.004)) / 0.003)
+    hd = hd * (1.0 - _NAIL_FLATTEN * plate)
+    return w, hd, hp, 1.0 + _NAIL_SHOULDER * plate
 
 
 def _ring(center, lat, dor, w, hd, hp, k_top=1.0, k_bot=1.04):
@@ -374,8 +386,12 @@ class _Geometry:
         mcp_s = {n: -sk.finger[n][0][0] for n in names}
         mcp_z = {n: sk.finger[n][0][2] for n in names}
         lo, hi = _THUMB_ROWS
+        s_web = np.array([-c[0][0] for c in web_cols])  # the web row follows the fingers' MCP arc
         for i, (s0, n) in enumerate(zip(_PALM_ROW_S, _PALM_ROW_N)):
-            s = s0 * p.palm_length
+            s = np.full(n, s0 * p.palm_length)
+            if i in _FINGER_ALIGN:
+                # Knuckle rows curve with the MCP arc too (the little finger's sits lower).
+                s = s + 0.9 * _FINGER_ALIGN[i] * (s_web - s_web.max())
             zu, zr, yc, hd, hp = self._palm_tables(s)
             tau = np.linspace(-1.0, 1.0, n)
             opened = lo < i < hi
@@ -410,11 +426,11 @@ class _Geometry:
             x = -s
             for j in range(n):
                 shared = j == 0 or (j == n - 1 and not opened)
-                top = np.array([x, yc + top_h[j], z[j]])
-                bot = np.array([x, yc - bot_h[j], z[j]])
+                top = np.array([x[j], yc[j] + top_h[j], z[j]])
+                bot = np.array([x[j], yc[j] - bot_h[j], z[j]])
                 if shared:
-                    top = bot = np.array([x, yc, z[j]])
-                lay = np.array([zc + hw * tau[j], s])
+                    top = bot = np.array([x[j], yc[j], z[j]])
+                lay = np.array([zc[j] + hw[j] * tau[j], s[j]])
                 self._add(("palm", i, j), top, bot, lay, shared, "palm")
             self.row_tau[i] = tau
 
@@ -466,8 +482,8 @@ class _Geometry:
             pads = p.pad_fullness * (0.0012 * _gauss(u - 0.5 * l14, 0.007) + 0.0014 * _gauss(u - (l14 + l15 - 0.009), 0.005))
             hd_ = _THUMB_HD * w + 0.0006 * ft * _gauss(u - l14, 0.003)
             hp_ = _THUMB_HP * w + pads - 0.0005 * _gauss(u - l14, 0.002)
-            nail = 1.0 + 0.12 * _smoothstep((u - (l14 + 0.004)) / 0.003)
-            return w, hd_, hp_, nail
+            plate = _smoothstep((u - (l14 + 0.004)) / 0.003)
+            return w, hd_ * (1.0 - _NAIL_FLATTEN * plate), hp_, 1.0 + _NAIL_SHOULDER * plate
 
         rows = []  # (top, bottom, layout, u)
         f_mcp = _frame_slerp(f13, f14, 0.5)
@@ -758,8 +774,8 @@ def _joint_regressor(verts: np.ndarray, slots: list[_Slot], joints: np.ndarray) 
                     groups[j3].append(v)
     lo, hi = _THUMB_ROWS
     for v, key in enumerate(keys):
-        if key[0] == "palm" and lo <= key[1] <= hi - 1 and key[2] >= _PALM_ROW_N[key[1]] - 5:
-            groups[13].append(v)
+        if key[0] == "palm" and lo <= key[1] <= hi - 1 and np.linalg.norm(verts[v] - joints[13]) < 0.028:
+            groups[13].append(v)  # the CMC joint lies deep in the thenar, among these
         elif key[0] == "thumb" and key[1] != "apex":
             if key[1] in (3, 4, 5):
                 groups[14].append(v)
@@ -866,7 +882,7 @@ def _shape_dirs(topo: _Topology, h: float = 0.25) -> np.ndarray:
     return out
 
 
-PCA_SAMPLES = 20000
+PCA_SAMPLES = 6000
 PCA_SEED = 0
 
 
