@@ -109,6 +109,10 @@ from deployments.commands import print_prefect_runs, register as _register_servi
 
 _register_service_commands(app)  # serve, rerun, backfill (docs/operations.md)
 
+from deployments.sim_commands import register as _register_sim_commands  # noqa: E402
+
+_register_sim_commands(app)  # synth, demo
+
 
 def main() -> None:
     app()

@@ -1,0 +1,118 @@
+"""`egopressure synth` and `egopressure demo`: the simulator-backed commands."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress as RichProgress, TextColumn, TimeElapsedColumn
+
+from egopressure.progress import Progress
+
+console = Console()
+
+
+class ConsoleProgress(Progress):
+    """Drives rich progress bars from the library's progress callback."""
+
+    def __init__(self, bars: RichProgress):
+        self.bars = bars
+        self._tasks: dict[str, int] = {}
+
+    def advance(self, what: str, done: int, total: int) -> None:
+        if what not in self._tasks:
+            self._tasks[what] = self.bars.add_task(what, total=total)
+        self.bars.update(self._tasks[what], completed=done, total=total)
+
+    def message(self, text: str) -> None:
+        self.bars.console.print(text)
+
+
+def progress_bars() -> RichProgress:
+    return RichProgress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                        console=console, transient=False)
+
+
+def synth(out: Path = typer.Argument(..., help="Folder to write the raw session into (must be empty)."),
+          preset: str = typer.Option("demo", "--preset", help="Simulator preset: demo or tiny."),
+          participants: Optional[int] = typer.Option(None, "--participants", help="Number of participants."),
+          sequences: Optional[str] = typer.Option(None, "--sequences",
+                                                  help="Comma-separated gestures, e.g. press_palm_low,pinch_zoom."),
+          hands: Optional[str] = typer.Option(None, "--hands", help="Comma-separated: right,left."),
+          frames: Optional[int] = typer.Option(None, "--frames", help="Frames (30 Hz) per sequence."),
+          seed: Optional[int] = typer.Option(None, "--seed", help="Random seed (same seed: identical bytes)."),
+          workers: Optional[int] = typer.Option(None, "--workers", help="Render processes."),
+          preview: bool = typer.Option(False, "--preview", help="Also write a contact sheet PNG.")):
+    """Simulate a raw capture session (with ground truth beside it)."""
+    from egopressure.synth.config import sim_preset
+    from egopressure.synth.contact_sheet import write_contact_sheet
+    from egopressure.synth.session import simulate_session
+
+    overrides = {k: v for k, v in {
+        "participants": participants, "frames_per_sequence": frames, "seed": seed, "workers": workers,
+        "gestures": tuple(sequences.split(",")) if sequences else None,
+        "hands": tuple(hands.split(",")) if hands else None}.items() if v is not None}
+    try:
+        cfg = sim_preset(preset, **overrides)
+    except (KeyError, ValueError) as exc:
+        console.print(f"[red]simulator config error:[/red] {exc}")
+        raise typer.Exit(2) from None
+    t0 = time.perf_counter()
+    with progress_bars() as bars:
+        simulate_session(out, cfg, ConsoleProgress(bars))
+    console.print(f"session written to {out} in {time.perf_counter() - t0:.1f} s "
+                  f"(ground truth: {out.parent / (out.name + '.groundtruth')})")
+    if preview:
+        png = write_contact_sheet(out, out.parent / f"{out.name}-contact-sheet.png")
+        console.print(f"contact sheet: {png}")
+
+
+def demo(workspace: Path = typer.Argument(Path("demo-workspace"), help="Workspace folder."),
+         preset: str = typer.Option("demo", "--sim-preset", help="Simulator preset of the demo session."),
+         set_: list[str] = typer.Option([], "--set", "-s", help="Pipeline config override (repeatable).")):
+    """Simulate the demo session (once), process it end to end, print what ran."""
+    from deployments.cli import _env_defaults, _load, print_run_table
+    from egopressure.synth.config import sim_preset
+    from egopressure.synth.session import simulate_session
+
+    _env_defaults()
+    cfg = _load(None, set_, None)
+    workspace = workspace.resolve()
+    session = workspace / "raw" / "demo-session"
+    t0 = time.perf_counter()
+    if not (session / "COMPLETE").is_file():
+        import shutil
+
+        for d in (session, session.parent / (session.name + ".groundtruth")):
+            shutil.rmtree(d, ignore_errors=True)  # a half-written earlier attempt
+        console.print(f"[bold]1/3 simulating[/bold] the demo session into {session}")
+        with progress_bars() as bars:
+            simulate_session(session, sim_preset(preset), ConsoleProgress(bars))
+    else:
+        console.print(f"[bold]1/3[/bold] demo session already simulated: {session}")
+    t1 = time.perf_counter()
+    console.print("[bold]2/3 processing[/bold] (Prefect flow on a local Dask cluster; MLflow in the workspace)")
+    from flows.process_session import run_process_session
+
+    rows = run_process_session(session, workspace, cfg)
+    t2 = time.perf_counter()
+    print_run_table(rows, f"demo: simulate {t1 - t0:.0f} s, process {t2 - t1:.0f} s")
+    report = _write_report(workspace)
+    console.print(f"[bold]3/3 report:[/bold] {report if report else '(no QA stage yet)'}")
+    console.print(f"MLflow: {workspace / 'mlflow.db'}  (mlflow ui --backend-store-uri sqlite:///{workspace / 'mlflow.db'})")
+
+
+def _write_report(workspace: Path) -> Path | None:
+    try:
+        from egopressure.qa.report import write_report
+    except ImportError:
+        return None
+    return write_report(workspace, workspace / "reports")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("synth")(synth)
+    app.command("demo")(demo)
