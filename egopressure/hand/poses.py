@@ -24,6 +24,13 @@ Named poses (``NAMED_POSES``; the gesture each serves in brackets):
 
 ``sample_articulations`` draws plausible variations: a named pose or a blend of
 two, plus per-joint angle noise, clipped to ``anatomy.joint_limits_deg``.
+
+All named poses are free of self-intersection on the synthetic hand (a test
+checks it). The thumb reaches the fingers through palmar abduction (CMC
+flexion and abduction together, see ``anatomy``): on an LBS mesh the first
+web cannot fold, so pure CMC flexion or adduction much beyond ~15 deg from
+the rest pose makes the web self-intersect. Sampled articulations are not
+checked for self-intersection.
 """
 
 from __future__ import annotations

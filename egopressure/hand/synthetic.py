@@ -70,14 +70,23 @@ mean by central differences of the generator):
    +30 %.
 
 Joints: ``J_regressor`` regresses each joint centre as a non-negative convex
-combination of the vertices of the cross-sections around it (rows sum to 1).
-Skinning weights are partitions of unity along each digit (smooth ramps around
-every joint), blended laterally over the palm near the knuckles and around the
-thenar, then smoothed on the mesh graph. Pose correctives (``posedirs``) add a
-volume-preserving swelling around each bent joint (proportional to 1 - cos of
-the bend angle) and a dorsal knuckle bulge proportional to the flexion sine.
+combination of the vertices of the cross-sections around it (rows sum to 1),
+so joints follow the shape blend shapes. Skinning weights are partitions of
+unity along each digit (smooth ramps around every joint, 1.2 cm wide at the
+MCPs, 1.8 / 1.4 cm at the PIPs / DIPs), blended laterally over the palm near
+the knuckles; the thenar and the first web follow the thumb's CMC through a
+harmonic field on the mesh graph (so the thin web's two sides move alike);
+the result is Laplacian-smoothed, and the wrist loop stays rigid with the
+wrist. Pose correctives (``posedirs``) act in each joint's skinning blend:
+a dorsal knuckle bulge and a palmar crease (the flexor side's tissue pushed
+in rather than interpenetrating) that grow with flexion, and a lateral bulge
+(volume preservation) growing with 1 - cos of the bend angle.
 ``hands_components`` / ``hands_mean`` are a PCA of articulations sampled from
-the pose library (``egopressure.hand.poses``).
+the pose library (``egopressure.hand.poses``); 25 components capture 99.2 %
+of the sampled articulations' energy.
+
+The rest mesh, every shape direction at +-2 and every named pose are free of
+self-intersection (tests check it); volume ~260 ml with the wrist capped.
 """
 
 from __future__ import annotations

@@ -88,7 +88,7 @@ def test_translation_displacement_normals_and_keypoints():
     torch.testing.assert_close(layer(betas, pose, transl=transl, displacement=disp[..., None]).vertices, out.vertices)
     kp = out.keypoints
     assert kp.shape == (2, 21, 3)
-    torch.testing.assert_close(kp[:, [4, 8, 12, 16, 20]], out.vertices[:, model.tip_vertex_ids])
+    torch.testing.assert_close(kp[:, [4, 8, 12, 16, 20]], out.vertices[:, np.array(model.tip_vertex_ids)])
     torch.testing.assert_close(kp[:, 0], out.joints[:, 0])
     torch.testing.assert_close(kp[:, 1:4], out.joints[:, 13:16])  # thumb CMC, MCP, IP
     torch.testing.assert_close(kp[:, 17:20], out.joints[:, 7:10])  # pinky

@@ -185,12 +185,14 @@ def test_shape_directions_are_distinct_real_changes(right):
     # Palm width widens the hand across z.
     pw = sd[:, :, names.index("palm_width")]
     assert np.corrcoef(pw[:, 2], v[:, 2])[0, 1] > 0.9
-    # A shaped hand stays a closed, outward surface and its joints follow the shape.
+    # Shaped hands stay closed, outward and free of self-intersection: each direction at
+    # +-2 and all of them at +-1.
     betas = np.full(10, 1.0)
     shaped = v + sd @ betas
     cv, cf = mesh.cap_boundary_loops(shaped, right.faces)
     assert mesh.signed_volume(cv, cf) > mesh.signed_volume(*mesh.cap_boundary_loops(v, right.faces))
-    assert len(mesh.self_intersections(shaped, right.faces)) == 0
+    for b in (betas, -betas, *(2.0 * s * np.eye(10)[k] for k in range(10) for s in (-1, 1))):
+        assert len(mesh.self_intersections(v + sd @ b, right.faces)) == 0, b
 
 
 def test_uv_atlas_covers_the_unit_square_without_overlap(right):
