@@ -1,0 +1,154 @@
+"""Hand boxes: from the rig itself (colour and depth keying) or from a detector.
+
+Rig keying (`rig_hand_box`), no detector needed: a colour pixel belongs to
+the hand when
+
+- its registered depth puts it above the pad: back-projected to the world
+  (the static camera's calibration), z < -`min_height_m` (the pad is z = 0,
+  the hand at z < 0) and inside the workspace box around the pad; and
+- it is not the chroma-key green of the surround (G dominates R and B); and
+- it is not the black forearm stocking (its red channel is dark: skin of
+  every tone reflects red, the stocking does not).
+
+The depth support is grown by a few pixels (registered depth is sparse and
+holed), the largest connected component is the hand, and its bounding box is
+returned. Returns None when no component reaches `min_area_px` (a view that
+does not see the hand).
+
+Detector (`DetectorBoxes`): an ONNX model with input (1, 3, S, S) float32 RGB
+in [0, 1] (the image letterboxed into the square, top-left aligned) and
+outputs `boxes` (1, N, 4) x0, y0, x1, y1 in the input's pixels and `scores`
+(1, N); the best box above `min_score` is mapped back to image pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from egopressure.rig.camera import CameraCalibration
+
+
+@dataclass(frozen=True)
+class KeyingParams:
+    """Thresholds of the rig keying (see the module docstring)."""
+
+    min_height_m: float = 0.004
+    """Hand pixels lie at least this far above the pad plane, metres."""
+    workspace_m: tuple[float, float, float] = (0.30, 0.30, 0.40)
+    """Half extents |x|, |y| and the height above the pad of the workspace, metres."""
+    green_margin: float = 18.0
+    """A pixel is surround green when G exceeds max(R, B) by this much (0..255)."""
+    dark_red: float = 55.0
+    """Pixels whose red channel is below this (0..255) are the stocking / frame."""
+    grow_px: int = 3
+    """Dilation of the depth support, pixels."""
+    min_area_px: int = 60
+    """Smallest hand component, pixels."""
+
+
+_RAYS: dict = {}
+
+
+def color_rays(calib: CameraCalibration) -> np.ndarray:
+    """(H, W, 3) camera-frame rays (x/z, y/z, 1) of every colour pixel, distortion removed (cached)."""
+    c = calib.color
+    key = (calib.token, c)
+    if key not in _RAYS:
+        v, u = np.mgrid[0:c.height, 0:c.width].astype(np.float64)
+        uv = np.stack([u.ravel(), v.ravel()], -1).reshape(-1, 1, 2)
+        xy = cv2.undistortPoints(uv, c.K, c.dist, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9))
+        xy = xy.reshape(c.height, c.width, 2)
+        _RAYS[key] = np.concatenate([xy, np.ones((c.height, c.width, 1))], -1).astype(np.float32)
+    return _RAYS[key]
+
+
+def keying_mask(bgr: np.ndarray, depth_m: np.ndarray, calib: CameraCalibration,
+                params: KeyingParams = KeyingParams()) -> np.ndarray:
+    """(H, W) bool candidate hand pixels of one static colour view (module docstring).
+
+    `bgr` (H, W, 3) uint8, `depth_m` (H, W) float32 colour-camera z in metres
+    (0 = none, `SequenceFrames.depth_in_color`)."""
+    H, W = bgr.shape[:2]
+    if depth_m.shape != (H, W):
+        raise ValueError(f"depth_in_color is {depth_m.shape}, colour image is {(H, W)}")
+    rays = color_rays(calib)
+    z = depth_m.astype(np.float32)
+    pc = rays * z[..., None]
+    R, T = calib.R.astype(np.float32), calib.T.astype(np.float32)
+    pw = (pc - T) @ R  # R^T (p - T)
+    hx, hy, hz = params.workspace_m
+    above = (z > 0) & (pw[..., 2] < -params.min_height_m) & (pw[..., 2] > -hz) & (np.abs(pw[..., 0]) < hx) \
+        & (np.abs(pw[..., 1]) < hy)
+    k = 2 * params.grow_px + 1
+    support = cv2.dilate(above.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+    b, g, r = (bgr[..., i].astype(np.int16) for i in range(3))
+    green = (g - np.maximum(r, b)) > params.green_margin
+    dark = r < params.dark_red
+    return support & ~green & ~dark
+
+
+def box_of_mask(mask: np.ndarray, min_area_px: int = 1) -> np.ndarray | None:
+    """Bounding box (4,) float32 (x0, y0, x1, y1, pixel edges) of the largest
+    connected component of `mask`, None if it is smaller than `min_area_px`."""
+    m = mask.astype(np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    if n <= 1:
+        return None
+    i = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    if stats[i, cv2.CC_STAT_AREA] < min_area_px:
+        return None
+    x, y, w, h = (int(v) for v in stats[i, :4])
+    return np.array([x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5], np.float32)
+
+
+def rig_hand_box(bgr: np.ndarray, depth_m: np.ndarray, calib: CameraCalibration,
+                 params: KeyingParams = KeyingParams()) -> np.ndarray | None:
+    """The hand box of one static view by rig keying, or None (no hand seen)."""
+    m = keying_mask(bgr, depth_m, calib, params)
+    m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
+    return box_of_mask(m, params.min_area_px)
+
+
+class DetectorBoxes:
+    """A hand detector ONNX model (interface in the module docstring)."""
+
+    def __init__(self, path: str | Path, min_score: float = 0.3, threads: int = 1):
+        from egopressure.init.sam import ort_session
+
+        self.path = Path(path)
+        self.sess = ort_session(path, threads)
+        inp = self.sess.get_inputs()[0]
+        self._input = inp.name
+        size = inp.shape[-1]
+        self.size = int(size) if isinstance(size, int) else 320
+        names = [o.name for o in self.sess.get_outputs()]
+        if "boxes" not in names or "scores" not in names:
+            raise ValueError(f"{self.path}: detector outputs {names} must include 'boxes' and 'scores'")
+        self._outputs = names
+        self.min_score = float(min_score)
+
+    def __call__(self, bgr: np.ndarray) -> np.ndarray | None:
+        """Best hand box (4,) in image pixels, or None."""
+        H, W = bgr.shape[:2]
+        s = self.size / max(H, W)
+        nh, nw = int(round(H * s)), int(round(W * s))
+        x = np.zeros((self.size, self.size, 3), np.float32)
+        x[:nh, :nw] = cv2.resize(bgr, (nw, nh), interpolation=cv2.INTER_AREA)[..., ::-1] / 255.0
+        out = dict(zip(self._outputs, self.sess.run(None, {self._input: x.transpose(2, 0, 1)[None]})))
+        boxes = np.asarray(out["boxes"], np.float64).reshape(-1, 4)
+        scores = np.asarray(out["scores"], np.float64).reshape(-1)
+        if len(scores) == 0 or scores.max() < self.min_score:
+            return None
+        b = boxes[int(np.argmax(scores))] / s
+        b[[0, 2]] = np.clip(b[[0, 2]], -0.5, W - 0.5)
+        b[[1, 3]] = np.clip(b[[1, 3]], -0.5, H - 0.5)
+        if b[2] - b[0] < 2 or b[3] - b[1] < 2:
+            return None
+        return b.astype(np.float32)
+
+
+__all__ = ["DetectorBoxes", "KeyingParams", "box_of_mask", "color_rays", "keying_mask", "rig_hand_box"]

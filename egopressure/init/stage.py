@@ -1,0 +1,524 @@
+"""The `init` stage: automatic hand pose initialization (paper, "Automatic hand
+pose initialization").
+
+Per timeline frame and static view (`egopressure.io.frames.SequenceFrames`):
+
+1. hand box: from the rig (colour + depth keying, `egopressure.init.boxes`) or
+   from a detector ONNX model when `InitConfig.detector` is set;
+2. hand pose regressor (HaMeR-style, `egopressure.init.hamer`) on the square
+   crop around the box (`crop_scale` x its longer side; left hands mirrored):
+   MANO orientation, articulation, betas and the camera-frame translation from
+   the weak-perspective camera and the real intrinsics; its 21 keypoints;
+   - backend "mediapipe": MediaPipe's hand landmarks instead
+     (`egopressure.init.mediapipe`), no per-view MANO parameters;
+3. the root (wrist) joint is triangulated over every view with a detection
+   (DLT + Cauchy reweighting, views rejected by reprojection residual,
+   `egopressure.init.triangulation`): this resolves the per-view scale;
+4. segmenter (SAM-style, `egopressure.init.sam`) prompted with the box and the
+   projected triangulated root. With `segment_in_crop` (default) the
+   segmenter sees the square crop around the box rather than the whole frame,
+   so the hand fills its encoder input; the mask is pasted back into the
+   frame pixel for pixel. Left hands are mirrored for the segmenter as for the
+   regressor (harmless for SAM, the built-in model is trained on right-hand
+   crops). With `refine_box_from_mask` the box is replaced by the mask's box
+   and the regressor runs once more on the tighter crop;
+5. all 21 keypoints are triangulated the same way; a view's confidence is its
+   mask score times the agreement of its keypoints with the triangulated ones;
+   orientation and articulation come from the most confident used view
+   (paper: "based on the output of a single camera view"), betas are the
+   median over the sequence's used views, and the translation puts the root
+   on the triangulated root;
+6. optionally (`keypoint_refine`, default on) pose and translation are refined
+   by a least-squares MANO fit to the triangulated keypoints of all views
+   (`egopressure.init.keypoint_fit`; the MediaPipe backend always does this).
+
+A view without a hand, or rejected as an outlier, is recorded (NaN box, not
+in `views_used`) and left out; a frame with fewer than 2 usable views is
+flagged (bit 0 of `flags`) for the optimizer, never dropped.
+
+The stage key includes the sha256 of every model file the config resolves to
+(`InitStageDef`): pointing the config at other ONNX files, or replacing a
+file in place, re-runs init and everything after it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+from scipy.spatial.transform import Rotation
+
+from egopressure.configbase import ConfigBase, content_hash
+from egopressure.io.store import SequenceStore, StageWriter
+from egopressure.pipeline import StageDef, StageRef, StageResult, Upstream
+from egopressure.progress import NULL_PROGRESS, Progress
+from egopressure.rig.camera import STATIC_TOKENS, project_points, undistort_pixels
+
+BUILTIN_DIR = Path(__file__).resolve().parents[2] / "models"
+"""The versioned built-in models (`egopressure.init.build.BUILTIN_MODEL_DIR`)."""
+MEDIAPIPE_ONNX = "hand_landmark_full.onnx"
+"""File name of the converted MediaPipe landmark model (built by `make models`, not committed)."""
+FLAG_FEW_VIEWS = 1
+"""`flags` bit 0: fewer than 2 usable views."""
+
+
+class InitConfig(ConfigBase):
+    """Init stage: boxes, regressor, triangulation, segmenter (see the module docstring)."""
+
+    backend: Literal["builtin", "sam+hamer", "mediapipe"] = "builtin"
+    """builtin: the platform's models in models/; sam+hamer: the ONNX files below (required);
+    mediapipe: MediaPipe hand landmarks (+ the segmenter below or the built-in one)."""
+    segmenter_encoder: str | None = None
+    """SAM-format image encoder ONNX (None: models/segmenter_encoder.onnx)."""
+    segmenter_decoder: str | None = None
+    """SAM-format prompt decoder ONNX (None: models/segmenter_decoder.onnx)."""
+    segmenter_input_size: int | None = None
+    """Encoder input side L when the ONNX shape is dynamic (SAM: 1024)."""
+    regressor: str | None = None
+    """HaMeR-format regressor ONNX (None: models/pose_regressor.onnx)."""
+    regressor_outputs: dict[str, str] = Field(default_factory=dict)
+    """Output names of a user's regressor export, e.g. {"pred_cam": "cam"} (HaMeR names by default)."""
+    landmarks: str | None = None
+    """MediaPipe hand_landmark_full ONNX (None: models/hand_landmark_full.onnx, from `make models`)."""
+    detector: str | None = None
+    """Hand detector ONNX (boxes, scores); None: boxes from the rig keying."""
+    detector_min_score: float = 0.3
+    hand_model: str | None = None
+    """MANO_RIGHT.pkl (or MANO_LEFT.pkl) the regressor's parameters refer to; None: the synthetic hand."""
+    crop_scale: float = Field(1.3, gt=1.0, le=3.0)
+    """Crop side / the box's longer side."""
+    segment_in_crop: bool = True
+    """Feed the segmenter the crop around the box (True) or the whole frame."""
+    refine_box_from_mask: bool = True
+    """Re-run the regressor on the mask's box."""
+    min_mask_score: float = 0.3
+    """Views whose predicted mask IoU is below this are left out."""
+    min_box_px: float = 12.0
+    """Smaller boxes count as no hand."""
+    triangulation_sigma_px: float = 4.0
+    """Scale of the Cauchy reweighting, pixels."""
+    max_residual_px: float = 15.0
+    """Views whose root reprojects further than this are rejected as outliers, pixels."""
+    keypoint_max_residual_px: float = 12.0
+    """Per-keypoint view rejection threshold when triangulating the 21 keypoints, pixels."""
+    keypoint_refine: bool = True
+    """Refine pose and translation by a MANO fit to the triangulated keypoints."""
+    fit_iterations: int = Field(60, ge=1)
+    pca_components: int = Field(25, ge=1, le=45)
+    """PCA components of `pose_pca` (the paper optimizes 25)."""
+    keying_min_height_m: float = 0.004
+    keying_green_margin: float = 18.0
+    keying_dark_red: float = 55.0
+    threads: int = Field(1, ge=1)
+    """onnxruntime threads per model (how to run; the output does not depend on it)."""
+
+
+# -- model files and the stage key --------------------------------------------------
+
+
+def resolved_models(cfg: InitConfig) -> dict[str, Path]:
+    """The model files `cfg` runs, by role (what the stage key hashes)."""
+    d = BUILTIN_DIR
+    files: dict[str, Path] = {}
+    if cfg.backend == "sam+hamer":
+        missing = [n for n in ("segmenter_encoder", "segmenter_decoder", "regressor") if getattr(cfg, n) is None]
+        if missing:
+            raise ValueError(f"init.backend 'sam+hamer' needs init.{', init.'.join(missing)} (ONNX paths)")
+    files["segmenter_encoder"] = Path(cfg.segmenter_encoder or d / "segmenter_encoder.onnx")
+    files["segmenter_decoder"] = Path(cfg.segmenter_decoder or d / "segmenter_decoder.onnx")
+    if cfg.backend == "mediapipe":
+        files["landmarks"] = Path(cfg.landmarks or d / MEDIAPIPE_ONNX)
+    else:
+        files["regressor"] = Path(cfg.regressor or d / "pose_regressor.onnx")
+    if cfg.detector is not None:
+        files["detector"] = Path(cfg.detector)
+    if cfg.hand_model is not None:
+        files["hand_model"] = Path(cfg.hand_model)
+    return files
+
+
+@lru_cache(maxsize=64)
+def _sha256_cached(path: str, size: int, mtime_ns: int) -> str:
+    from egopressure.init.sam import sha256_file
+
+    return sha256_file(path)
+
+
+def file_digest(path: Path) -> str:
+    """sha256 of a file ("missing:<path>" when it does not exist), cached on size and mtime."""
+    p = Path(path)
+    if not p.is_file():
+        return f"missing:{p}"
+    st = p.stat()
+    return _sha256_cached(str(p.resolve()), st.st_size, st.st_mtime_ns)
+
+
+def models_digest(cfg: InitConfig | None) -> str:
+    """One digest of every resolved model file's sha256 (by role)."""
+    files = resolved_models(cfg or InitConfig())
+    return content_hash("|".join(f"{k}={file_digest(p)}" for k, p in sorted(files.items())))
+
+
+@dataclass(frozen=True)
+class InitStageDef(StageDef):
+    """A StageDef whose code version also hashes the model files of the config
+    it runs with (so a different ONNX file gives a different stage key)."""
+
+    def for_config(self, config: InitConfig | None) -> StageDef:
+        """The plain StageDef for `config`: version = base version + models digest."""
+        return StageDef(self.name, self.code, f"{self.version}+models:{models_digest(config)}")
+
+    @property
+    def code_version(self) -> str:
+        return self.for_config(None).code_version
+
+    def key(self, upstream, config) -> str:
+        return self.for_config(config).key(upstream, config)
+
+    def run(self, store, upstream, config, compute) -> StageResult:
+        return self.for_config(config).run(store, upstream, config, compute)
+
+
+STAGE = InitStageDef("init", code=("egopressure.init",), version="1")
+"""The init stage; its code version includes the default models' sha256."""
+
+
+# -- the stage ---------------------------------------------------------------------------
+
+
+def run_init(store: SequenceStore, ingest: StageRef, sync: StageRef, cfg: InitConfig,
+             progress: Progress = NULL_PROGRESS) -> StageResult:
+    """Run (or find up to date) the init stage of one sequence (module docstring;
+    layout in docs/store-layout.md, `init`)."""
+    upstream: dict[str, Upstream] = {"ingest": ingest, "sync": sync}
+
+    def compute(out: StageWriter) -> None:
+        from egopressure.io.frames import SequenceFrames
+
+        with SequenceFrames(ingest, sync) as frames:
+            Initializer(cfg).run(frames, out, progress)
+
+    return STAGE.run(store, upstream, cfg, compute)
+
+
+@dataclass
+class ViewResult:
+    """What one static view gave at one frame (image pixels, camera frame)."""
+
+    box: np.ndarray
+    window: object
+    keypoints_2d: np.ndarray
+    estimate: object | None = None
+    mask: np.ndarray | None = None
+    mask_score: float = np.nan
+
+
+class Initializer:
+    """The per-frame init computation with its loaded models (usable without a store)."""
+
+    def __init__(self, cfg: InitConfig):
+        from egopressure.init.boxes import DetectorBoxes, KeyingParams
+        from egopressure.init.sam import SamSegmenter
+
+        self.cfg = cfg
+        files = resolved_models(cfg)
+        for role, p in files.items():
+            if not p.is_file():
+                hint = " (run `make models`)" if role == "landmarks" else ""
+                raise FileNotFoundError(f"init.{role}: model file {p} not found{hint}")
+        self.segmenter = SamSegmenter(files["segmenter_encoder"], files["segmenter_decoder"],
+                                      cfg.segmenter_input_size, cfg.threads)
+        self.regressor = None
+        self.landmarks = None
+        if cfg.backend == "mediapipe":
+            from egopressure.init.mediapipe import HandLandmarker
+
+            self.landmarks = HandLandmarker(files["landmarks"], cfg.threads)
+        else:
+            from egopressure.init.hamer import HandRegressor
+
+            self.regressor = HandRegressor(files["regressor"], cfg.threads, cfg.regressor_outputs)
+        self.detector = DetectorBoxes(files["detector"], cfg.detector_min_score, cfg.threads) \
+            if "detector" in files else None
+        self.keying = KeyingParams(min_height_m=cfg.keying_min_height_m, green_margin=cfg.keying_green_margin,
+                                   dark_red=cfg.keying_dark_red)
+        self._models: dict[str, object] = {}
+
+    def hand_model(self, side: str):
+        """The MANO-format HandModel the parameters refer to."""
+        if side not in self._models:
+            if self.cfg.hand_model is None:
+                from egopressure.hand.synthetic import synthetic_hand
+
+                self._models[side] = synthetic_hand(side)
+            else:
+                from egopressure.hand.mano_io import load_mano
+
+                m = load_mano(self.cfg.hand_model)
+                self._models[side] = m if m.side == side else m.mirrored()
+        return self._models[side]
+
+    # -- one view ---------------------------------------------------------------------
+    def box(self, bgr: np.ndarray, depth_m: np.ndarray | None, calib) -> np.ndarray | None:
+        from egopressure.init.boxes import rig_hand_box
+
+        if self.detector is not None:
+            b = self.detector(bgr)
+        elif depth_m is None:
+            return None
+        else:
+            b = rig_hand_box(bgr, depth_m, calib, self.keying)
+        if b is None or max(b[2] - b[0], b[3] - b[1]) < self.cfg.min_box_px:
+            return None
+        return b
+
+    def estimate(self, bgr: np.ndarray, box: np.ndarray, side: str, calib) -> ViewResult:
+        from egopressure.init.crops import CropWindow
+
+        win = CropWindow.around_box(box, self.cfg.crop_scale)
+        c = calib.color
+        if self.regressor is not None:
+            est = self.regressor.predict(bgr, win, side, c.fx, c.fy, c.cx, c.cy)
+            return ViewResult(box, win, est.keypoints_2d, est)
+        kp = self.landmarks.predict(bgr, win)
+        return ViewResult(box, win, kp.keypoints_2d, None)
+
+    def segment(self, bgr: np.ndarray, view: ViewResult, root_uv: np.ndarray | None, side: str) -> None:
+        """Fill `view.mask` (H, W) bool and `view.mask_score`."""
+        pts = None if root_uv is None or not np.all(np.isfinite(root_uv)) else np.asarray(root_uv)[None]
+        labels = None if pts is None else np.ones(1)
+        H, W = bgr.shape[:2]
+        if not self.cfg.segment_in_crop:
+            r = self.segmenter.segment(bgr, view.box, pts, labels)
+            view.mask, view.mask_score = r.mask, r.score
+            return
+        win = view.window
+        crop = win.extract(bgr)
+        o = np.array([win.x0, win.y0], np.float64)
+        box = view.box.astype(np.float64).copy()
+        box = np.concatenate([box[:2] - o, box[2:] - o])
+        p = None if pts is None else pts - o
+        flip = side == "left"
+        if flip:
+            S = win.side
+            crop = np.ascontiguousarray(crop[:, ::-1])
+            box = np.array([S - 1 - box[2], box[1], S - 1 - box[0], box[3]])
+            if p is not None:
+                p = np.stack([S - 1 - p[:, 0], p[:, 1]], -1)
+        r = self.segmenter.segment(crop, box, p, labels)
+        m = r.mask[:, ::-1] if flip else r.mask
+        view.mask = win.paste(np.ascontiguousarray(m), (H, W), False)
+        view.mask_score = r.score
+
+    # -- the sequence ----------------------------------------------------------------------
+    def run(self, frames, out: StageWriter, progress: Progress = NULL_PROGRESS) -> None:
+        import h5py
+        import torch
+
+        from egopressure.hand.lbs import HandLayer
+        from egopressure.hand.pca import articulation_to_pca
+        from egopressure.init.boxes import box_of_mask
+        from egopressure.init.keypoint_fit import fit_mano_to_keypoints
+        from egopressure.init.triangulation import projection_matrix, triangulate_robust
+
+        cfg = self.cfg
+        side = frames.meta.hand_side
+        calib = frames.calibration
+        cams = [calib[t] for t in STATIC_TOKENS]
+        sizes = {(c.color.height, c.color.width) for c in cams}
+        if len(sizes) != 1:
+            raise ValueError(f"init: static colour cameras differ in size {sorted(sizes)}; masks need one size")
+        H, W = sizes.pop()
+        T, V = len(frames), len(STATIC_TOKENS)
+        model = self.hand_model(side)
+        layer = HandLayer(model)
+        P = np.stack([projection_matrix(c.color.K, c.R, c.T) for c in cams])
+        f = out.h5
+        masks = f.create_dataset("masks", shape=(T, V, H, W), dtype=np.uint8, chunks=(1, 1, H, W),
+                                 compression="gzip", compression_opts=4, shuffle=True)
+        boxes = np.full((T, V, 4), np.nan, np.float32)
+        mask_score = np.full((T, V), np.nan, np.float32)
+        view_pose = np.full((T, V, 48), np.nan, np.float32)
+        view_betas = np.full((T, V, 10), np.nan, np.float32)
+        view_kp = np.full((T, V, 21, 2), np.nan, np.float32)
+        view_conf = np.zeros((T, V), np.float32)
+        root_res = np.full((T, V), np.nan, np.float32)
+        views_used = np.zeros((T, V), bool)
+        has_detection = np.zeros((T, V), bool)
+        root = np.full((T, 3), np.nan)
+        kp3 = np.full((T, 21, 3), np.nan)
+        kp3_views = np.zeros((T, 21), np.int16)
+        chosen = np.full(T, -1, np.int16)
+        t_start = time.perf_counter()
+        for t in range(T):
+            views: dict[int, ViewResult] = {}
+            imgs: dict[int, np.ndarray] = {}
+            for v, (tok, cam) in enumerate(zip(STATIC_TOKENS, cams)):
+                bgr = frames.color(t, tok)
+                if bgr is None:
+                    continue
+                depth = frames.depth_in_color(t, tok) if self.detector is None else None
+                b = self.box(bgr, depth, cam)
+                if b is None:
+                    continue
+                imgs[v] = bgr
+                views[v] = self.estimate(bgr, b, side, cam)
+            has_detection[t, list(views)] = True
+            tri = self._triangulate_root(views, cams, P)
+            root_uv = {v: project_points(tri.point[None], c.R, c.T, c.color)[0] if tri.ok else
+                       views[v].keypoints_2d[0] for v, c in enumerate(cams) if v in views}
+            for v in list(views):
+                self.segment(imgs[v], views[v], root_uv[v], side)
+                if cfg.refine_box_from_mask and views[v].mask is not None and views[v].mask.any():
+                    b2 = box_of_mask(views[v].mask)
+                    if b2 is not None and max(b2[2] - b2[0], b2[3] - b2[1]) >= cfg.min_box_px:
+                        new = self.estimate(imgs[v], b2, side, cams[v])
+                        new.mask, new.mask_score = views[v].mask, views[v].mask_score
+                        views[v] = new
+                if not views[v].mask_score >= cfg.min_mask_score:
+                    masks[t, v] = views[v].mask.astype(np.uint8)
+                    mask_score[t, v] = views[v].mask_score
+                    boxes[t, v] = views[v].box
+                    del views[v]
+            if cfg.refine_box_from_mask and views:
+                tri = self._triangulate_root(views, cams, P)
+            for v, r in views.items():
+                boxes[t, v] = r.box
+                mask_score[t, v] = r.mask_score
+                masks[t, v] = r.mask.astype(np.uint8)
+                view_kp[t, v] = r.keypoints_2d
+                if r.estimate is not None:
+                    Rc = cams[v].R
+                    go_w = (Rotation.from_matrix(Rc.T) * Rotation.from_rotvec(r.estimate.global_orient)).as_rotvec()
+                    view_pose[t, v] = np.concatenate([go_w, r.estimate.hand_pose])
+                    view_betas[t, v] = r.estimate.betas
+            root_res[t] = tri.residual_px
+            if tri.ok:
+                root[t] = tri.point
+                views_used[t] = tri.used
+            # All 21 keypoints over the used views.
+            use = [v for v in views if views_used[t, v]]
+            if len(use) >= 2:
+                und = {v: undistort_pixels(views[v].keypoints_2d, cams[v].color) for v in use}
+                res_k = np.full((len(use), 21), np.nan)
+                for k in range(21):
+                    tk = triangulate_robust(P[use], np.stack([und[v][k] for v in use]),
+                                            sigma_px=cfg.triangulation_sigma_px,
+                                            max_residual_px=cfg.keypoint_max_residual_px)
+                    res_k[:, k] = tk.residual_px
+                    if tk.ok:
+                        kp3[t, k] = tk.point
+                        kp3_views[t, k] = tk.n_used
+                for i, v in enumerate(use):
+                    scale = 0.03 * views[v].window.side / cfg.crop_scale
+                    agree = 1.0 / (1.0 + (np.nanmedian(res_k[i]) / max(scale, 1.0)) ** 2)
+                    view_conf[t, v] = float(views[v].mask_score) * agree
+            elif len(use) == 1:
+                view_conf[t, use[0]] = float(views[use[0]].mask_score)
+            if use and self.regressor is not None:
+                chosen[t] = use[int(np.argmax(view_conf[t, use]))]
+            progress.advance("init frames", t + 1, T)
+        t_views = time.perf_counter() - t_start
+
+        # Shape: one participant and hand per sequence -> the median over used views.
+        ok_views = views_used & np.all(np.isfinite(view_betas), -1)
+        betas = np.median(view_betas[ok_views], axis=0) if ok_views.any() else np.zeros(10)
+        if not np.all(np.isfinite(betas)):
+            betas = np.zeros(10)
+        j0 = model.rest_joints(betas)[0]
+        full_pose = np.zeros((T, 48))
+        if self.regressor is not None:
+            for t in range(T):
+                if chosen[t] >= 0:
+                    full_pose[t] = view_pose[t, chosen[t]]
+        else:
+            full_pose = self._orient_from_keypoints(model, betas, kp3)
+        transl = np.where(np.isfinite(root), root - j0, np.nan)
+        n_used = views_used.sum(1)
+        fit_ok = (n_used >= 2) & np.isfinite(root).all(1)
+        if (cfg.keypoint_refine or self.regressor is None) and fit_ok.any():
+            w = np.where(kp3_views >= 2, 1.0, 0.0) * fit_ok[:, None]
+            fit = fit_mano_to_keypoints(layer, kp3, w, full_pose, np.nan_to_num(transl), betas,
+                                        iterations=cfg.fit_iterations)
+            full_pose = np.where(fit_ok[:, None], fit.full_pose, full_pose)
+            transl = np.where(fit_ok[:, None], fit.transl, transl)
+        pose_pca = articulation_to_pca(full_pose[:, 3:], model.hands_components, cfg.pca_components)
+        flags = np.where(n_used < 2, FLAG_FEW_VIEWS, 0).astype(np.uint8)
+        with torch.no_grad():
+            kp_init = layer(torch.as_tensor(np.tile(betas, (T, 1))), torch.as_tensor(full_pose),
+                            transl=torch.as_tensor(np.nan_to_num(transl))).keypoints.numpy()
+        kp_init[~np.isfinite(transl).all(1)] = np.nan
+
+        def put(name, data, **attrs):
+            ds = f.create_dataset(name, data=data)
+            for k, v in attrs.items():
+                ds.attrs[k] = v
+
+        put("boxes", boxes)
+        put("mask_score", mask_score)
+        put("view_pose", view_pose)
+        put("view_betas", view_betas)
+        put("view_keypoints_2d", view_kp)
+        put("view_confidence", view_conf)
+        put("view_root_residual_px", root_res)
+        put("views_used", views_used)
+        put("has_detection", has_detection)
+        put("chosen_view", chosen)
+        put("root", root)
+        put("keypoints", kp3)
+        put("full_pose", full_pose.astype(np.float32))
+        put("pose_pca", pose_pca.astype(np.float32))
+        put("betas", np.tile(betas, (T, 1)).astype(np.float32))
+        put("transl", transl)
+        put("init_keypoints", kp_init.astype(np.float32))
+        put("flags", flags)
+        f.attrs["hand_side"] = side
+        f.attrs["backend"] = cfg.backend
+        f.attrs["view_tokens"] = list(STATIC_TOKENS)
+        out.metrics.update({
+            "frames": float(T), "flagged_frames": float((flags & FLAG_FEW_VIEWS > 0).sum()),
+            "views_used_median": float(np.median(n_used)) if T else 0.0,
+            "detections": float(has_detection.sum()), "s_per_frame": t_views / max(T, 1),
+        })
+        out.summary["models"] = {k: file_digest(p) for k, p in resolved_models(cfg).items()}
+
+    def _triangulate_root(self, views: dict, cams, P):
+        from egopressure.init.triangulation import triangulate_robust
+
+        V = len(cams)
+        uv = np.full((V, 2), np.nan)
+        for v, r in views.items():
+            uv[v] = undistort_pixels(r.keypoints_2d[:1], cams[v].color)[0]
+        return triangulate_robust(P, uv, np.isfinite(uv).all(1), sigma_px=self.cfg.triangulation_sigma_px,
+                                  max_residual_px=self.cfg.max_residual_px)
+
+    @staticmethod
+    def _orient_from_keypoints(model, betas, kp3: np.ndarray) -> np.ndarray:
+        """Initial full pose (T, 48) for a keypoint-only backend: the flat hand
+        rotated onto the triangulated palm (wrist and the four MCPs, Kabsch)."""
+        import torch
+
+        from egopressure.hand.lbs import HandLayer
+
+        rest = HandLayer(model)(torch.as_tensor(np.asarray(betas, np.float64)[None]),
+                                torch.zeros(1, 48, dtype=torch.float64)).keypoints[0].numpy()
+        palm = [0, 5, 9, 13, 17]
+        out = np.zeros((len(kp3), 48))
+        for t, k in enumerate(kp3):
+            q = k[palm]
+            if not np.all(np.isfinite(q)):
+                continue
+            a, b = rest[palm] - rest[0], q - q[0]
+            U, _, Vt = np.linalg.svd(b.T @ a)
+            D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+            out[t, :3] = Rotation.from_matrix(U @ D @ Vt).as_rotvec()
+        return out
+
+
+__all__ = ["FLAG_FEW_VIEWS", "InitConfig", "InitStageDef", "Initializer", "STAGE", "file_digest", "models_digest",
+           "resolved_models", "run_init"]
