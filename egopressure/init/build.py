@@ -45,11 +45,11 @@ MODEL_FILES = ("segmenter_encoder.onnx", "segmenter_decoder.onnx", "pose_regress
 class TrainSettings(ConfigBase):
     """How the built-in models are trained (recorded in the manifest)."""
 
-    steps: int = 1500
+    steps: int = 900
     """Optimizer steps."""
-    batch: int = 16
+    batch: int = 12
     lr: float = 2e-3
-    width: float = 0.75
+    width: float = 0.5
     """Channel width multiplier of InitNet."""
     crop_scale: float = 1.3
     """Crop side / box side (the stage's InitConfig.crop_scale)."""

@@ -41,7 +41,7 @@ _CACHE: dict = {}
 class TrainingSpec(ConfigBase):
     """What the training views are drawn from (part of the models' manifest)."""
 
-    n_views: int = 6000
+    n_views: int = 2148
     """Number of rendered views."""
     seed: int = 0
     """Seed of every draw (views are a pure function of (seed, index))."""

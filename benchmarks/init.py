@@ -1,0 +1,191 @@
+"""Init stage benchmark on held-out simulated sequences.
+
+    .venv/bin/python benchmarks/init.py [--session DIR] [--store DIR] [--backend builtin|mediapipe]
+
+Simulates (or reuses, `--session`) a session whose participants, pad texture
+instances and rig are not those of the built-in models' training views
+(SimConfig seed 11: 2 participants, right and left hand, press_fingers_high,
+12 frames each, the demo's 640 x 360 colour), runs ingest, a sync stand-in
+built from the ground-truth timeline, and the init stage, then compares with
+the simulator's ground truth:
+
+- mask IoU per (frame, static view) where the view sees the hand;
+- triangulated root (wrist) error, mm;
+- initial 3D fingertip error (the 5 tips of the init pose vs ground truth), mm,
+  and all 21 keypoints;
+- hand box IoU of the rig keying vs the ground-truth mask box;
+- inference time per crop of each model (median over repeats, onnxruntime,
+  1 thread) and the stage's seconds per timeline frame.
+
+Prints a table; the last line is one JSON object (units in the key names).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests" / "init"))
+
+TIPS = [4, 8, 12, 16, 20]
+
+
+def heldout_session(path: Path) -> Path:
+    from egopressure.synth.config import SimConfig
+    from egopressure.synth.session import simulate_session
+
+    if (path / "COMPLETE").is_file():
+        return path
+    cfg = SimConfig(seed=11, session_id="init-heldout", participants=2, hands=("right", "left"), calibration=False,
+                    gestures=("press_fingers_high",), frames_per_sequence=12, repetitions=1,
+                    textures=("light_wood", "green"), workers=2)
+    return simulate_session(path, cfg)
+
+
+def model_timings(cfg, repeats: int = 20) -> dict[str, float]:
+    """Median ms per crop of each model file of `cfg` (1 onnxruntime thread)."""
+    from egopressure.init.sam import ort_session
+    from egopressure.init.stage import resolved_models
+
+    out = {}
+    rng = np.random.default_rng(0)
+    files = resolved_models(cfg)
+    embed = None
+    for role in ("segmenter_encoder", "segmenter_decoder", "regressor", "landmarks"):
+        if role not in files or not files[role].is_file():
+            continue
+        sess = ort_session(files[role], 1)
+        feeds = {}
+        for i in sess.get_inputs():
+            shape = [d if isinstance(d, int) else 1 for d in i.shape]
+            feeds[i.name] = rng.normal(size=shape).astype(np.float32)
+        if role == "segmenter_decoder":
+            feeds["image_embeddings"] = embed
+            feeds["point_coords"] = np.array([[[60.0, 60.0], [10.0, 10.0], [110.0, 110.0]]], np.float32)
+            feeds["point_labels"] = np.array([[1.0, 2.0, 3.0]], np.float32)
+            feeds["orig_im_size"] = np.array([160.0, 160.0], np.float32)
+        ts = []
+        for _ in range(repeats + 2):
+            t = time.perf_counter()
+            o = sess.run(None, feeds)
+            ts.append(time.perf_counter() - t)
+        if role == "segmenter_encoder":
+            embed = o[0]
+        out[f"{role}_ms_per_crop"] = 1000 * float(np.median(ts[2:]))
+    return out
+
+
+def evaluate(session: Path, store_root: Path, cfg) -> dict:
+    from egopressure.init.stage import run_init
+    from egopressure.io.raw import read_raw_session
+    from egopressure.rig.camera import STATIC_TOKENS
+    from egopressure.synth.groundtruth import load_groundtruth
+    from sim_helpers import gt_masks, ingest_and_sync
+
+    raw = read_raw_session(session)
+    ious, box_ious, root_err, tip_err, kp_err, tri_kp_err, s_frame, flagged, views_used = [], [], [], [], [], [], [], 0, []
+    per_seq = {}
+    for seq in raw.sequences:
+        store, ing, sync = ingest_and_sync(session, seq, store_root)
+        t0 = time.perf_counter()
+        res = run_init(store, ing, sync, cfg)
+        s_frame.append(res.metrics.get("s_per_frame", np.nan))
+        gt = load_groundtruth(session, seq)
+        with h5py.File(res.ref.path, "r") as f:
+            T = f["root"].shape[0]
+            masks = f["masks"]
+            boxes = f["boxes"][()]
+            root = f["root"][()]
+            kp_init = f["init_keypoints"][()]
+            kp_tri = f["keypoints"][()]
+            flagged += int((f["flags"][()] & 1).sum())
+            views_used += f["views_used"][()].sum(1).tolist()
+            seq_iou = []
+            for v, tok in enumerate(STATIC_TOKENS):
+                gms = gt_masks(gt, tok, T)
+                for t in range(T):
+                    g = gms[t]
+                    if g is None or g.sum() < 20:
+                        continue
+                    m = masks[t, v] > 0
+                    iou = float((m & g).sum() / max((m | g).sum(), 1))
+                    ious.append(iou)
+                    seq_iou.append(iou)
+                    ys, xs = np.nonzero(g)
+                    gb = np.array([xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5])
+                    b = boxes[t, v]
+                    if np.all(np.isfinite(b)):
+                        lo, hi = np.maximum(b[:2], gb[:2]), np.minimum(b[2:], gb[2:])
+                        inter = np.prod(np.clip(hi - lo, 0, None))
+                        box_ious.append(inter / (np.prod(b[2:] - b[:2]) + np.prod(gb[2:] - gb[:2]) - inter))
+                    else:
+                        box_ious.append(0.0)
+        kp_gt = gt.mesh["keypoints"][:T].astype(np.float64)
+        ok = np.all(np.isfinite(root), 1)
+        root_err += (1000 * np.linalg.norm(root[ok] - kp_gt[ok, 0], axis=-1)).tolist()
+        ok2 = np.all(np.isfinite(kp_init), (1, 2))
+        tip_err += (1000 * np.linalg.norm(kp_init[ok2][:, TIPS] - kp_gt[ok2][:, TIPS], axis=-1)).ravel().tolist()
+        kp_err += (1000 * np.linalg.norm(kp_init[ok2] - kp_gt[ok2], axis=-1)).ravel().tolist()
+        fin = np.all(np.isfinite(kp_tri), -1)
+        tri_kp_err += (1000 * np.linalg.norm(kp_tri[fin] - kp_gt[fin], axis=-1)).tolist()
+        per_seq[seq] = {"mask_iou_median": float(np.median(seq_iou)) if seq_iou else float("nan"),
+                        "root_err_mm_median": float(np.median(1000 * np.linalg.norm(root[ok] - kp_gt[ok, 0], axis=-1)))
+                        if ok.any() else float("nan"),
+                        "s": time.perf_counter() - t0}
+    med = lambda x: float(np.median(x)) if len(x) else float("nan")
+    return {
+        "mask_iou_median": med(ious), "mask_iou_p10": float(np.percentile(ious, 10)) if ious else float("nan"),
+        "box_iou_median": med(box_ious), "root_err_mm_median": med(root_err),
+        "fingertip_err_mm_median": med(tip_err), "keypoint_err_mm_median": med(kp_err),
+        "triangulated_keypoint_err_mm_median": med(tri_kp_err),
+        "stage_s_per_frame_median": med(s_frame), "flagged_frames": flagged,
+        "views_used_median": med(views_used), "n_mask_views": len(ious), "per_sequence": per_seq,
+    }
+
+
+def main() -> None:
+    from egopressure.init.stage import InitConfig
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--session", type=Path, default=Path("bench-workspace/init/session"))
+    ap.add_argument("--store", type=Path, default=None)
+    ap.add_argument("--backend", default="builtin", choices=["builtin", "mediapipe"])
+    ap.add_argument("--no-refine", action="store_true", help="single-view pose (no keypoint refinement)")
+    args = ap.parse_args()
+    session = heldout_session(args.session)
+    cfg = InitConfig(backend=args.backend, keypoint_refine=not args.no_refine)
+    store = args.store or args.session.parent / f"store-{args.backend}{'-norefine' if args.no_refine else ''}"
+    r = evaluate(session, store, cfg)
+    r.update(model_timings(cfg))
+    rows = [
+        ("mask IoU, median (target >= 0.95)", r["mask_iou_median"]),
+        ("mask IoU, 10th percentile", r["mask_iou_p10"]),
+        ("rig keying box IoU, median", r["box_iou_median"]),
+        ("triangulated root error, mm median (target < 10)", r["root_err_mm_median"]),
+        ("initial fingertip error, mm median (target <= 15)", r["fingertip_err_mm_median"]),
+        ("initial keypoint error (21), mm median", r["keypoint_err_mm_median"]),
+        ("triangulated keypoint error, mm median", r["triangulated_keypoint_err_mm_median"]),
+        ("stage, s per timeline frame (7 views)", r["stage_s_per_frame_median"]),
+        ("views used per frame, median", r["views_used_median"]),
+        ("frames flagged (< 2 views)", r["flagged_frames"]),
+    ] + [(f"{k.replace('_ms_per_crop', '')}, ms per crop (target < 20)", v) for k, v in r.items()
+         if k.endswith("_ms_per_crop")]
+    print(f"init benchmark: backend {args.backend}, {r['n_mask_views']} view-frames, session {session}")
+    for name, val in rows:
+        print(f"  {name:<55s} {val:10.3f}")
+    for seq, d in r["per_sequence"].items():
+        print(f"  {seq:<40s} IoU {d['mask_iou_median']:.3f}  root {d['root_err_mm_median']:.1f} mm")
+    out = {k: v for k, v in r.items() if k != "per_sequence"}
+    out["backend"] = args.backend
+    print(json.dumps(out, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()
