@@ -153,10 +153,9 @@ def vertex_normals(vertices, faces):
     Differentiable in torch; numpy in, numpy out.
     """
     v, f, is_np = _as_torch(vertices, faces)
-    fn = face_normals(v, f, normalize=False)  # (..., F, 3)
-    idx = f.reshape(-1)
-    contrib = fn.unsqueeze(-2).expand(*fn.shape[:-1], 3, 3).reshape(*fn.shape[:-2], -1, 3)
-    n = torch.zeros_like(v).index_add_(v.dim() - 2, idx, contrib)
+    fn = face_normals(v, f, normalize=False)  # (..., F, 3), 2 x area weighted
+    dim = v.dim() - 2
+    n = torch.zeros_like(v).index_add(dim, f[:, 0], fn).index_add(dim, f[:, 1], fn).index_add(dim, f[:, 2], fn)
     n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-20)
     return n.numpy() if is_np else n
 
