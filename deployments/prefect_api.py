@@ -26,17 +26,22 @@ def client():
 
 
 def flow_runs(tags: Iterable[str] = (), flow_name: str | None = None, idempotency_key: str | None = None,
-              limit: int = 200, newest_first: bool = True) -> list:
+              limit: int = 200, newest_first: bool = True, states: Iterable[str] = ()) -> list:
     """Flow runs carrying all of `tags` (of flow `flow_name`, with
-    `idempotency_key`, if given)."""
+    `idempotency_key`, in one of the state types `states` such as
+    "COMPLETED", if given). Scheduled runs of an interval deployment lie in
+    the future: newest first by expected start time puts them first."""
     from prefect.client.schemas.filters import (FlowFilter, FlowFilterName, FlowRunFilter,
-                                                FlowRunFilterIdempotencyKey, FlowRunFilterTags)
+                                                FlowRunFilterIdempotencyKey, FlowRunFilterState,
+                                                FlowRunFilterStateType, FlowRunFilterTags)
+    from prefect.client.schemas.objects import StateType
     from prefect.client.schemas.sorting import FlowRunSort
 
-    tags = list(tags)
+    tags, states = list(tags), [StateType(s) for s in states]
     run_filter = FlowRunFilter(
         tags=FlowRunFilterTags(all_=tags) if tags else None,
-        idempotency_key=FlowRunFilterIdempotencyKey(any_=[idempotency_key]) if idempotency_key else None)
+        idempotency_key=FlowRunFilterIdempotencyKey(any_=[idempotency_key]) if idempotency_key else None,
+        state=FlowRunFilterState(type=FlowRunFilterStateType(any_=states)) if states else None)
     flow_filter = FlowFilter(name=FlowFilterName(any_=[flow_name])) if flow_name else None
     with client() as c:
         return c.read_flow_runs(flow_filter=flow_filter, flow_run_filter=run_filter, limit=limit,

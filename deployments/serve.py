@@ -1,6 +1,8 @@
-"""Serve the four service deployments from one process (Prefect's `serve`):
-no work pool, no worker; the process polls the Prefect API for scheduled and
-triggered runs and executes each in a subprocess.
+"""Serve the four service deployments from one process (Prefect runners, as
+`serve()` does): no work pool, no worker; the process polls the Prefect API
+for scheduled and triggered runs and executes each in a subprocess. The
+inbox watcher has a runner of its own (one scan at a time); process-session,
+rerun-session and backfill share the other (`--limit` runs at a time).
 
 ```
 PREFECT_API_URL=http://127.0.0.1:4200/api MLFLOW_TRACKING_URI=http://127.0.0.1:5000 \
@@ -38,7 +40,9 @@ class ServiceSettings:
     settle_s: float = 10.0
     """A session's files must be unchanged this long before it is started."""
     limit: int = 4
-    """Flow runs this process executes at once (watcher, sessions, backfills)."""
+    """Session, re-run and backfill runs executed at once (the watcher has its
+    own slot); a backfill holds one slot while its runs go, so keep it above
+    the backfill's max_concurrent."""
 
 
 def resolved_config_path(s: ServiceSettings) -> Path:
@@ -65,15 +69,16 @@ imports its flow from here, so `process-session` gets the service's task
 runner, which a file-path entrypoint of the bare flow would not."""
 
 
-def build_deployments(s: ServiceSettings) -> list:
-    """The four RunnerDeployments (see `deployments.service_flows`)."""
+def build_deployments(s: ServiceSettings) -> tuple[list, list]:
+    """The RunnerDeployments (see `deployments.service_flows`): the watcher,
+    and the three that process sessions."""
     from prefect.deployments.runner import RunnerDeployment
 
     cfg_json = load_config(os.environ.get(CONFIG_ENV) or s.config, s.overrides).model_dump(mode="json")
     inbox, ws = str(Path(s.inbox).resolve()), str(Path(s.workspace).resolve())
     common = {"workspace": ws, "config": cfg_json}
     spec = {
-        "inbox-watcher": dict(interval=s.interval_s,
+        "inbox-watcher": dict(interval=s.interval_s, paused=False,
                               parameters={"inbox": inbox, **common, "settle_seconds": s.settle_s},
                               description=f"every {s.interval_s:g} s: one process-session run per new complete "
                                           f"session in {inbox}"),
@@ -83,19 +88,45 @@ def build_deployments(s: ServiceSettings) -> list:
         "backfill": dict(parameters=common,
                          description="re-process every session of the workspace with a new config version"),
     }
-    return [RunnerDeployment.from_entrypoint(ENTRYPOINTS[name], DEPLOYMENT, tags=["egopressure"], **kw)
-            for name, kw in spec.items()]
+    deps = {name: RunnerDeployment.from_entrypoint(ENTRYPOINTS[name], DEPLOYMENT, tags=["egopressure"], **kw)
+            for name, kw in spec.items()}
+    return [deps["inbox-watcher"]], [deps[n] for n in ("process-session", "rerun-session", "backfill")]
+
+
+async def _serve(watch: list, work: list, limit: int) -> None:
+    """Two runners in one process: the watcher's, one run at a time, and the
+    sessions', `limit` at a time. A slow scan therefore never takes a slot
+    from processing, and a session run never queues behind late scans (a
+    runner starts due runs oldest first)."""
+    import asyncio
+
+    from prefect.runner import Runner
+
+    scans = Runner(name="egopressure-watcher", limit=1)
+    runs = Runner(name="egopressure-runs", limit=limit)
+    for d in watch:
+        await scans.add_deployment(d)
+    for d in work:
+        await runs.add_deployment(d)
+    from prefect.flows import _display_serve_start_message
+
+    _display_serve_start_message(*watch, *work)
+    await asyncio.gather(scans.start(), runs.start())
 
 
 def serve_forever(s: ServiceSettings) -> None:
     """Resolve the config, then serve the deployments until interrupted."""
+    import asyncio
+
     # Set before deployments.service_flows is imported: its process_session_service
     # binds the task runner of this config.
     os.environ[CONFIG_ENV] = str(resolved_config_path(s))
     Path(s.inbox).mkdir(parents=True, exist_ok=True)
-    from prefect import serve
-
-    serve(*build_deployments(s), limit=s.limit, print_starting_message=True)
+    watch, work = build_deployments(s)
+    try:
+        asyncio.run(_serve(watch, work, s.limit))
+    except KeyboardInterrupt:
+        pass
 
 
 def parse_args(argv: list[str] | None = None) -> ServiceSettings:

@@ -6,7 +6,7 @@
 prefect server   http://127.0.0.1:4200       UI + API (/api), DB in <workspace>/services/prefect
 mlflow server    http://127.0.0.1:5000       sqlite DB + artifact store in <workspace>/services/mlflow
 dask scheduler   tcp://127.0.0.1:8786        dashboard http://127.0.0.1:8787/status   (--dask-workers 0: none)
-dask worker      --nworkers N --nthreads 1   (flows use it through runtime.dask_address)
+dask worker      --nworkers N --nthreads 1   --preload tasks.stages (flows use it via runtime.dask_address)
 deployments      python -m deployments.serve  inbox watcher, process-session, rerun-session, backfill
 ```
 
@@ -33,6 +33,10 @@ from pathlib import Path
 
 BIN = Path(sys.executable).parent
 HOST = "127.0.0.1"
+MLFLOW_SERVER_ENV = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+"""MLflow 3's server otherwise starts a job runner with eight huey consumer
+processes (GenAI trace jobs, unused here): 2 processes instead of 11, ready in
+~18 s instead of ~30 s, and it stops on SIGTERM in seconds."""
 
 
 @dataclass
@@ -214,7 +218,7 @@ def start(svc: Service, o: StartOptions) -> dict[str, str]:
         mlflow = svc.spawn("mlflow-server", [
             str(BIN / "mlflow"), "server", "--backend-store-uri", f"sqlite:///{data / 'mlflow' / 'mlflow.db'}",
             "--artifacts-destination", str(data / "mlflow" / "artifacts"), "--host", HOST,
-            "--port", str(o.mlflow_port), "--workers", "1"], {}, urls["MLflow UI"])
+            "--port", str(o.mlflow_port), "--workers", "1"], MLFLOW_SERVER_ENV, urls["MLflow UI"])
         overrides = list(o.overrides)
         if o.dask_workers:
             sched = f"tcp://{HOST}:{o.dask_port}"
@@ -223,7 +227,8 @@ def start(svc: Service, o: StartOptions) -> dict[str, str]:
             urls["Dask dashboard"] = f"http://{HOST}:{o.dask_dashboard_port}/status"
             svc.wait_healthy(svc.records()[-1], lambda: _tcp_open(o.dask_port), 60)
             svc.spawn("dask-workers", [str(BIN / "dask"), "worker", sched, "--nworkers", str(o.dask_workers),
-                                       "--nthreads", "1", "--host", HOST, "--no-dashboard"], client_env)
+                                       "--nthreads", "1", "--host", HOST, "--no-dashboard",
+                                       "--preload", "tasks.stages"], client_env)  # imports paid once, at start
             overrides.append(f"runtime.dask_address={sched}")
         svc.wait_healthy(prefect, lambda: _http_ok(f"{api}/health"), 180)
         svc.wait_healthy(mlflow, lambda: _http_ok(f"{urls['MLflow UI']}/health"), 180)

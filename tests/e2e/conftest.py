@@ -1,0 +1,389 @@
+"""One lab per test session: a real Prefect server, MLflow server, Dask
+scheduler with two `dask worker` processes, and the served deployments
+(`python -m deployments.serve`) watching an inbox, all on 127.0.0.1.
+
+The servers start in parallel (about 30 s on two cores) and are shared by
+tests/e2e/test_services.py, test_faults.py and test_screenshots.py. Every
+process is started by pid (tests/services.py) and stopped at the end: right
+after the last e2e test (`pytest_runtest_teardown` below), so the rest of the
+suite does not pay for idle servers and a watcher polling every few seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+from services import (Service, _spawn, start_dask_scheduler, start_dask_worker, start_mlflow_server,
+                      start_prefect_server, wait_workers)
+
+E2E_DIR = Path(__file__).resolve().parent
+REPO = E2E_DIR.parent.parent
+WATCH_INTERVAL_S = 15.0
+"""Inbox scan interval of the served watcher in tests (60 s in production)."""
+SETTLE_S = 1.0
+
+SERVER_ENV = {
+    "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+    # MLflow 3 otherwise starts eight job-runner processes (GenAI jobs) per server.
+    "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false",
+}
+
+
+SIM = {"seed": 7}
+"""Overrides of the simulator's "tiny" preset for the session every e2e
+session is a relabelled copy of (two sequences of ~16 frames, ~25 MB)."""
+
+
+def simulated_base(cache_root: Path) -> Path:
+    """The simulated session, generated once and kept in `cache_root` under a
+    key of the simulator config and source (a change of either regenerates it)."""
+    from egopressure.configbase import canonical_json, content_hash
+    from egopressure.pipeline import source_hash
+    from egopressure.synth import sim_preset, simulate_session
+
+    cfg = sim_preset("tiny", **SIM)
+    key = content_hash(canonical_json({"cfg": cfg.model_dump(mode="json"), "code": source_hash("egopressure.synth"),
+                                       "raw": source_hash("egopressure.io.raw")}))[:16]
+    final = cache_root / f"sim-{key}"
+    if (final / "COMPLETE").is_file():
+        return final
+    tmp = cache_root / f".sim-{key}-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.rmtree(Path(str(tmp) + ".groundtruth"), ignore_errors=True)
+    simulate_session(tmp, cfg)
+    shutil.rmtree(Path(str(tmp) + ".groundtruth"), ignore_errors=True)  # not needed by these tests
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(tmp, final)
+    return final
+
+
+def relabel_session(base: Path, dst: Path, participant: int, session_id: str) -> Path:
+    """Copy `base` (participant p_001) to `dst` as participant
+    `p_<participant>` with session id `session_id`: sequence folders renamed,
+    session.json and sequence.json rewritten; every other file is a hard link
+    (never modify one in place: unlink and rewrite it). COMPLETE comes last,
+    as a rig writes it."""
+    new = f"p_{participant:03d}"
+    tmp_complete = None
+    for src in sorted(base.rglob("*")):
+        rel = src.relative_to(base).as_posix().replace("p_001_", f"{new}_")
+        out = dst / rel
+        if src.is_dir():
+            out.mkdir(parents=True, exist_ok=True)
+            continue
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if src.name == "COMPLETE":
+            tmp_complete = (src, out)
+        elif src.name in ("session.json", "sequence.json"):
+            d = json.loads(src.read_text())
+            if src.name == "session.json":
+                d["session"] = session_id
+                d["sequences"] = [n.replace("p_001_", f"{new}_", 1) for n in d["sequences"]]
+            else:
+                d["participant"]["id"] = new
+                d["participant"]["sequence_name"] = d["participant"].get("sequence_name", "").replace(
+                    "p_001_", f"{new}_", 1)
+            out.write_text(json.dumps(d, indent=2))
+        else:
+            os.link(src, out)
+    src, out = tmp_complete
+    shutil.copyfile(src, out)
+    return dst
+
+
+@dataclass
+class Lab:
+    """The running services and the served deployments' inbox and workspace."""
+
+    root: Path
+    prefect: Service
+    mlflow: Service
+    scheduler: Service
+    workers: dict[str, Service]
+    inbox: Path
+    workspace: Path
+    env: dict[str, str]
+    """What a client needs: PREFECT_API_URL, MLFLOW_TRACKING_URI, ..."""
+    cache: Path = REPO / "out" / "e2e-cache"
+    base: Path | BaseException | None = None
+    """The simulated session (see `simulated_base`)."""
+    runner: Service | None = None
+    config_path: Path | None = None
+    closed: bool = False
+    facts: dict = field(default_factory=dict)
+    """Results later tests reuse (ids of the integration run's flow runs)."""
+
+    # -- sessions
+
+    def sequences(self, participant: int) -> list[str]:
+        """The sequence names of participant `p_<participant>`'s sessions."""
+        names = json.loads((self.base_session() / "session.json").read_text())["sequences"]
+        return [n.replace("p_001_", f"p_{participant:03d}_", 1) for n in names]
+
+    def session(self, folder: str, participant: int, into: Path | None = None) -> Path:
+        """Deliver a simulated session of participant `participant` (session id
+        `lab-<participant>`) into the inbox (or `into`): files first, COMPLETE
+        last, as the rig's writer does."""
+        return relabel_session(self.base_session(), (into or self.inbox) / folder, participant,
+                               f"lab-{participant}")
+
+    def base_session(self) -> Path:
+        if isinstance(self.base, BaseException):
+            raise self.base
+        if self.base is None:
+            self.base = simulated_base(self.cache)
+        return self.base
+
+    # -- Prefect queries
+
+    def session_runs(self, session_id: str, flow: str = "process-session") -> list:
+        from deployments import prefect_api as api
+
+        return api.flow_runs(tags=[f"session:{session_id}"], flow_name=flow)
+
+    def wait_session_runs(self, session_id: str, n: int = 1, timeout: float = 240, terminal: bool = True) -> list:
+        """Wait until `n` process-session runs of `session_id` exist (and are
+        finished, if `terminal`); fail with the runner's log tail otherwise."""
+        from deployments import prefect_api as api
+
+        deadline = time.monotonic() + timeout
+        runs: list = []
+        while time.monotonic() < deadline:
+            runs = self.session_runs(session_id)
+            if len(runs) >= n and (not terminal or all(r.state and r.state.type.value in api.TERMINAL
+                                                       for r in runs)):
+                return runs
+            time.sleep(1.0)
+        raise AssertionError(f"session {session_id}: {len(runs)} run(s) "
+                             f"{[(r.name, r.state.name if r.state else None) for r in runs]} after {timeout:.0f} s; "
+                             f"runner log:\n{self.runner.tail(60) if self.runner else ''}")
+
+    # -- faults
+
+    def restart_prefect(self, down_s: float = 0.0) -> None:
+        """Stop the Prefect server (SIGTERM to its group), stay down `down_s`,
+        start it again on the same port and database."""
+        port = int(self.prefect.url.rsplit(":", 1)[1])
+        self.prefect.stop()
+        time.sleep(down_s)
+        api_url = os.environ.pop("PREFECT_API_URL")  # the server must not inherit a client setting
+        try:
+            self.prefect = start_prefect_server(Path(self.prefect.env["PREFECT_HOME"]), port=port, timeout=240)
+        finally:
+            os.environ["PREFECT_API_URL"] = api_url
+
+    def add_worker(self, name: str) -> Service:
+        w = start_dask_worker(self.root, self.scheduler.url, name, self.env)
+        self.workers[name] = w
+        wait_workers(self.scheduler.url, len([x for x in self.workers.values() if x.alive()]))
+        warm_workers(self.scheduler.url)
+        return w
+
+    # -- lifecycle
+
+    def start_runner(self) -> Service:
+        """`python -m deployments.serve` for the inbox and workspace; returns
+        once the four deployments are registered."""
+        from deployments import prefect_api as api
+        from deployments.names import (BACKFILL_DEPLOYMENT, PROCESS_DEPLOYMENT, RERUN_DEPLOYMENT,
+                                       WATCHER_DEPLOYMENT)
+
+        log = self.root / "serve.log"
+        cmd = [sys.executable, "-m", "deployments.serve", "--inbox", str(self.inbox), "--workspace",
+               str(self.workspace), "--config", str(self.config_path), "--interval", str(WATCH_INTERVAL_S),
+               "--settle", str(SETTLE_S), "--limit", "6"]
+        env = {**self.env, "PREFECT_RUNNER_POLL_FREQUENCY": "2", "PREFECT_LOGGING_LEVEL": "INFO"}
+        proc = _spawn("serve", cmd, log, env)
+        self.runner = Service("deployments runner", proc, "", log, env)
+        deadline = time.monotonic() + 180
+        names = [WATCHER_DEPLOYMENT, PROCESS_DEPLOYMENT, RERUN_DEPLOYMENT, BACKFILL_DEPLOYMENT]
+        while time.monotonic() < deadline:
+            if not self.runner.alive():
+                raise RuntimeError(f"deployments runner exited:\n{self.runner.tail()}")
+            try:
+                if all(api.deployment_exists(n) for n in names) and "being served" in log.read_text(errors="replace"):
+                    return self.runner
+            except Exception:
+                pass
+            time.sleep(1.0)
+        raise TimeoutError(f"deployments not served after 180 s:\n{self.runner.tail()}")
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        for svc in [self.runner, *self.workers.values(), self.scheduler, self.mlflow, self.prefect]:
+            if svc is not None:
+                svc.stop()
+
+
+def warm_workers(scheduler: str) -> None:
+    """Import the stage tasks on every worker once, so the first task of a test
+    does not pay for importing MLflow and the stages under load."""
+    from distributed import Client
+
+    with Client(scheduler, timeout=60) as c:
+        c.run(lambda: __import__("tasks.stages") and None)
+
+
+def _start_all(root: Path, cache: Path) -> tuple[Service, Service, Service, Path | BaseException]:
+    """Prefect server, MLflow server and Dask scheduler in parallel threads,
+    and the simulated session (generated while the servers start)."""
+    out: dict[str, object] = {}
+
+    def run(name, fn):
+        try:
+            out[name] = fn()
+        except BaseException as exc:  # re-raised below, after every thread ended
+            out[name] = exc
+
+    jobs = {"prefect": lambda: start_prefect_server(root / "prefect", timeout=240),
+            "mlflow": lambda: start_mlflow_server(root / "mlflow", timeout=240),
+            "dask": lambda: start_dask_scheduler(root),
+            "sim": lambda: simulated_base(cache)}
+    threads = [threading.Thread(target=run, args=item) for item in jobs.items()]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    errors = [v for k, v in out.items() if isinstance(v, BaseException) and k != "sim"]
+    if errors:
+        for v in out.values():
+            if isinstance(v, Service):
+                v.stop()
+        raise errors[0]
+    return out["prefect"], out["mlflow"], out["dask"], out["sim"]
+
+
+_LAB: Lab | None = None
+
+
+@pytest.fixture(scope="session")
+def lab(tmp_path_factory) -> Lab:
+    """The running services, with the deployments served (see module docstring)."""
+    global _LAB
+    from prefect.settings import PREFECT_API_URL, PREFECT_HOME, temporary_settings
+
+    root = tmp_path_factory.mktemp("lab")
+    saved = {k: os.environ.get(k) for k in [*SERVER_ENV, "PREFECT_API_URL", "MLFLOW_TRACKING_URI", "PREFECT_HOME",
+                                           "PREFECT_UI_API_URL", "PREFECT_SERVER_API_HOST",
+                                           "PREFECT_SERVER_API_PORT"]}
+    os.environ.update(SERVER_ENV)
+    cache = Path(os.environ.get("EGOPRESSURE_TEST_CACHE", REPO / "out" / "e2e-cache"))
+    cache.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    prefect, mlflow, scheduler, base = _start_all(root, cache)
+    timings = {"servers_and_simulation_s": time.monotonic() - t0}
+    env = {**SERVER_ENV, **prefect.env, **mlflow.env}
+    lab = Lab(root, prefect, mlflow, scheduler, {}, root / "inbox", root / "workspace", env, cache=cache,
+              base=base)
+    _LAB = lab
+    try:
+        os.environ.update(env)  # this process, and what it starts, talk to these servers
+        with temporary_settings({PREFECT_API_URL: env["PREFECT_API_URL"], PREFECT_HOME: env["PREFECT_HOME"]}):
+            for i in range(2):
+                lab.workers[f"w{i}"] = start_dask_worker(root, scheduler.url, f"w{i}", env)
+            wait_workers(scheduler.url, 2)
+            warm_workers(scheduler.url)
+            timings["workers_s"] = time.monotonic() - t0 - sum(timings.values())
+            lab.inbox.mkdir()
+            lab.config_path = root / "lab.yaml"
+            lab.config_path.write_text(f"runtime:\n  dask_address: {scheduler.url}\n  torch_threads: 1\n"
+                                       "ingest:\n  workers: 1\n")
+            lab.start_runner()
+            timings["runner_s"] = time.monotonic() - t0 - sum(timings.values())
+            lab.facts["startup"] = timings
+            print(f"\nlab up: {', '.join(f'{k} {v:.0f}' for k, v in timings.items())}", flush=True)
+            yield lab
+    finally:
+        lab.close()
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+MODULE_ORDER = ["test_services.py", "test_screenshots.py", "test_faults.py"]
+"""The integration run first, its screenshots next, the faults last."""
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Order the e2e modules as MODULE_ORDER says, in the slots they hold."""
+    slots = [i for i, it in enumerate(items) if E2E_DIR in Path(str(it.fspath)).parents]
+    rank = {name: k for k, name in enumerate(MODULE_ORDER)}
+    ordered = sorted((items[i] for i in slots), key=lambda it: rank.get(Path(str(it.fspath)).name, len(rank)))
+    for i, it in zip(slots, ordered):
+        items[i] = it
+
+
+def pytest_runtest_teardown(item, nextitem):
+    """Stop the lab as soon as the last test of tests/e2e that may use it ran."""
+    if _LAB is not None and (nextitem is None or E2E_DIR not in Path(str(nextitem.fspath)).parents):
+        _LAB.close()
+
+
+@pytest.fixture(scope="session")
+def artifacts_dir() -> Path:
+    """Where e2e tests keep what a person should look at (screenshots): out/e2e/
+    in the repository (git-ignored), or $EGOPRESSURE_E2E_OUT."""
+    d = Path(os.environ.get("EGOPRESSURE_E2E_OUT", REPO / "out" / "e2e"))
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def fingerprint_store(workspace: Path) -> dict:
+    """Per (sequence, stage): the stage key and a digest of every dataset's
+    values and every attribute except provenance (write id, time, pid) and
+    the summary metrics (they include wall-clock rates such as ingest's
+    mb_per_s): two workspaces with equal fingerprints hold identical outputs."""
+    import hashlib
+
+    import h5py
+    import numpy as np
+
+    from egopressure.io.store import Workspace
+
+    skip = {"write_id", "created_utc", "computed_by", "metrics_json"}
+    ws = Workspace(workspace)
+    out = {}
+    for seq in ws.sequences():
+        store = ws.sequence(seq)
+        for stage in store.stages():
+            h = hashlib.blake2b(digest_size=16)
+            with h5py.File(store.stage_path(stage), "r") as f:
+                def visit(name, obj):
+                    h.update(name.encode())
+                    for k in sorted(obj.attrs):
+                        if k not in skip:
+                            h.update(k.encode() + repr(np.asarray(obj.attrs[k]).tolist()).encode())
+                    if isinstance(obj, h5py.Dataset):
+                        data = obj[()]
+                        if obj.dtype.kind == "O":
+                            for item in data:
+                                h.update(np.asarray(item).tobytes())
+                        else:
+                            h.update(np.ascontiguousarray(data).tobytes())
+                for k in sorted(f.attrs):
+                    if k not in skip:
+                        h.update(k.encode() + repr(np.asarray(f.attrs[k]).tolist()).encode())
+                f.visititems(visit)
+            out[(seq, stage)] = (store.info(stage).key, h.hexdigest())
+    return out
+
+
+
+
+@pytest.fixture(scope="session")
+def store_fingerprint():
+    """`fingerprint_store` (test modules cannot import conftest)."""
+    return fingerprint_store

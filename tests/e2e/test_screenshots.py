@@ -1,0 +1,120 @@
+"""What a person sees after the integration run (tests/e2e/test_services.py):
+the Prefect UI's flow-run page, the MLflow run page and the HTML report, in
+headless Chromium. Each page must show the run (its name, state, metrics), not
+an error page; the screenshots stay in out/e2e/screenshots/ (or
+$EGOPRESSURE_E2E_OUT/screenshots/).
+
+Chromium is the system package (`apt-get install chromium`): the session
+fixture below installs it when /usr/bin/chromium is missing, so CI needs no
+extra step (.ci/run may still preinstall it to save the minute)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.services, pytest.mark.slow]
+
+CHROMIUM = Path("/usr/bin/chromium")
+ERROR_MARKERS = ("404", "Page not found", "Something went wrong", "Internal Server Error", "Unable to load")
+
+
+@pytest.fixture(scope="session")
+def chromium() -> Path:
+    """/usr/bin/chromium, installed from the Debian packages if missing."""
+    if not CHROMIUM.exists():
+        if shutil.which("apt-get") is None or os.geteuid() != 0:
+            pytest.fail("Chromium is missing: `apt-get install -y chromium chromium-driver` (as root)")
+        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+        subprocess.run(["apt-get", "update", "-q"], check=True, env=env, capture_output=True, timeout=600)
+        p = subprocess.run(["apt-get", "install", "-y", "-q", "chromium", "chromium-driver"], env=env,
+                           capture_output=True, text=True, timeout=900)
+        assert p.returncode == 0 and CHROMIUM.exists(), f"apt-get install chromium failed:\n{p.stderr[-2000:]}"
+    return CHROMIUM
+
+
+@pytest.fixture(scope="module")
+def browser(chromium, tmp_path_factory):
+    from playwright.sync_api import sync_playwright
+
+    profile = tmp_path_factory.mktemp("chromium-profile")
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=str(chromium), headless=True, args=[
+            "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+            "--disable-component-update", "--disable-sync", f"--user-data-dir={profile}"])
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+@pytest.fixture(scope="module")
+def shots(artifacts_dir) -> Path:
+    d = artifacts_dir / "screenshots"
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def _shoot(browser, url: str, must_show: list[str], out: Path, timeout_s: float = 90) -> str:
+    """Open `url`, wait until every string of `must_show` is on the page,
+    screenshot it to `out`; returns the page's text."""
+    page = browser.new_page(viewport={"width": 1440, "height": 1000})
+    try:
+        page.goto(url, wait_until="domcontentloaded", timeout=timeout_s * 1000)
+        for text in must_show:
+            page.get_by_text(text, exact=False).first.wait_for(state="visible", timeout=timeout_s * 1000)
+        page.wait_for_timeout(1500)  # let charts and late widgets settle for the picture
+        page.screenshot(path=str(out), full_page=True)
+        return page.inner_text("body")
+    except Exception:
+        page.screenshot(path=str(out.with_name(out.stem + "-failed.png")), full_page=True)
+        raise
+    finally:
+        page.close()
+
+
+def _assert_not_error(text: str, what: str) -> None:
+    bad = [m for m in ERROR_MARKERS if m in text]
+    assert not bad, f"{what} shows an error page ({bad}):\n{text[:1500]}"
+
+
+def test_prefect_flow_run_page(lab, integration, browser, shots):
+    run = integration["lab-101"]
+    out = shots / "prefect-flow-run.png"
+    text = _shoot(browser, f"{lab.prefect.url}/runs/flow-run/{run.id}", [run.name, "Completed"], out)
+    _assert_not_error(text, "the Prefect flow-run page")
+    assert "session:lab-101" in text  # the tags the run carries
+    assert out.stat().st_size > 20_000
+
+
+def test_mlflow_run_page(lab, integration, browser, shots):
+    from mlflow.tracking import MlflowClient
+
+    mlf = MlflowClient(lab.mlflow.url)
+    exp = mlf.get_experiment_by_name("egopressure")
+    (run,) = mlf.search_runs([exp.experiment_id], filter_string="tags.session = 'lab-101' and "
+                             "tags.flow = 'process_session'", max_results=1, order_by=["attributes.start_time ASC"])
+    out = shots / "mlflow-run.png"
+    text = _shoot(browser, f"{lab.mlflow.url}/#/experiments/{exp.experiment_id}/runs/{run.info.run_id}",
+                  [run.info.run_name, "Finished"], out)
+    _assert_not_error(text, "the MLflow run page")
+    assert out.stat().st_size > 20_000
+
+
+def test_quality_report_page(lab, integration, browser, shots):
+    """The QA stage's report when the pipeline has one, else the session's
+    processing report (`flows.monitoring.html_report`: stages + quality table)."""
+    reports = lab.workspace / "reports"
+    qa = sorted(p for p in reports.rglob("*.html") if "qa" in p.name.lower() and "lab-101" in str(p))
+    page = qa[0] if qa else reports / "lab-101.html"
+    assert page.is_file(), f"no HTML report in {reports}"
+    out = shots / ("qa-report.png" if qa else "session-report.png")
+    seqs = lab.sequences(101)
+    text = _shoot(browser, page.as_uri(), ["lab-101", *seqs], out)
+    _assert_not_error(text, f"the report {page}")
+    print(f"report screenshot: {page} ({'QA report' if qa else 'session report: no QA report exists yet'})")
+    assert out.stat().st_size > 10_000

@@ -1,0 +1,221 @@
+"""The service end to end, on real servers (tests/e2e/conftest.py): two
+sessions dropped into the watched inbox are processed once each, with the
+task states, tags, MLflow runs and artifacts the dashboards show; a re-run
+with an override executes only the stages whose key changed; a backfill
+re-processes every session within its concurrency limit.
+
+Everything is checked through the Prefect and MLflow APIs and the store,
+never through the flows' own return values."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from egopressure.config import PipelineConfig
+from egopressure.stages import STAGES
+
+pytestmark = [pytest.mark.services, pytest.mark.slow]
+
+SESSIONS = {"lab-101": 101, "lab-102": 102}
+"""session id -> participant number of the integration sessions."""
+
+
+@pytest.fixture(scope="session")
+def integration(lab):
+    """Drop two sessions into the running service's inbox and wait until both
+    are processed; record what later tests need (flow run ids)."""
+    t0 = time.time()
+    for sid, p in SESSIONS.items():
+        lab.session(f"s{p}", p)
+    runs = {sid: lab.wait_session_runs(sid, timeout=300) for sid in SESSIONS}
+    lab.facts["integration_runs"] = {sid: r[0] for sid, r in runs.items()}
+    lab.facts["integration_s"] = time.time() - t0
+    return lab.facts["integration_runs"]
+
+
+def _cli(lab, *args, timeout=300) -> subprocess.CompletedProcess:
+    env = {**os.environ, **lab.env, "COLUMNS": "200"}
+    p = subprocess.run([str(Path(sys.executable).parent / "egopressure"), *args], env=env, capture_output=True,
+                       text=True, timeout=timeout)
+    return p
+
+
+def harmless_override(stage: str) -> str:
+    """A config change of `stage` that keeps it valid: its first float field
+    (depth first through nested sections) times 1.01."""
+    from egopressure.configbase import ConfigBase
+
+    def first_float(model, prefix):
+        for name, f in model.model_fields.items():
+            ann = f.annotation
+            if ann is float:
+                return f"{prefix}{name}", float(f.default)
+            if isinstance(ann, type) and issubclass(ann, ConfigBase):
+                hit = first_float(ann, f"{prefix}{name}.")
+                if hit:
+                    return hit
+        return None
+
+    section = STAGES[stage].section
+    hit = first_float(PipelineConfig.model_fields[section].annotation, f"{section}.")
+    if hit is None:
+        pytest.skip(f"stage {stage}: no float config field to change")
+    key, default = hit
+    return f"{key}={default * 1.01!r}"
+
+
+def test_inbox_sessions_processed_once_with_tags_tasks_and_mlflow(lab, integration):
+    from mlflow.tracking import MlflowClient
+
+    from deployments import prefect_api as api
+    from deployments.inbox import Ledger
+    from deployments.names import PROCESS_DEPLOYMENT
+    from egopressure.io.store import Workspace
+    from flows.monitoring import table_stage
+
+    # Another inbox scan after both runs ended started nothing new.
+    done = max(r.end_time for r in integration.values())
+    deadline = time.monotonic() + 90
+    while True:
+        later = [w for w in api.flow_runs(flow_name="inbox-watcher", limit=50, states=["COMPLETED"])
+                 if w.start_time > done]
+        if later:
+            break
+        assert time.monotonic() < deadline, f"the watcher stopped scanning:\n{lab.runner.tail(40)}"
+        time.sleep(1)
+
+    with api.client() as c:
+        process_deployment = c.read_deployment_by_name(PROCESS_DEPLOYMENT)
+    ledger = Ledger(lab.workspace)
+    ws = Workspace(lab.workspace)
+    mlf = MlflowClient(lab.mlflow.url)
+    exp = mlf.get_experiment_by_name("egopressure")
+    from distributed import Client
+
+    with Client(lab.scheduler.url) as dc:
+        worker_pids = {str(pid) for pid in dc.run(os.getpid).values()}
+    for sid, participant in SESSIONS.items():
+        seqs = lab.sequences(participant)
+        runs = lab.session_runs(sid)
+        assert len(runs) == 1, f"session {sid} started {len(runs)} times: {[r.name for r in runs]}"
+        fr = runs[0]
+        assert fr.state.name == "Completed", fr.state.message
+        assert fr.deployment_id == process_deployment.id
+        assert fr.idempotency_key.startswith("inbox-")
+        assert {f"session:{sid}", f"participant:p_{participant:03d}", "inbox",
+                *(f"sequence:{s}" for s in seqs)} <= set(fr.tags)
+        assert len(api.tag_value(fr.tags, "content")) == 1
+
+        # one task run per stage and sequence, each Completed, tagged with its sequence
+        tasks = {t.name: t for t in api.task_states(fr.id)}
+        assert set(tasks) == {f"{st}-{s}" for st in STAGES for s in seqs}
+        for s in seqs:
+            for st in STAGES:
+                t = tasks[f"{st}-{s}"]
+                assert t.state == "Completed" and f"sequence:{s}" in t.tags, t
+
+        # artifacts: the stage table and the quality table of the last (or QA) stage
+        arts = {a.key: a for a in api.artifacts(fr.id)}
+        assert {"process-session-stages", f"quality-{sid}"} <= set(arts)
+        quality = arts[f"quality-{sid}"].data
+        stage = table_stage([{"stage": st} for st in STAGES])
+        assert f"`{stage}`" in quality and all(s in quality for s in seqs)
+        assert "cached" not in arts["process-session-stages"].data
+
+        # the ledger started it exactly once, and knows the flow run
+        entries = [e for e in ledger.entries() if e.session_id == sid]
+        assert [e.flow_run_id for e in entries] == [str(fr.id)]
+
+        # the stages ran in the Dask workers, not in the flow's process
+        for s in seqs:
+            for st in STAGES:
+                info = ws.sequence(s).info(st)
+                assert info.computed_by.split(":")[1] in worker_pids, (info.computed_by, worker_pids)
+        assert (ws.reports_dir / f"{sid}.html").is_file()
+
+        # MLflow: one finished session run with config, quality table and report; one nested run per sequence
+        parents = mlf.search_runs([exp.experiment_id], filter_string=f"tags.session = '{sid}' and "
+                                  "tags.flow = 'process_session'")
+        assert len(parents) == 1 and parents[0].info.status == "FINISHED"
+        parent = parents[0]
+        files = {a.path for d in ("config", "quality", "reports") for a in mlf.list_artifacts(parent.info.run_id, d)}
+        assert {"config/config.yaml", "quality/summary.md", "quality/summary.json",
+                f"reports/{sid}.html"} <= files
+        assert any(k.startswith("quality/") for k in parent.data.metrics)
+        children = mlf.search_runs([exp.experiment_id],
+                                   filter_string=f"tags.mlflow.parentRunId = '{parent.info.run_id}'")
+        assert sorted(c.data.tags["sequence"] for c in children) == sorted(seqs)
+        for c in children:
+            assert c.info.status == "FINISHED"
+            assert c.data.tags["participant"] == f"p_{participant:03d}"
+            assert any(k.startswith(f"{stage}/") for k in c.data.metrics), c.data.metrics
+
+
+def test_status_reads_run_states_from_prefect_api(lab, integration):
+    p = _cli(lab, "status", str(lab.workspace))
+    assert p.returncode == 0, p.stderr
+    assert "process-session runs (Prefect API" in p.stdout
+    for sid in SESSIONS:
+        run = integration[sid]
+        assert run.name in p.stdout and sid in p.stdout
+    assert "Completed" in p.stdout
+
+
+def test_rerun_with_override_executes_only_changed_stages(lab, integration):
+    from deployments import prefect_api as api
+    from egopressure.io.store import Workspace
+
+    names = list(STAGES)
+    target = names[-1]  # the last stage: everything before it must come from the cache
+    override = harmless_override(target)
+    sid, participant = "lab-101", SESSIONS["lab-101"]
+    seqs = lab.sequences(participant)
+    ws = Workspace(lab.workspace)
+    before = {(s, st): ws.sequence(s).info(st).write_id for s in seqs for st in names}
+
+    p = _cli(lab, "rerun", sid, "-w", str(lab.workspace), "--set", override)
+    assert p.returncode == 0, p.stdout + p.stderr
+    reruns = api.flow_runs(tags=[f"session:{sid}", "rerun"], flow_name="rerun-session")
+    assert len(reruns) == 1 and reruns[0].state.name == "Completed"
+    child = api.child_flow_runs(reruns[0].id)
+    assert len(child) == 1 and child[0].state.name == "Completed"
+    states = {t.name: t.state for t in api.task_states(child[0].id)}
+    changed = set(names[names.index(target):])
+    for s in seqs:
+        for st in names:
+            assert states[f"{st}-{s}"] == ("Completed" if st in changed else "Cached"), (st, s, states)
+            assert (ws.sequence(s).info(st).write_id == before[(s, st)]) == (st not in changed)
+    assert "completed" in p.stdout
+    arts = {a.key: a.data for a in api.artifacts(reruns[0].id)}
+    assert override in arts[f"rerun-{sid}"] and f"Cached ({len(seqs) * (len(names) - len(changed))})" in \
+        arts[f"rerun-{sid}"]
+    assert p.stdout.count("cached") >= len(seqs) * (len(names) - len(changed))
+
+
+def test_backfill_reprocesses_every_session_within_limit(lab, integration):
+    from deployments import prefect_api as api
+    from deployments.service_flows import config_version
+    from egopressure.config import load_config
+
+    override = harmless_override(list(STAGES)[0])
+    p = _cli(lab, "backfill", "-w", str(lab.workspace), "--set", override, "--max-concurrent", "1",
+             *[a for sid in SESSIONS for a in ("--session", sid)], timeout=400)
+    assert p.returncode == 0, p.stdout + p.stderr
+    fills = api.flow_runs(flow_name="backfill")
+    assert len(fills) == 1 and fills[0].state.name == "Completed"
+    version = config_version(load_config(lab.config_path, [override]))[:12]
+    children = api.child_flow_runs(fills[0].id)
+    assert sorted(api.tag_value(c.tags, "session")[0] for c in children) == sorted(SESSIONS)
+    for c in children:
+        assert c.state.name == "Completed" and f"config:{version}" in c.tags and "backfill" in c.tags
+        # the first stage's config changed: every stage of every sequence ran again
+        assert {t.state for t in api.task_states(c.id)} == {"Completed"}
+    # --max-concurrent 1: the runs did not overlap
+    a, b = sorted(children, key=lambda c: c.start_time)
+    assert a.end_time <= b.start_time
