@@ -25,8 +25,8 @@ from egopressure.synth.scene import over_device
 
 SKIN_IR_ALBEDO = 0.6
 """IR albedo of skin."""
-SLEEVE_LENGTH_M = 0.22
-SLEEVE_RINGS = 14
+SLEEVE_LENGTH_M = 0.32
+SLEEVE_RINGS = 18
 
 
 @dataclass(frozen=True)
@@ -102,6 +102,10 @@ class SleeveBuilder:
         f += [(last + j, last + (j + 1) % L, cap) for j in range(L)]
         self.faces = np.array(f, dtype=np.int64)
         self.num_vertices = rings * L + 1
+        # The elbow is toward the participant (+y), lower than the head, and out to the hand's side.
+        lateral = 0.3 if model.side == "right" else -0.3
+        d = np.array([lateral, 0.85, -0.45])
+        self.elbow_dir = d / np.linalg.norm(d)
 
     def build(self, hand_vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Sleeve (vertices (S, 3), faces (Fs, 3), outward) for a posed hand (V, 3) world metres."""
@@ -111,8 +115,7 @@ class SleeveBuilder:
         n = vt[2]
         if (hand_vertices.mean(axis=0) - c) @ n > 0:
             n = -n  # point away from the hand (proximal)
-        elbow_dir = np.array([0.0, 0.55, -0.83])
-        target = n + 1.1 * elbow_dir
+        target = n + 1.5 * self.elbow_dir
         target /= np.linalg.norm(target)
         s = np.linspace(0.0, 1.0, self.rings)
         pts, centre = [], c - 0.003 * n

@@ -37,8 +37,7 @@ import torch
 from egopressure.hand.lbs import HandLayer
 from egopressure.hand.model import HandModel
 from egopressure.rig.pad import (
-    CELL_PITCH_M, GRID_COLS, GRID_ROWS, NOISE_FLOOR_KPA, PAD_HEIGHT_M, PAD_WIDTH_M, cell_centres, kpa_to_counts,
-    pad_xy_to_grid,
+    CELL_PITCH_M, GRID_COLS, GRID_ROWS, NOISE_FLOOR_KPA, cell_centres, kpa_to_counts, pad_xy_to_grid,
 )
 from egopressure.synth.motion import ANCHORS, TrajectorySample
 from egopressure.synth.raster import rasterize

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN, RigCalibration, rt_to_matrix
+from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN, RigCalibration
 from egopressure.synth.imaging import (
     SLEEVE_ALBEDO, SLEEVE_IR_ALBEDO, Background, MarkerState, MeshLayer, NoiseParams, hand_shadow_maps,
     render_color, render_depth_ir, scene_background,
@@ -161,8 +161,24 @@ def render_frame(ctx: RenderContext, job: FrameJob) -> dict[str, CameraFrame]:
     return out
 
 
-def ego_matrix(R: np.ndarray, T: np.ndarray) -> np.ndarray:
-    return rt_to_matrix(R, T)
+# -- process-pool entry points (this module imports neither torch nor the hand model) --------
+
+_WORKER_CTX: RenderContext | None = None
 
 
-__all__ = ["CameraFrame", "FrameJob", "RenderContext", "frame_rng", "mesh_layer", "render_frame"]
+def init_render_worker(ctx: RenderContext) -> None:
+    """Initializer of a rendering process: keep `ctx`, one OpenCV thread."""
+    global _WORKER_CTX
+    cv2.setNumThreads(1)
+    _WORKER_CTX = ctx
+
+
+def render_chunk(jobs: list[FrameJob]) -> list[dict[str, CameraFrame]]:
+    """Render consecutive frames in a worker initialised by `init_render_worker`."""
+    if _WORKER_CTX is None:
+        raise RuntimeError("render worker not initialised (init_render_worker)")
+    return [render_frame(_WORKER_CTX, j) for j in jobs]
+
+
+__all__ = ["CameraFrame", "FrameJob", "RenderContext", "frame_rng", "init_render_worker", "mesh_layer",
+           "render_chunk", "render_frame"]

@@ -60,6 +60,35 @@ SHADOW_EXTENT_M = (0.20, 0.14)
 SHADOW_CELL_M = 0.002
 
 
+_NOISE_BANKS: dict[tuple, np.ndarray] = {}
+_BANK_MARGIN = 48
+
+
+def _bank(kind: str, shape: tuple[int, ...]) -> np.ndarray:
+    """A fixed block of float32 noise (standard normal or uniform [0, 1)),
+    `_BANK_MARGIN` larger than `shape` in its first two axes (cached per process)."""
+    key = (kind, shape)
+    if key not in _NOISE_BANKS:
+        big = (shape[0] + _BANK_MARGIN, shape[1] + _BANK_MARGIN, *shape[2:])
+        g = np.random.default_rng([0xB4A7, len(kind), *shape])
+        _NOISE_BANKS[key] = (g.standard_normal(big, dtype=np.float32) if kind == "normal"
+                             else g.random(big, dtype=np.float32))
+        _NOISE_BANKS[key].setflags(write=False)
+    return _NOISE_BANKS[key]
+
+
+def sensor_noise(rng: np.random.Generator, kind: str, shape: tuple[int, ...]) -> np.ndarray:
+    """Per-frame noise of `shape` (read-only view): a window of a fixed noise
+    bank at an offset drawn from `rng` (flipped for normal noise). Cheap, and
+    deterministic in `rng` alone."""
+    bank = _bank(kind, shape)
+    dy, dx = (int(v) for v in rng.integers(0, _BANK_MARGIN, 2))
+    win = bank[dy:dy + shape[0], dx:dx + shape[1]]
+    if kind == "normal" and rng.random() < 0.5:
+        win = win[::-1, ::-1]
+    return win
+
+
 def _unit(v) -> np.ndarray:
     v = np.asarray(v, dtype=np.float64)
     return v / np.linalg.norm(v)
@@ -120,9 +149,7 @@ def scene_background(scene: PlanarScene, sensor: SensorModel, R: np.ndarray, T: 
     # Per hit rectangle (axis-aligned normals): Lambert terms and the normal's axis.
     fn = np.concatenate([hit.face_normal, np.zeros((1, 3))])
     lam = np.clip(LIGHT_DIRS @ fn.T, 0, None).astype(np.float32)[:, hit.face]  # (L, N)
-    axis = np.abs(fn).argmax(axis=1)[hit.face]
-    d_ax = np.take_along_axis(dirs, axis[:, None], axis=1)[:, 0]
-    cos_view = np.where(hit.face >= 0, np.abs(d_ax) / (sensor.ray_norm.reshape(-1)), 0.0).astype(np.float32)
+    cos_view = (np.abs(np.einsum("ij,ij->i", hit.normal, dirs)) / sensor.ray_norm.reshape(-1)).astype(np.float32)
     pz = np.nan_to_num(hit.point[:, 2], nan=-1.0)
     pad_level = (hit.normal[:, 2] < -0.5) & (pz > -1e-6) & (pz < DEVICE_THICKNESS_M + FRAME_THICKNESS_M + 1e-6)
     idx = np.flatnonzero(pad_level)
@@ -163,7 +190,7 @@ def rasterize_mesh(mesh: MeshLayer, sensor: SensorModel, R: np.ndarray, T: np.nd
     p = mesh.verts @ np.asarray(R).T + np.asarray(T)
     ideal, dist = sensor.project(p)
     return rasterize(sensor.ideal, ideal, dist, p[:, 2], mesh.faces, perspective=True, cull_backfaces=mesh.cull,
-                     plane_to_out=sensor.ideal_to_distorted)
+                     plane_to_out=sensor.ideal_to_distorted, sample_bounds=sensor.sample_bounds)
 
 
 @dataclass(frozen=True)
@@ -278,35 +305,58 @@ def render_color(sensor: SensorModel, R: np.ndarray, T: np.ndarray, bg: Backgrou
         _draw_led_housings(img, sensor, R, T, markers, frag, bg)
     if noise.blur_sigma_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), noise.blur_sigma_px)
-    img = img * 255.0
+    img = img * np.float32(255.0)
     if noise.color_noise > 0:
-        img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(1.6 * noise.color_noise)
-    bgr = np.clip(np.rint(img[..., ::-1]), 0, 255).astype(np.uint8)
-    return np.ascontiguousarray(bgr), mask.reshape(H, W)
+        img += sensor_noise(rng, "normal", img.shape) * np.float32(1.6 * noise.color_noise)
+    img += np.float32(0.5)  # round, then truncate
+    np.clip(img, 0, 255, out=img)
+    bgr = cv2.cvtColor(img.astype(np.uint8), cv2.COLOR_RGB2BGR)
+    return bgr, mask.reshape(H, W)
+
+
+_LED_CACHE: dict[tuple, list] = {}
+
+
+def _led_footprints(sensor: SensorModel, R, T, markers: MarkerState) -> list:
+    """Per visible LED housing: (y0, y1, x0, x1, coverage (h, w) float32, camera Z);
+    cached per (sensor, pose) (static cameras compute it once)."""
+    R, T = np.asarray(R), np.asarray(T)
+    key = (id(sensor), R.tobytes(), T.tobytes(), markers.positions.tobytes())
+    if key in _LED_CACHE:
+        return _LED_CACHE[key]
+    H, W = sensor.size
+    out = []
+    p = markers.positions @ R.T + T
+    front = p[:, 2] > 0.05
+    if front.any():
+        _, uv = sensor.project(p[front])
+        rad = LED_RADIUS_M * sensor.intr.fx / p[front, 2]
+        for (u, v), r, z in zip(uv, rad, p[front, 2]):
+            x0, x1 = int(np.floor(u - r - 1)), int(np.ceil(u + r + 1))
+            y0, y1 = int(np.floor(v - r - 1)), int(np.ceil(v + r + 1))
+            if x1 < 0 or y1 < 0 or x0 >= W or y0 >= H:
+                continue
+            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W - 1), min(y1, H - 1)
+            yy, xx = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+            cover = np.clip(r + 0.5 - np.hypot(xx - u, yy - v), 0, 1).astype(np.float32)
+            out.append((y0, y1 + 1, x0, x1 + 1, cover, float(z)))
+    if len(_LED_CACHE) > 64:
+        _LED_CACHE.pop(next(iter(_LED_CACHE)))
+    _LED_CACHE[key] = out
+    return out
 
 
 def _draw_led_housings(img: np.ndarray, sensor: SensorModel, R, T, markers: MarkerState, frag: Fragments | None,
                        bg: Background) -> None:
     """Small light-grey LED housings at the markers (colour images; unlit and
-    lit look alike: the colour camera's IR-cut filter hides the IR)."""
-    H, W = sensor.size
-    p = markers.positions @ np.asarray(R).T + np.asarray(T)
-    front = p[:, 2] > 0.05
-    if not front.any():
-        return
-    _, uv = sensor.project(p[front])
-    rad = LED_RADIUS_M * sensor.intr.fx / p[front, 2]
-    for (u, v), r, z in zip(uv, rad, p[front, 2]):
-        x0, x1 = int(np.floor(u - r - 1)), int(np.ceil(u + r + 1))
-        y0, y1 = int(np.floor(v - r - 1)), int(np.ceil(v + r + 1))
-        if x1 < 0 or y1 < 0 or x0 >= W or y0 >= H:
-            continue
-        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W - 1), min(y1, H - 1)
-        yy, xx = np.mgrid[y0:y1 + 1, x0:x1 + 1]
-        cover = np.clip(r + 0.5 - np.hypot(xx - u, yy - v), 0, 1)
+    lit look alike: the colour camera's IR-cut filter hides the IR). The hand
+    in front of a housing hides it."""
+    for y0, y1, x0, x1, cover, z in _led_footprints(sensor, R, T, markers):
+        c = cover
         if frag is not None:
-            cover = cover * (frag.depth[y0:y1 + 1, x0:x1 + 1] > z - 0.002)
-        img[y0:y1 + 1, x0:x1 + 1] = img[y0:y1 + 1, x0:x1 + 1] * (1 - cover[..., None]) + 0.78 * cover[..., None]
+            c = cover * (frag.depth[y0:y1, x0:x1] > z - 0.002)
+        win = img[y0:y1, x0:x1]
+        win += (np.float32(0.78) - win) * c[..., None]
 
 
 def render_depth_ir(sensor: SensorModel, R: np.ndarray, T: np.ndarray, bg: Background, mesh: MeshLayer | None,
@@ -341,13 +391,13 @@ def render_depth_ir(sensor: SensorModel, R: np.ndarray, T: np.ndarray, bg: Backg
     with np.errstate(divide="ignore", invalid="ignore"):
         ir = np.where(valid, IR_GAIN * ir_alb * cosv / np.maximum(rng_m, 0.05) ** 2, 0.0)
     if noise.ir_noise > 0:
-        ir = ir + rng.standard_normal(ir.shape, dtype=np.float32) * noise.ir_noise * (np.sqrt(np.maximum(ir, 0)) * 1.2 + 4.0)
+        ir = ir + sensor_noise(rng, "normal", ir.shape) * noise.ir_noise * (np.sqrt(np.maximum(ir, 0)) * 1.2 + 4.0)
     ir = np.clip(ir, 0, IR_SATURATION - 1)
     # Depth noise: depth-dependent, worse at oblique incidence.
     sigma_mm = (0.6 + 3.6 * zf * zf) / np.sqrt(np.maximum(cosv, 0.25))
     d_mm = zf * 1000.0
     if noise.depth_noise > 0:
-        d_mm = d_mm + rng.standard_normal(d_mm.shape, dtype=np.float32) * sigma_mm * noise.depth_noise
+        d_mm = d_mm + sensor_noise(rng, "normal", d_mm.shape) * sigma_mm * noise.depth_noise
     invalid = ~valid | (cosv < 0.1) | (ir < 25.0)
     if noise.depth_holes > 0:
         # Depth discontinuities: invalid or flying pixels (mixed returns).
@@ -356,15 +406,15 @@ def render_depth_ir(sensor: SensorModel, R: np.ndarray, T: np.ndarray, bg: Backg
         zmax = cv2.dilate(zz, k)
         zmin = cv2.erode(zz, k)
         edge = (zmax - zmin) > np.maximum(0.012, 0.03 * zz)
-        u = rng.random((H, W), dtype=np.float32)
+        u = sensor_noise(rng, "uniform", (H, W))
         p_inv, p_fly = 0.5 * noise.depth_holes, 0.25 * noise.depth_holes
         invalid |= edge & (u < p_inv)
         fly = edge & (u >= p_inv) & (u < p_inv + p_fly) & valid
         if fly.any():
-            w = rng.random(int(fly.sum()))
+            w = rng.random(int(fly.sum()), dtype=np.float32)
             hi = np.minimum(zmax[fly], 5.0)
             d_mm[fly] = 1000.0 * (zmin[fly] * (1 - w) + hi * w)
-        invalid |= rng.random((H, W), dtype=np.float32) < 0.0015 * noise.depth_holes
+        invalid |= sensor_noise(rng, "uniform", (H, W))[::-1] < 0.0015 * noise.depth_holes
     vis = np.zeros(0, bool)
     uv = np.zeros((0, 2))
     if markers is not None:

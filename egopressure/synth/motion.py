@@ -33,8 +33,7 @@ the hand's translation is solved from the contact constraint by
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
-from typing import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.interpolate import PchipInterpolator
@@ -231,7 +230,7 @@ def _gesture_library() -> dict[str, GestureSpec]:
                         _press_keys(index, pitch=38.0)))
         add(GestureSpec(f"pinch_thumb_down_{suffix}", "pinch thumb-down", "thumb_index", (0.0, 0.0), force,
                         _press_keys(pinch_open, pitch=10.0, roll=8.0, pose_end=pinch_closed)))
-        add(GestureSpec(f"press_palm_{suffix}", "press palm", "palm", (0.0, 0.02), force,
+        add(GestureSpec(f"press_palm_{suffix}", "press palm", "palm", (0.0, -0.012), force,
                         _press_keys(palm, pitch=-4.0)))
         add(GestureSpec(f"press_palm_and_fingers_{suffix}", "press palm-and-fingers", "middle_mcp", (0.0, -0.005),
                         force, _press_keys(flat, pitch=2.5)))

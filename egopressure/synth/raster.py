@@ -66,7 +66,7 @@ def empty_fragments(H: int, W: int) -> Fragments:
 def rasterize(samples: np.ndarray, tri_plane: np.ndarray, tri_out: np.ndarray, depth: np.ndarray,
               faces: np.ndarray, perspective: bool = True, margin: float = 0.35,
               cull_backfaces: bool | np.ndarray = False, plane_to_out=None, max_bbox_px: int = 1024,
-              max_splits: int = 6) -> Fragments:
+              max_splits: int = 6, sample_bounds: tuple[np.ndarray, np.ndarray] | None = None) -> Fragments:
     """Z-buffer rasterization of a triangle mesh at arbitrary sample positions.
 
     - `samples` (H, W, 2): position of each output pixel's sample in the plane
@@ -88,7 +88,13 @@ def rasterize(samples: np.ndarray, tri_plane: np.ndarray, tri_out: np.ndarray, d
       given, faces whose output bounding box exceeds `max_bbox_px` pixels are
       split (up to `max_splits` times, in the plane, exactly: barycentrics are
       composed back to the original face) so long slivers near the camera do
-      not enumerate huge boxes.
+      not enumerate huge boxes;
+    - `sample_bounds`: (lo (2,), hi (2,)), the plane-space bounding box of
+      `samples`. Faces outside it are culled; with `plane_to_out`, a face
+      reaching more than 10 % beyond it (where a lens model's distortion
+      polynomial is no longer meaningful, so `tri_out` cannot be trusted) is
+      treated as covering the whole image and split until its pieces are
+      either inside the trusted region or culled.
 
     Faces with a vertex at depth <= 0 (behind a perspective camera) are skipped.
     """
@@ -109,9 +115,29 @@ def rasterize(samples: np.ndarray, tri_plane: np.ndarray, tri_out: np.ndarray, d
     O = tri_out[faces]
     keep &= ~((O[..., 0].max(1) < -margin) | (O[..., 1].max(1) < -margin) | (O[..., 0].min(1) > W - 1 + margin)
               | (O[..., 1].min(1) > H - 1 + margin))
+    if sample_bounds is not None:
+        s_lo = np.asarray(sample_bounds[0], dtype=np.float64) - margin
+        s_hi = np.asarray(sample_bounds[1], dtype=np.float64) + margin
+        pad = 0.1 * (s_hi - s_lo)
+        t_lo, t_hi = s_lo - pad, s_hi + pad
+
+        def outside_samples(Pf):
+            return ((Pf.max(axis=1) < s_lo) | (Pf.min(axis=1) > s_hi)).any(axis=1)
+
+        def untrusted(Pf):
+            return ((Pf < t_lo) | (Pf > t_hi)).any(axis=(1, 2))
+
+        whole = np.array([[-margin, -margin], [W - 1 + margin, -margin], [-margin, H - 1 + margin]])
+        keep &= ~outside_samples(P)
     fid = np.flatnonzero(keep)
     P, O = P[fid], O[fid]
     B = np.broadcast_to(np.eye(3), (len(fid), 3, 3)).copy()  # corner barycentrics w.r.t. the original face
+    if sample_bounds is not None:
+        if plane_to_out is None:
+            raise ValueError("rasterize: sample_bounds needs plane_to_out (to split untrusted faces)")
+        bad = untrusted(P)
+        O = O.copy()
+        O[bad] = whole
     if plane_to_out is not None:
         for _ in range(max_splits):
             lo, hi = _clipped_box(O, margin, W, H)
@@ -135,8 +161,14 @@ def rasterize(samples: np.ndarray, tri_plane: np.ndarray, tri_out: np.ndarray, d
             B = np.concatenate([B[~big], nB])
             O = np.concatenate([O[~big], nO])
             fid = np.concatenate([fid[~big], nf])
-            inview = ~((O[..., 0].max(1) < -margin) | (O[..., 1].max(1) < -margin)
-                       | (O[..., 0].min(1) > W - 1 + margin) | (O[..., 1].min(1) > H - 1 + margin))
+            if sample_bounds is not None:
+                bad = untrusted(P)
+                O[bad] = whole
+                inview = ~outside_samples(P)
+            else:
+                inview = np.ones(len(P), bool)
+            inview &= ~((O[..., 0].max(1) < -margin) | (O[..., 1].max(1) < -margin)
+                        | (O[..., 0].min(1) > W - 1 + margin) | (O[..., 1].min(1) > H - 1 + margin))
             P, B, O, fid = P[inview], B[inview], O[inview], fid[inview]
     if len(fid) == 0:
         return empty_fragments(H, W)

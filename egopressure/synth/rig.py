@@ -14,10 +14,15 @@ the colour camera and is tilted ~6 degrees, as on the Azure Kinect).
 
 `SensorModel` precomputes, per sensor, the *sampling map*: the ideal
 (undistorted) pinhole coordinates of every pixel centre of the distorted image
-(the distorted pixel grid pushed through `undistort_pixels`, refined by Newton
-steps). The renderers evaluate the scene exactly at those sample positions, so
-colour, depth, IR and masks are all consistently distorted and a pixel of the
-written image is exactly the ray through its centre.
+(the distorted pixel grid pushed through OpenCV's `undistortPoints`, refined by
+Newton steps to ~1e-9 px). This is the map a `cv2.remap` from an ideal pinhole
+render would use; instead of rendering the ideal image and resampling it, the
+renderers evaluate the scene exactly at those sample positions (the
+rasterizer tests the ideal-plane triangles at them, the planar scene is
+ray-cast along them). Colour, depth, IR and masks are thus all consistently
+distorted, without the half-pixel blur and the depth mixing at silhouettes
+that interpolating an ideal render would add: a pixel of a written image, and
+of a ground-truth mask, is exactly the ray through its centre.
 """
 
 from __future__ import annotations
@@ -101,8 +106,10 @@ class SensorModel:
         u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
         target = np.stack([u, v], axis=-1).reshape(-1, 2)
         ideal = _undistort_pixels(target, intr)
-        # Newton refinement: make distort(ideal) == target to ~1e-9 px.
+        # Newton refinement where OpenCV's fixed-point iteration has not converged (strong distortion).
         for _ in range(3):
+            if _distort_residual(ideal, target, intr) < 1e-8:
+                break
             ideal = _newton_undistort_step(ideal, target, intr)
         ideal = ideal.reshape(H, W, 2)
         rays = np.stack([(ideal[..., 0] - intr.cx) / intr.fx, (ideal[..., 1] - intr.cy) / intr.fy,
@@ -115,6 +122,12 @@ class SensorModel:
     def size(self) -> tuple[int, int]:
         """(H, W) of the distorted image."""
         return self.intr.height, self.intr.width
+
+    @cached_property
+    def sample_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo (2,), hi (2,)): bounding box of `ideal`, ideal pixels."""
+        flat = self.ideal.reshape(-1, 2)
+        return flat.min(axis=0), flat.max(axis=0)
 
     @cached_property
     def ray_norm(self) -> np.ndarray:
@@ -135,10 +148,17 @@ class SensorModel:
 def _undistort_pixels(uv: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """Distorted pixels (N, 2) -> ideal pixels (N, 2) of the same K (OpenCV's
     iterative undistortion run to convergence)."""
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-12)
     out = cv2.undistortPoints(np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 1, 2), intr.K, intr.dist,
                               None, intr.K, criteria=crit)
     return out.reshape(-1, 2)
+
+
+def _distort_residual(ideal: np.ndarray, target: np.ndarray, intr: Intrinsics) -> float:
+    """max |distort(ideal) - target|, pixels."""
+    xd, yd = opencv_distort((ideal[:, 0] - intr.cx) / intr.fx, (ideal[:, 1] - intr.cy) / intr.fy, intr.dist)
+    return float(max(np.abs(intr.fx * xd + intr.cx - target[:, 0]).max(),
+                     np.abs(intr.fy * yd + intr.cy - target[:, 1]).max()))
 
 
 def _newton_undistort_step(ideal: np.ndarray, target: np.ndarray, intr: Intrinsics, h: float = 1e-4) -> np.ndarray:

@@ -58,6 +58,12 @@ _IR_ALBEDO = {M_NONE: 0.0, M_OVERLAY: 0.8, M_BEZEL: 0.3, M_FRAME: 0.15, M_DARK: 
 _OVERLAY_IR = {"white": 0.85, "green": 0.8, "dark_wood": 0.55, "light_wood": 0.7}
 CHROMA_GREEN = np.array([0.05, 0.40, 0.10])
 """Linear RGB albedo of the chroma-key cloth."""
+_ALBEDO_TABLE = np.zeros((len(MATERIAL_NAMES), 3), np.float32)
+_IR_TABLE = np.zeros(len(MATERIAL_NAMES), np.float32)
+for _m, _c in _ALBEDO.items():
+    _ALBEDO_TABLE[_m] = _c
+for _m, _a in _IR_ALBEDO.items():
+    _IR_TABLE[_m] = _a
 
 
 def over_device(xy: np.ndarray) -> np.ndarray:
@@ -246,15 +252,9 @@ class PlanarScene:
 
     def albedo(self, hit: SceneHit) -> tuple[np.ndarray, np.ndarray]:
         """Colour albedo (N, 3) float32 linear RGB and IR albedo (N,) float32 of the hits."""
-        N = len(hit.t)
-        rgb = np.zeros((N, 3), np.float32)
-        ir = np.zeros(N, np.float32)
         mat = hit.material
-        for m, c in _ALBEDO.items():
-            sel = mat == m
-            rgb[sel] = c
-        for m, a in _IR_ALBEDO.items():
-            ir[mat == m] = a
+        rgb = _ALBEDO_TABLE[mat]
+        ir = _IR_TABLE[mat]
         sel = np.flatnonzero(mat == M_OVERLAY)
         if len(sel):
             tex = self.overlay
@@ -265,14 +265,15 @@ class PlanarScene:
             ir[sel] = _OVERLAY_IR[self.texture]
         sel = np.flatnonzero(mat == M_CLOTH)
         if len(sel):
-            p, n = hit.point[sel], hit.normal[sel]
+            p, n = hit.point[sel].astype(np.float32), hit.normal[sel]
             # In-plane coordinates of each surface (table: x, y; walls: the two other axes).
-            a = np.where(np.abs(n[:, 0]) > 0.5, p[:, 1], p[:, 0])
-            b = np.where(np.abs(n[:, 2]) > 0.5, p[:, 1], p[:, 2])
+            side = np.abs(n[:, 0]) > 0.5
+            a = np.where(side, p[:, 1], p[:, 0])
+            b = np.where(np.abs(n[:, 2]) > 0.5, p[:, 1], p[:, 2]) + np.float32(0.37 * CLOTH_TILE_M) * side
             tex = self.cloth
             S = tex.shape[0]
-            u = np.mod(a / CLOTH_TILE_M, 1.0) * S
-            v = np.mod(b / CLOTH_TILE_M + 0.37 * (np.abs(n[:, 0]) > 0.5), 1.0) * S
+            k = np.float32(S / CLOTH_TILE_M)
+            u, v = a * k, b * k  # the texture wraps (BORDER_WRAP)
             f = _sample(tex[..., None], u, v, wrap=True)[:, 0]
             rgb[sel] = CHROMA_GREEN[None, :] * f[:, None]
             ir[sel] = _IR_ALBEDO[M_CLOTH] * f

@@ -14,6 +14,14 @@ Determinism: every random draw comes from a Generator seeded by the config's
 seed and the draw's identity (participant, sequence, camera, trigger), never
 by scheduling; no wall-clock time enters any file. The same config gives
 byte-identical output whatever the number of workers.
+
+Parallelism: `SimConfig.workers` spawned processes render chunks of trigger
+pulses (all eight cameras of a pulse in one task, so the hand's shadows and
+the head-mounted camera's background are computed once per pulse); they
+import only `egopressure.synth.frames` (no torch, no hand model) and build
+their sensor maps and the static cameras' backgrounds once. This process
+plans the sequences, encodes depth/IR through the writer and writes the
+ground truth while the workers render.
 """
 
 from __future__ import annotations
@@ -31,18 +39,19 @@ from pathlib import Path
 import numpy as np
 
 from egopressure.configbase import canonical_json
-from egopressure.io.raw import MarkerLog, RawSessionWriter, SequenceMeta
+from egopressure.io.raw import RawSessionWriter, SequenceMeta
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN, RigCalibration, rt_to_matrix
 from egopressure.rig.markers import default_marker_layout
 from egopressure.rig.timing import RigTiming
 from egopressure.synth.clocks import SequenceClock, make_sequence_clock
 from egopressure.synth.config import SimConfig
-from egopressure.synth.frames import CameraFrame, FrameJob, RenderContext, render_frame
+from egopressure.synth.frames import FrameJob, RenderContext, init_render_worker, render_chunk, render_frame
 from egopressure.synth.groundtruth import GT_FORMAT, groundtruth_dir, write_sequence_groundtruth
 from egopressure.synth.imaging import NoiseParams
-from egopressure.synth.motion import GestureSpec, Participant, gesture, head_trajectory, sample_head_motion, \
-    sample_participant, build_trajectory
+from egopressure.synth.motion import (
+    GestureSpec, Participant, build_trajectory, gesture, head_trajectory, sample_head_motion, sample_participant,
+)
 from egopressure.synth.rig import make_rig_calibration
 
 RIG_NAME = "egopressure-synthetic"
@@ -164,8 +173,7 @@ def plan_sequence(cfg: SimConfig, spec: SequenceSpec, part: _Participant, timing
     pad_kpa = np.stack([pressure_grid_kpa(v, rig.faces, stiff) for v in pad_hand.vertices])
     sensor = PadSensor(gain_noise=0.02 * cfg.pad_noise, floor_noise_prob=0.003 * cfg.pad_noise)
     prng = _rng(cfg, 5, spec.index)
-    counts = np.stack([sensor.read(k, prng) for k in pad_kpa]) if cfg.pad_noise > 0 else \
-        np.stack([sensor.read(k, prng) for k in pad_kpa])
+    counts = np.stack([sensor.read(k, prng) for k in pad_kpa])
     head = sample_head_motion(_rng(cfg, 6, spec.index), part.info.head_position, spec.n_frames)
     palm = hand.keypoints[:, [0, 9]].mean(axis=1)
     ego_R, ego_T = head_trajectory(head, t_frames, palm)
@@ -177,20 +185,17 @@ def plan_sequence(cfg: SimConfig, spec: SequenceSpec, part: _Participant, timing
 
 # -- the render pool -----------------------------------------------------------------
 
-_CTX: RenderContext | None = None
 
+def _pool_context():
+    """"spawn" (fresh workers that import only the renderer); "fork" when the
+    main module came from a file that does not exist (stdin), which spawned
+    workers would try and fail to re-import."""
+    import sys
 
-def _init_worker(ctx: RenderContext) -> None:
-    global _CTX
-    import cv2
-
-    cv2.setNumThreads(1)
-    _CTX = ctx
-
-
-def _render_chunk(jobs: list[FrameJob]) -> list[dict[str, CameraFrame]]:
-    assert _CTX is not None, "render worker not initialised"
-    return [render_frame(_CTX, j) for j in jobs]
+    main_file = getattr(sys.modules.get("__main__"), "__file__", None)
+    if main_file and not os.path.exists(main_file):
+        return mp.get_context("fork")
+    return mp.get_context("spawn")
 
 
 class _Renderer:
@@ -202,8 +207,9 @@ class _Renderer:
         self.pool = None
         self.window = max(2, 2 * workers)
         if workers > 1:
-            self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                            initializer=_init_worker, initargs=(ctx,))
+            # Spawned workers import only egopressure.synth.frames (no torch, no hand model).
+            self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context(),
+                                            initializer=init_render_worker, initargs=(ctx,))
 
     def map(self, jobs: list[FrameJob]):
         """Yield (job, frames) in the order of `jobs`."""
@@ -216,14 +222,14 @@ class _Renderer:
         pending: deque = deque()
         it = iter(chunks)
         for c in it:
-            pending.append((c, self.pool.submit(_render_chunk, c)))
+            pending.append((c, self.pool.submit(render_chunk, c)))
             if len(pending) >= self.window:
                 break
         while pending:
             c, fut = pending.popleft()
             nxt = next(it, None)
             if nxt is not None:
-                pending.append((nxt, self.pool.submit(_render_chunk, nxt)))
+                pending.append((nxt, self.pool.submit(render_chunk, nxt)))
             for j, fr in zip(c, fut.result()):
                 yield j, fr
 

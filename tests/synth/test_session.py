@@ -202,3 +202,17 @@ def test_masks_stay_hand_only_with_the_forearm(raw, tiny_session, gt_press):
         img = cv2.imread(str(raw.sequences[PRESS].cameras[t].path("color", r)))
         sleeve = ~mask & (img.max(axis=2) < 40)  # dark stocking pixels next to the hand
         assert sleeve.sum() > 20
+
+
+def test_pool_falls_back_to_fork_when_main_cannot_be_reimported(monkeypatch):
+    import sys
+    import types
+
+    from egopressure.synth.session import _pool_context
+
+    fake = types.ModuleType("__main__")
+    fake.__file__ = "/nonexistent/<stdin>"
+    monkeypatch.setitem(sys.modules, "__main__", fake)
+    assert _pool_context().get_start_method() == "fork"
+    fake.__file__ = __file__
+    assert _pool_context().get_start_method() == "spawn"
