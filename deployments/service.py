@@ -53,11 +53,16 @@ class ProcessRecord:
 
 
 def _start_ticks(pid: int) -> int | None:
+    """The kernel's start time of process `pid` (None: no such live process;
+    a zombie, ended but not yet reaped, counts as ended)."""
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
         return None
-    return int(stat[stat.rindex(")") + 2:].split()[19])  # fields after "(comm)"; starttime is field 22
+    fields = stat[stat.rindex(")") + 2:].split()  # after "(comm)": state is field 3, starttime field 22
+    if fields[0] in ("Z", "X"):
+        return None
+    return int(fields[19])
 
 
 def is_running(rec: ProcessRecord) -> bool:

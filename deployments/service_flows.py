@@ -49,6 +49,14 @@ def service_config() -> PipelineConfig:
     return load_config(path)
 
 
+def resolve_config(config: dict[str, Any] | None, overrides: list[str] | None) -> PipelineConfig:
+    """`config` (a deployment parameter; None: the service config) with
+    `overrides` on top."""
+    if config is None:
+        return load_config(os.environ.get(CONFIG_ENV) or None, list(overrides or []))
+    return load_config(None, list(overrides or []), base=config)
+
+
 def config_version(cfg: PipelineConfig) -> str:
     """A content hash of every stage section (runtime excluded): equal
     versions, equal stage configs."""
@@ -92,7 +100,7 @@ def rerun_session(session: str, workspace: str, overrides: list[str] | None = No
     logger = get_run_logger()
     session_dir = resolve_session(session, workspace)
     tag_current_flow_run(session_tags(session_dir) + ["rerun"])
-    cfg = load_config(base=config, overrides=list(overrides or []))
+    cfg = resolve_config(config, overrides)
     rows = run_process_session(session_dir, workspace, cfg)
     ran, cached = ran_and_cached(rows)
     sid = session_id_of(session_dir)
@@ -127,7 +135,7 @@ def backfill(workspace: str, overrides: list[str] | None = None, config: dict[st
     runs, at most `max_concurrent` at once. Each run is tagged `backfill` and
     `config:<version>`. Fails, after all runs finished, if any run failed."""
     logger = get_run_logger()
-    cfg = load_config(base=config, overrides=list(overrides or []))
+    cfg = resolve_config(config, overrides)
     version = config_version(cfg)[:12]
     cfg_json = cfg.model_dump(mode="json")
     queue = backfill_targets(workspace, sessions)

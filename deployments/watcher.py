@@ -22,6 +22,7 @@ subprocess.
 from __future__ import annotations
 
 import hashlib
+import os
 from pathlib import Path
 from typing import Any
 
@@ -31,8 +32,19 @@ from prefect.cache_policies import NO_CACHE
 
 from deployments import prefect_api as api
 from deployments.inbox import Candidate, Ledger, LedgerEntry, content_key, find_sessions
-from deployments.names import PROCESS_DEPLOYMENT
+from deployments.names import CONFIG_ENV, PROCESS_DEPLOYMENT
 from flows.monitoring import session_id_of, session_tags
+
+
+def service_config_dict() -> dict | None:
+    """The service config YAML named by `$EGOPRESSURE_CONFIG` as a mapping
+    (validated by the runs it is passed to), None if unset."""
+    path = os.environ.get(CONFIG_ENV)
+    if not path:
+        return None
+    import yaml
+
+    return yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
 
 
 def inbox_idempotency_key(workspace: str | Path, session_id: str, content: str) -> str:
@@ -83,11 +95,14 @@ def inbox_watcher(inbox: str, workspace: str, config: dict[str, Any] | None = No
                   deployment: str = PROCESS_DEPLOYMENT) -> list[dict]:
     """Start one `process-session` run per new, complete and stable session
     folder in `inbox` (see `deployments.inbox`); never the same session
-    content twice. `config` is passed to every run. Returns one row per
+    content twice. `config` (default: the service config) is passed to every
+    run. Returns one row per
     session folder looked at (started / waiting / already started)."""
     logger = get_run_logger()
     ledger = Ledger(workspace)
     rows: list[dict] = []
+    if config is None:
+        config = service_config_dict()
     with ledger.scan_lock() as mine:
         if not mine:
             logger.info("another watcher is scanning this workspace's inbox; nothing to do")

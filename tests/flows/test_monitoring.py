@@ -1,0 +1,85 @@
+"""What a run shows in the dashboards (flows/monitoring.py): tags, the quality
+table, the HTML report; plain functions, no server."""
+
+import json
+
+from egopressure.stages import STAGES
+from flows.monitoring import (QUALITY_STAGE, artifact_key, html_files_named_in, html_report, quality_markdown,
+                              quality_table, session_id_of, session_tags, table_stage)
+from tiny_session import write_tiny_session
+
+
+def _rows(stages, seqs=("s1", "s2"), failed=()):
+    rows = []
+    for seq in seqs:
+        for i, st in enumerate(stages):
+            bad = (seq, st) in failed
+            rows.append({"sequence": seq, "stage": st, "state": "Failed" if bad else "Completed",
+                         "status": "failed" if bad else "ran", "key": f"{seq}{st}".ljust(32, "0"),
+                         "metrics": {} if bad else {f"m{i}": 1.0 + i, "share": 0.5}, "error": "boom" if bad else "",
+                         "summary": {}})
+    return rows
+
+
+def test_session_tags_name_session_participants_and_sequences(tmp_path):
+    s = write_tiny_session(tmp_path / "s", sequences=("p_007_calibration_routine_right", "p_008_press_palm_low_left"))
+    assert session_tags(s) == ["participant:p_007", "participant:p_008", "sequence:p_007_calibration_routine_right",
+                               "sequence:p_008_press_palm_low_left", "session:tiny-0"]
+    assert session_id_of(s) == "tiny-0"
+
+
+def test_session_tags_survive_broken_metadata(tmp_path):
+    s = write_tiny_session(tmp_path / "folder")
+    (s / "p_001_press_palm_low_right" / "sequence.json").write_text("{broken")
+    tags = session_tags(s)
+    assert "sequence:p_001_press_palm_low_right" in tags and "participant:p_001" in tags  # from the other one
+    (s / "session.json").write_text("nope")
+    assert session_tags(s) == ["session:folder"]  # the folder name, and no crash
+
+
+def test_quality_table_uses_the_qa_stage_else_the_last_stage():
+    stages = list(STAGES)
+    assert table_stage(_rows(stages)) == stages[-1]
+    assert table_stage(_rows([*stages, QUALITY_STAGE, "export"])) == QUALITY_STAGE
+    stage, names, per_seq = quality_table(_rows(stages))
+    last = len(stages) - 1
+    assert stage == stages[-1] and names == [f"m{last}", "share"]
+    assert per_seq == {"s1": {f"m{last}": 1.0 + last, "share": 0.5}, "s2": {f"m{last}": 1.0 + last, "share": 0.5}}
+
+
+def test_quality_markdown_lists_every_sequence_with_its_status():
+    stages = list(STAGES)
+    md = quality_markdown("sess-1", _rows(stages, failed={("s2", stages[-1])}))
+    lines = md.splitlines()
+    assert lines[0] == "# Quality: session sess-1"
+    assert f"`{stages[-1]}`" in md
+    row1 = next(ln for ln in lines if ln.startswith("| s1 |"))
+    row2 = next(ln for ln in lines if ln.startswith("| s2 |"))
+    assert "| ran |" in row1 and "0.5" in row1
+    assert "| failed |" in row2 and "0.5" not in row2
+    assert quality_markdown("x", []) .endswith("No stage ran.\n")
+
+
+def test_html_report_is_self_contained_and_escaped():
+    rows = _rows(list(STAGES))
+    rows[0]["error"] = "<script>alert(1)</script>"
+    page = html_report("sess<1>", rows, {"flow run": "brave-fox"})
+    assert page.startswith("<!doctype html>") and page.rstrip().endswith("</html>")
+    assert "sess&lt;1&gt;" in page and "<script>" not in page and "brave-fox" in page
+    assert page.count("<tr>") == 1 + 2 + 1 + len(rows)  # quality header + 2 sequences + stage header + rows
+    assert "http" not in page  # no external resources
+
+
+def test_artifact_keys_are_valid_prefect_keys():
+    assert artifact_key("quality", "Lab_Session 01/β") == "quality-lab-session-01"
+    assert artifact_key("rerun", "--x--") == "rerun-x"
+
+
+def test_html_files_named_in_stage_summaries(tmp_path):
+    report = tmp_path / "qa.html"
+    report.write_text("<html></html>")
+    rows = _rows(list(STAGES))
+    rows[0]["summary"] = {"report": str(report), "other": str(tmp_path / "missing.html"), "n": 3}
+    rows[1]["summary"] = {"again": str(report)}
+    assert html_files_named_in(rows) == [report]
+    assert json.dumps(rows)  # rows stay JSON-able (they are the flow's result)
