@@ -332,6 +332,22 @@ def pytest_runtest_teardown(item, nextitem):
         _LAB.close()
 
 
+INTEGRATION_SESSIONS = {"lab-101": 101, "lab-102": 102}
+
+
+@pytest.fixture(scope="session")
+def integration(lab):
+    """Drop two sessions into the running service's inbox and wait until both
+    are processed (the integration run of test_services.py, whose flow runs
+    test_screenshots.py photographs). Returns {session id: flow run}."""
+    t0 = time.time()
+    for sid, p in INTEGRATION_SESSIONS.items():
+        lab.session(f"s{p}", p)
+    runs = {sid: lab.wait_session_runs(sid, timeout=300) for sid in INTEGRATION_SESSIONS}
+    lab.facts["integration_s"] = time.time() - t0
+    return {sid: r[0] for sid, r in runs.items()}
+
+
 @pytest.fixture(scope="session")
 def artifacts_dir() -> Path:
     """Where e2e tests keep what a person should look at (screenshots): out/e2e/

@@ -39,17 +39,20 @@ def chromium() -> Path:
 
 @pytest.fixture(scope="module")
 def browser(chromium, tmp_path_factory):
+    """A headless Chromium context on a fresh profile (Playwright's persistent
+    context: it takes the --user-data-dir)."""
     from playwright.sync_api import sync_playwright
 
     profile = tmp_path_factory.mktemp("chromium-profile")
     with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=str(chromium), headless=True, args=[
-            "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-            "--disable-component-update", "--disable-sync", f"--user-data-dir={profile}"])
+        ctx = pw.chromium.launch_persistent_context(
+            str(profile), executable_path=str(chromium), headless=True, viewport={"width": 1440, "height": 1000},
+            args=["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync"])
         try:
-            yield b
+            yield ctx
         finally:
-            b.close()
+            ctx.close()
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +65,7 @@ def shots(artifacts_dir) -> Path:
 def _shoot(browser, url: str, must_show: list[str], out: Path, timeout_s: float = 90) -> str:
     """Open `url`, wait until every string of `must_show` is on the page,
     screenshot it to `out`; returns the page's text."""
-    page = browser.new_page(viewport={"width": 1440, "height": 1000})
+    page = browser.new_page()
     try:
         page.goto(url, wait_until="domcontentloaded", timeout=timeout_s * 1000)
         for text in must_show:

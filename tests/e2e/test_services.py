@@ -23,20 +23,7 @@ from egopressure.stages import STAGES
 pytestmark = [pytest.mark.services, pytest.mark.slow]
 
 SESSIONS = {"lab-101": 101, "lab-102": 102}
-"""session id -> participant number of the integration sessions."""
-
-
-@pytest.fixture(scope="session")
-def integration(lab):
-    """Drop two sessions into the running service's inbox and wait until both
-    are processed; record what later tests need (flow run ids)."""
-    t0 = time.time()
-    for sid, p in SESSIONS.items():
-        lab.session(f"s{p}", p)
-    runs = {sid: lab.wait_session_runs(sid, timeout=300) for sid in SESSIONS}
-    lab.facts["integration_runs"] = {sid: r[0] for sid, r in runs.items()}
-    lab.facts["integration_s"] = time.time() - t0
-    return lab.facts["integration_runs"]
+"""session id -> participant number of the integration sessions (tests/e2e/conftest.py)."""
 
 
 def _cli(lab, *args, timeout=300) -> subprocess.CompletedProcess:
@@ -219,3 +206,42 @@ def test_backfill_reprocesses_every_session_within_limit(lab, integration):
     # --max-concurrent 1: the runs did not overlap
     a, b = sorted(children, key=lambda c: c.start_time)
     assert a.end_time <= b.start_time
+
+
+def test_prefect_yaml_deploys_to_a_work_pool(lab, tmp_path):
+    """`prefect --no-prompt deploy --all` with the repository's prefect.yaml
+    (its deployment and pool names changed, so the served deployments stay)."""
+    import yaml
+
+    from deployments import prefect_api as api
+
+    repo = Path(__file__).resolve().parents[2]
+    spec = yaml.safe_load((repo / "prefect.yaml").read_text())
+    for d in spec["deployments"]:
+        d["name"] = "yaml-check"
+        d["work_pool"]["name"] = "yaml-check-pool"
+    pf = tmp_path / "prefect.yaml"
+    pf.write_text(yaml.safe_dump(spec, sort_keys=False))
+    env = {**os.environ, **lab.env, "EGOPRESSURE_CODE_DIR": str(repo), "EGOPRESSURE_INBOX": str(lab.inbox),
+           "EGOPRESSURE_WORKSPACE": str(lab.workspace)}
+    prefect = str(Path(sys.executable).parent / "prefect")
+    p = subprocess.run([prefect, "work-pool", "create", "yaml-check-pool", "--type", "process"], env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stdout + p.stderr
+    p = subprocess.run([prefect, "--no-prompt", "deploy", "--all", "--prefect-file", str(pf)], cwd=repo, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    with api.client() as c:
+        deps = {f: c.read_deployment_by_name(f"{f}/yaml-check")
+                for f in ("inbox-watcher", "process-session", "rerun-session", "backfill")}
+        try:
+            for name, d in deps.items():
+                assert d.work_pool_name == "yaml-check-pool" and d.parameters["workspace"] == str(lab.workspace)
+                assert d.pull_steps[0]["prefect.deployments.steps.set_working_directory"]["directory"] == str(repo)
+            watcher = deps["inbox-watcher"]
+            assert watcher.parameters["inbox"] == str(lab.inbox)
+            assert watcher.schedules[0].schedule.interval.total_seconds() == 60
+            assert deps["process-session"].entrypoint == "deployments.service_flows.process_session_service"
+        finally:
+            for d in deps.values():
+                c.delete_deployment(d.id)  # no worker polls that pool: leave no schedule behind
