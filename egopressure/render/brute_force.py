@@ -21,8 +21,7 @@ from egopressure.render.rasterize import (
     Selection,
     _empty_selection,
     evaluate_fragments,
-    select_nearest,
-    selection_key,
+    pick_slots,
     setup_faces,
 )
 
@@ -55,9 +54,7 @@ def select_brute_force(setup: FaceSetup, settings: RasterSettings) -> Selection:
             col, row = (p % w)[:, None], (p // w)[:, None]
             in_box = (col >= box[:, 0]) & (col <= box[:, 1]) & (row >= box[:, 2]) & (row <= box[:, 3])
             val[0] = torch.where(in_box, val[0], torch.full_like(val[0], _PAD_EDGE))
-            min_edge = torch.minimum(torch.minimum(val[0], val[1]), val[2])
-            key = selection_key(val, min_edge, offset) if r > 0 else val[3]
-            face, inside = select_nearest(key, min_edge, cand[None, :], k, r)
+            face, inside = pick_slots(val, offset, cand[None, :], k, r)
             out.face[img * pixels + p] = face
             out.inside[img * pixels + p] = inside
     return out

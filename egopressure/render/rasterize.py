@@ -274,36 +274,38 @@ def _empty_selection(setup: FaceSetup, k: int, device) -> Selection:
                      torch.zeros((p, k), dtype=torch.bool, device=device))
 
 
-def selection_key(vals: Tensor, min_edge: Tensor, offset: Tensor) -> Tensor:
-    """The ordering key of (pixel, face) pairs, smaller = first.
+def pick_slots(val: Tensor, offset: Tensor, cand: Tensor, k: int, radius: float) -> tuple[Tensor, Tensor]:
+    """Pick the k slots of each pixel among its candidate faces.
 
     Faces that cover the pixel come first, nearest first (the plane's depth
     key at the pixel: -1 / depth for pinhole views, depth for the pad
-    camera). Then, in soft mode, the faces within the blur radius, nearest to
-    the pixel in the image first (by the distance beyond their edge lines, a
-    lower bound of the distance to the face): the faces that cover it most.
-    `offset` (larger than any depth key) keeps them behind the covering ones.
+    camera). Then, in soft mode (radius > 0), the faces within `radius`
+    pixels, nearest to the pixel in the image first (by the distance beyond
+    their edge lines, a lower bound of the distance to the face): the faces
+    that cover it most. `offset` (beyond any depth key) keeps them behind the
+    covering ones.
 
-    vals: (4, ...) the three edge distances and the plane key; min_edge: (...).
+    val: (4, ..., M) the three edge distances and the plane key of every
+    (pixel, candidate) pair (overwritten); offset, cand: (..., M)
+    broadcastable per-candidate offsets and ids. Returns face ids (..., k)
+    (-1 = empty) and inside flags (..., k).
     """
-    return torch.where(min_edge >= 0, vals[3], offset - min_edge)
-
-
-def select_nearest(key: Tensor, min_edge: Tensor, cand: Tensor, k: int, radius: float) -> tuple[Tensor, Tensor]:
-    """Pick the k nearest covering faces per pixel among candidates.
-
-    key, min_edge: (..., M) depth key and smallest edge distance (pixels) of
-    each candidate at the pixel; cand: (..., M) candidate ids (broadcast).
-    Returns face ids (..., k) (-1 = empty) and inside flags (..., k)."""
-    masked = torch.where(min_edge >= -radius, key, torch.full_like(key, math.inf))
-    m = masked.shape[-1]
-    if k == 1:
-        kv, ki = masked.min(dim=-1, keepdim=True)
+    min_edge = torch.minimum(val[0], val[1])
+    torch.minimum(min_edge, val[2], out=min_edge)
+    if radius > 0:
+        key = offset - min_edge
+        torch.where(min_edge >= 0, val[3], key, out=key)
     else:
-        kv, ki = masked.topk(min(k, m), dim=-1, largest=False, sorted=True)
-    hit = torch.isfinite(kv)
-    face = torch.where(hit, torch.gather(cand.expand_as(masked), -1, ki), torch.full_like(ki, -1))
-    inside = hit & (torch.gather(min_edge, -1, ki) >= 0)
+        key = val[3].masked_fill_(min_edge < 0, math.inf)
+    m = key.shape[-1]
+    if k == 1:
+        _, ki = key.min(dim=-1, keepdim=True)
+    else:
+        _, ki = key.topk(min(k, m), dim=-1, largest=False, sorted=True)
+    edge = torch.gather(min_edge, -1, ki)
+    hit = edge >= -radius  # padding candidates and faces beyond the radius fail
+    face = torch.where(hit, torch.gather(cand.expand_as(key), -1, ki), -1)
+    inside = edge >= 0
     if ki.shape[-1] < k:
         pad = k - ki.shape[-1]
         face = torch.nn.functional.pad(face, (0, pad), value=-1)
@@ -318,6 +320,7 @@ def select_tiled(setup: FaceSetup, settings: RasterSettings) -> Selection:
     device = setup.coef.device
     out = _empty_selection(setup, k, device)
     i_count, f_count = setup.num_images, setup.num_faces
+    n_pixels = i_count * h * w
     n_tx, n_ty = -(-w // t), -(-h // t)
     tiles_per_image = n_tx * n_ty
 
@@ -360,6 +363,8 @@ def select_tiled(setup: FaceSetup, settings: RasterSettings) -> Selection:
     tiles = tiles[o]
 
     # Fine pass, chunk by chunk of tiles with similar candidate counts.
+    face_out = torch.cat([out.face, out.face[:1]])
+    inside_out = torch.cat([out.inside, out.inside[:1]])
     arange_t = torch.arange(t, device=device)
     pad_face = setup.coef.shape[0] - 1
     for s, e in _chunks(cnt.tolist(), t * t, settings.max_pairs_per_chunk):
@@ -381,14 +386,14 @@ def select_tiled(setup: FaceSetup, settings: RasterSettings) -> Selection:
         ax[0] = _outside_box(ax[0], px[:, :, None], box[:, None, :, 0], box[:, None, :, 1])
         by[0] = _outside_box(by[0], py[:, :, None], box[:, None, :, 2], box[:, None, :, 3])
         val = ax[:, :, None, :, :] + by[:, :, :, None, :]  # (4, C, Ty, Tx, M)
-        min_edge = torch.minimum(torch.minimum(val[0], val[1]), val[2])
-        key = selection_key(val, min_edge, setup.key_offset[cand][:, None, None, :]) if r > 0 else val[3]
-        face, inside = select_nearest(key, min_edge, cand[:, None, None, :], k, r)  # (C, Ty, Tx, K)
-        in_image = (py < h)[:, :, None] & (px < w)[:, None, :]
-        pix = ((img[:, None] * h + py)[:, :, None] * w + px[:, None, :])[in_image]
-        out.face[pix] = face[in_image]
-        out.inside[pix] = inside[in_image]
-    return out
+        offset = setup.key_offset[cand][:, None, None, :]
+        face, inside = pick_slots(val, offset, cand[:, None, None, :], k, r)  # (C, Ty, Tx, K)
+        # Pixels of edge tiles beyond the image go to a spare last row.
+        pix = (img[:, None] * h + py)[:, :, None] * w + px[:, None, :]  # (C, Ty, Tx)
+        pix = torch.where((py < h)[:, :, None] & (px < w)[:, None, :], pix, n_pixels).reshape(-1)
+        face_out[pix] = face.reshape(-1, k)
+        inside_out[pix] = inside.reshape(-1, k)
+    return Selection(face_out[:n_pixels], inside_out[:n_pixels])
 
 
 def _outside_box(val: Tensor, pix: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
