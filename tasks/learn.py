@@ -1,0 +1,398 @@
+"""Prefect tasks of the learning flows: training, evaluation, dataset
+statistics, release export and import. Thin wrappers: the work is in
+`egopressure.learn` / `egopressure.io.release*`; here are cache keys, MLflow
+runs and logging.
+
+Cache keys are content keys. A trained model's key hashes the data (the
+stage keys of every sequence it reads: ingest, sync, tracking, shape and
+pose predictions), the experiment config and the code version of
+`egopressure.learn` (source hash: Prefect's TASK_SOURCE would not see the
+library). Training writes into `<workspace>/training/<key>/` and logs into
+one MLflow run tagged `train_key=<key>`:
+
+- metrics are buffered and sent when a checkpoint is written (and at the
+  end), so the run's history holds exactly the steps its latest checkpoint
+  covers; a killed training, started again, resumes from that checkpoint in
+  the *same* run and its history continues at the next step;
+- every checkpoint is logged as an artifact under `checkpoints/`; when the
+  local folder is gone, the latest one is downloaded from the run first;
+- at the end: the test metrics (`test/<name>` at the last step), the table
+  (`results/table.json`, `results/table.md`) and the resolved config.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from prefect import get_run_logger, task
+from prefect.cache_policies import CachePolicy
+
+from egopressure.configbase import canonical_json, content_hash
+from egopressure.pipeline import source_hash
+from tasks.tracking import MlflowProgress, MlflowTarget, create_run, end_run, mlflow_client
+
+LEARN_CODE = ("egopressure.learn", "egopressure.io.release_schema", "egopressure.render")
+"""Packages whose source is a trained model's code version."""
+
+
+def learn_code_version() -> str:
+    return content_hash("|".join(f"{m}:{source_hash(m)}" for m in LEARN_CODE))
+
+
+# -- inputs -----------------------------------------------------------------------------------------
+
+
+def load_sequences(workspace: str, sequences: list[str] | None, need_predictions: bool = False):
+    from egopressure.learn.datasets import annotated_sequences
+
+    return annotated_sequences(workspace, sequences, need_predictions)
+
+
+def experiment_config(experiment: dict):
+    from egopressure.learn.experiment import ExperimentConfig
+
+    return ExperimentConfig.model_validate(experiment)
+
+
+def training_key(workspace: str, sequences: list[str] | None, experiment: dict) -> str:
+    """The content key of a trained model (see the module docstring)."""
+    from egopressure.learn.datasets import dataset_key
+
+    cfg = experiment_config(experiment)
+    need = cfg.data.keypoints == "predicted" or cfg.data.mesh == "predicted"
+    seqs = load_sequences(workspace, sequences, need)
+    return cfg.key(dataset_key(seqs, cfg.data, cfg.split), learn_code_version())
+
+
+def training_dir(workspace: str, key: str) -> Path:
+    return Path(workspace) / "training" / key
+
+
+@dataclass
+class TrainCachePolicy(CachePolicy):
+    """Cache on the training key; a key whose training folder lost its
+    metrics.json is never a hit."""
+
+    kind: str = "train"
+
+    def compute_key(self, task_ctx, inputs: dict[str, Any], flow_parameters: dict[str, Any], **kwargs: Any) -> str:
+        key = training_key(inputs["workspace"], inputs.get("sequences"), inputs["experiment"])
+        if not (training_dir(inputs["workspace"], key) / "metrics.json").is_file():
+            return f"{self.kind}-{key}-{uuid.uuid4().hex}"  # not finished here: run (and resume) it
+        return f"{self.kind}-{key}"
+
+
+# -- MLflow ------------------------------------------------------------------------------------------
+
+
+class CheckpointedMlflowProgress(MlflowProgress):
+    """`MlflowProgress` that sends buffered metrics only when a checkpoint is
+    written (and on `flush()`), then logs the checkpoint as an artifact."""
+
+    def __init__(self, target: MlflowTarget | None, prefect_logger: Any = None):
+        super().__init__(target, prefect_logger, flush_every=10**9)
+
+    def artifact(self, path: str, kind: str = "") -> None:
+        if kind == "checkpoint":
+            self.flush()
+            super().artifact(path, "checkpoints")
+        else:
+            super().artifact(path, kind)
+
+
+def find_run(uri: str, experiment: str, tag: str, value: str):
+    """The newest run of `experiment` with tags.<tag> = value, or None."""
+    client = mlflow_client(uri)
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        return None
+    runs = client.search_runs([exp.experiment_id], filter_string=f"tags.{tag} = '{value}'",
+                              order_by=["attributes.start_time DESC"], max_results=1)
+    return runs[0] if runs else None
+
+
+def restore_checkpoints_from_mlflow(target: MlflowTarget, checkpoint_dir: Path) -> Path | None:
+    """Download the run's latest `checkpoints/step-*.pt` into `checkpoint_dir`
+    when the folder has none; returns the restored file or None."""
+    from egopressure.learn.models import latest_checkpoint
+
+    if latest_checkpoint(checkpoint_dir) is not None:
+        return None
+    client = mlflow_client(target.tracking_uri)
+    arts = [a.path for a in client.list_artifacts(target.run_id, "checkpoints") if a.path.endswith(".pt")]
+    if not arts:
+        return None
+    latest = sorted(arts)[-1]  # step-%09d.pt sorts by step
+    checkpoint_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=checkpoint_dir) as tmp:
+        local = Path(client.download_artifacts(target.run_id, latest, tmp))
+        dst = checkpoint_dir / local.name
+        os.replace(local, dst)
+    return dst
+
+
+def results_table(rows: list[dict], title: str) -> str:
+    """A markdown table of metric rows (percent for IoUs/accuracies, kPa for MAE)."""
+    cols = ["contact_iou", "volumetric_iou", "mae_kpa", "temporal_accuracy", "uv_contact_iou", "uv_volumetric_iou"]
+    head = ["model"] + [c for c in cols if any(c in r["metrics"] for r in rows)]
+    lines = [f"### {title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r["name"]]
+        for c in head[1:]:
+            v = r["metrics"].get(c)
+            cells.append("" if v is None else (f"{v:.2f}" if c == "mae_kpa" else f"{100 * v:.2f}"))
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("IoUs and temporal accuracy in %, MAE in kPa.")
+    return "\n".join(lines) + "\n"
+
+
+def _log_results(progress: MlflowProgress, name: str, metrics: dict, extra: dict) -> None:
+    with tempfile.TemporaryDirectory() as d:
+        table = {"rows": [{"name": name, "metrics": metrics}], **extra}
+        (Path(d) / "table.json").write_text(json.dumps(table, indent=2, sort_keys=True, default=float))
+        (Path(d) / "table.md").write_text(results_table(table["rows"], name))
+        progress.artifact(str(Path(d) / "table.json"), "results")
+        progress.artifact(str(Path(d) / "table.md"), "results")
+
+
+# -- tasks -------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrainManifest:
+    """What a training task returns (small: paths, keys, metrics)."""
+
+    key: str
+    run_id: str
+    tracking_uri: str
+    work_dir: str
+    checkpoint: str | None
+    test_metrics: dict[str, float]
+    data: dict = field(default_factory=dict)
+    resumed_from: str | None = None
+    steps: int = 0
+
+
+def _set_threads(n: int | None) -> None:
+    if n:
+        import torch
+
+        torch.set_num_threads(int(n))
+
+
+@task(name="train-model", cache_policy=TrainCachePolicy(), persist_result=True, retries=0)
+def train_model(workspace: str, sequences: list[str] | None, experiment: dict, tracking_uri: str,
+                mlflow_experiment: str = "egopressure-train", torch_threads: int | None = None,
+                run_name: str | None = None) -> TrainManifest:
+    """Train (or resume) one experiment (see the module docstring)."""
+    from egopressure.learn.experiment import run_training
+
+    logger = get_run_logger()
+    _set_threads(torch_threads)
+    cfg = experiment_config(experiment)
+    key = training_key(workspace, sequences, experiment)
+    work = training_dir(workspace, key)
+    work.mkdir(parents=True, exist_ok=True)
+    run = find_run(tracking_uri, mlflow_experiment, "train_key", key)
+    if run is not None:
+        target = MlflowTarget(tracking_uri, run.info.run_id)
+        mlflow_client(tracking_uri).update_run(run.info.run_id, status="RUNNING")
+        restored = restore_checkpoints_from_mlflow(target, work / "checkpoints")
+        logger.info(f"train {key[:12]}: continuing MLflow run {run.info.run_id}"
+                    + (f" (checkpoint {restored.name} restored from MLflow)" if restored else ""))
+    else:
+        art = (Path(workspace).resolve() / "mlartifacts").as_uri() if tracking_uri.startswith("sqlite:") else None
+        target = create_run(tracking_uri, mlflow_experiment, run_name or f"{cfg.model.name} {key[:8]}",
+                            tags={"train_key": key, "model": cfg.model.name, "flow": "train"},
+                            artifact_location=art)
+        MlflowProgress(target).params(cfg.model_dump(mode="json"))
+    progress = CheckpointedMlflowProgress(target, logger)
+    seqs = load_sequences(workspace, sequences, cfg.data.keypoints == "predicted" or cfg.data.mesh == "predicted")
+    try:
+        result = run_training(cfg, seqs, work, progress, resume=True)
+        progress.flush()
+        _log_results(progress, cfg.model.name, result.test_metrics, {"key": key, "data": result.data})
+        progress.artifact(result.files["experiment"], "config")
+        progress.artifact(result.files["metrics"], "results")
+        end_run(target, "FINISHED")
+    except BaseException:
+        progress.flush()  # what is logged stays; the run remains RUNNING/FAILED for the next attempt
+        end_run(target, "FAILED")
+        raise
+    return TrainManifest(key, target.run_id, tracking_uri, str(work),
+                         str(result.checkpoint) if result.checkpoint else None, result.test_metrics, result.data,
+                         str(result.fit.resumed_from) if result.fit.resumed_from else None, result.fit.step)
+
+
+def _file_digest(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def resolve_checkpoint(checkpoint: str) -> Path:
+    from egopressure.learn.models import latest_checkpoint
+
+    p = Path(checkpoint)
+    if p.is_dir():
+        found = latest_checkpoint(p) or latest_checkpoint(p / "checkpoints")
+        if found is None:
+            raise FileNotFoundError(f"{p}: no step checkpoints")
+        return found
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint {p}: no such file")
+    return p
+
+
+def evaluation_key(checkpoint: str, workspace: str, sequences: list[str] | None, experiment: dict) -> str:
+    from egopressure.learn.datasets import dataset_key
+
+    cfg = experiment_config(experiment)
+    seqs = load_sequences(workspace, sequences, cfg.data.keypoints == "predicted" or cfg.data.mesh == "predicted")
+    return content_hash(canonical_json({"checkpoint": _file_digest(resolve_checkpoint(checkpoint)),
+                                        "data": dataset_key(seqs, cfg.data, cfg.split),
+                                        "eval": cfg.eval.model_dump(mode="json"), "code": learn_code_version()}))
+
+
+@dataclass
+class EvalCachePolicy(CachePolicy):
+    """Cache on checkpoint content + data + evaluation config + code."""
+
+    kind: str = "evaluate"
+
+    def compute_key(self, task_ctx, inputs: dict[str, Any], flow_parameters: dict[str, Any], **kwargs: Any) -> str:
+        return f"{self.kind}-" + evaluation_key(inputs["checkpoint"], inputs["workspace"], inputs.get("sequences"),
+                                                 inputs["experiment"])
+
+
+@task(name="evaluate-model", cache_policy=EvalCachePolicy(), persist_result=True, retries=0)
+def evaluate_model(checkpoint: str, workspace: str, sequences: list[str] | None, experiment: dict,
+                   tracking_uri: str, mlflow_experiment: str = "egopressure-evaluate",
+                   torch_threads: int | None = None) -> dict:
+    """Evaluate a checkpoint on the test participants; one MLflow run with the metrics and the table."""
+    from egopressure.learn.experiment import run_evaluation
+
+    logger = get_run_logger()
+    _set_threads(torch_threads)
+    cfg = experiment_config(experiment)
+    path = resolve_checkpoint(checkpoint)
+    key = evaluation_key(checkpoint, workspace, sequences, experiment)
+    art = (Path(workspace).resolve() / "mlartifacts").as_uri() if tracking_uri.startswith("sqlite:") else None
+    target = create_run(tracking_uri, mlflow_experiment, f"evaluate {cfg.model.name} {path.name}",
+                        tags={"eval_key": key, "checkpoint": str(path), "model": cfg.model.name, "flow": "evaluate"},
+                        artifact_location=art)
+    progress = MlflowProgress(target, logger)
+    progress.params(cfg.model_dump(mode="json"))
+    seqs = load_sequences(workspace, sequences, cfg.data.keypoints == "predicted" or cfg.data.mesh == "predicted")
+    try:
+        metrics = run_evaluation(path, cfg, seqs, progress)
+        progress.flush()
+        _log_results(progress, cfg.model.name, metrics, {"key": key, "checkpoint": str(path)})
+        end_run(target, "FINISHED")
+    except BaseException:
+        progress.flush()
+        end_run(target, "FAILED")
+        raise
+    logger.info(f"evaluate {path.name}: " + ", ".join(f"{k}={v:.4f}" for k, v in metrics.items()))
+    return {"key": key, "run_id": target.run_id, "checkpoint": str(path), "metrics": metrics}
+
+
+@task(name="dataset-statistics", persist_result=False, retries=0)
+def dataset_statistics_task(workspace: str, sequences: list[str] | None, out_dir: str, tracking_uri: str,
+                            mlflow_experiment: str = "egopressure-statistics", cfg: dict | None = None) -> dict:
+    """The dataset statistics report (PNG plots + JSON summary), logged to MLflow."""
+    from egopressure.learn.statistics import StatisticsConfig, dataset_statistics
+
+    logger = get_run_logger()
+    seqs = load_sequences(workspace, sequences)
+    files, summary = dataset_statistics(seqs, out_dir, StatisticsConfig.model_validate(cfg or {}))
+    art = (Path(workspace).resolve() / "mlartifacts").as_uri() if tracking_uri.startswith("sqlite:") else None
+    target = create_run(tracking_uri, mlflow_experiment, "dataset statistics", tags={"flow": "statistics"},
+                        artifact_location=art)
+    progress = MlflowProgress(target, logger)
+    for k, v in summary.get("scalars", {}).items():
+        progress.metric(k, v)
+    for name, path in files.items():
+        progress.artifact(path, "statistics")
+    progress.flush()
+    end_run(target, "FINISHED")
+    return {"run_id": target.run_id, "files": files, "scalars": summary.get("scalars", {})}
+
+
+# -- release ----------------------------------------------------------------------------------------------
+
+
+def _export_refs(store):
+    from egopressure.pipeline import StageRef
+
+    def ref(stage):
+        return StageRef(store.sequence, stage, store.info(stage).key, str(store.stage_path(stage)))
+
+    return {s: ref(s) for s in ("ingest", "sync", "tracking", "shape")}, (ref("init") if store.has("init") else None)
+
+
+@dataclass
+class ExportCachePolicy(CachePolicy):
+    """Cache on the export stage key; a key the store does not hold is not a hit."""
+
+    kind: str = "export"
+
+    def compute_key(self, task_ctx, inputs: dict[str, Any], flow_parameters: dict[str, Any], **kwargs: Any) -> str:
+        from egopressure.io.release import STAGE, ExportConfig
+        from egopressure.io.store import SequenceStore
+
+        store = SequenceStore(inputs["store_root"], inputs["sequence"])
+        refs, init = _export_refs(store)
+        ups = list(refs.values()) + ([init] if init is not None else [])
+        key = STAGE.key(ups, ExportConfig.model_validate(inputs["cfg"]))
+        if not store.has(STAGE.name, key):
+            return f"{self.kind}-{key}-{uuid.uuid4().hex}"
+        return f"{self.kind}-{key}"
+
+
+@task(name="export", task_run_name="export-{sequence}", cache_policy=ExportCachePolicy(), persist_result=True,
+      retries=1)
+def export_sequence_task(store_root: str, sequence: str, cfg: dict, mlflow: MlflowTarget | None = None):
+    """The export stage of one sequence (reads ingest, sync, tracking, shape and init when present)."""
+    from egopressure.io.release import ExportConfig, run_export
+    from egopressure.io.store import SequenceStore
+
+    logger = get_run_logger()
+    store = SequenceStore(store_root, sequence)
+    refs, init = _export_refs(store)
+    progress = MlflowProgress(mlflow, logger)
+    res = run_export(store, refs["ingest"], refs["sync"], refs["tracking"], init, refs["shape"],
+                     ExportConfig.model_validate(cfg), progress.child("export"))
+    if res.computed:
+        for k, v in res.metrics.items():
+            progress.metric(f"export/{k}", v)
+    progress.flush()
+    logger.info(f"export {sequence}: {'computed' if res.computed else 'up to date'} -> {res.summary.get('release_root')}")
+    return res
+
+
+@task(name="import-release", task_run_name="import-{sequence}", persist_result=False, retries=0)
+def import_release_task(release_root: str, sequence: str, workspace: str, cfg: dict | None = None) -> dict:
+    """Import one release sequence into the workspace's store (content-keyed: unchanged files publish nothing)."""
+    from egopressure.io.release_import import ImportConfig, import_release_sequence
+    from egopressure.io.store import Workspace
+
+    res = import_release_sequence(release_root, sequence, Workspace(workspace), ImportConfig.model_validate(cfg or {}))
+    return {k: {"key": v.key, "computed": v.computed} for k, v in res.items()}
+
+
+__all__ = ["CheckpointedMlflowProgress", "EvalCachePolicy", "ExportCachePolicy", "TrainCachePolicy", "TrainManifest",
+           "dataset_statistics_task", "evaluate_model", "evaluation_key", "export_sequence_task", "find_run",
+           "import_release_task", "learn_code_version", "restore_checkpoints_from_mlflow", "results_table",
+           "train_model", "training_dir", "training_key"]
