@@ -3,14 +3,15 @@
 Rig keying (`rig_hand_box`), no detector needed: a colour pixel belongs to
 the hand when
 
-- its registered depth puts it above the pad: back-projected to the world
-  (the static camera's calibration), z < -`min_height_m` (the pad is z = 0,
-  the hand at z < 0) and inside the workspace box around the pad; and
+- a depth measurement above the pad lands on it: depth pixels are
+  back-projected to the world (the device's calibration), those at z <
+  -`min_height_m` (the pad is z = 0, the hand at z < 0) inside the workspace
+  box around the pad are projected into the colour image; and
 - it is not the chroma-key green of the surround (G dominates R and B); and
 - it is not the black forearm stocking (its red channel is dark: skin of
   every tone reflects red, the stocking does not).
 
-The depth support is grown by a few pixels (registered depth is sparse and
+The depth support is grown by a few pixels (the depth sensor is coarser and
 holed), the largest connected component is the hand, and its bounding box is
 returned. Returns None when no component reaches `min_area_px` (a view that
 does not see the hand).
@@ -66,25 +67,52 @@ def color_rays(calib: CameraCalibration) -> np.ndarray:
     return _RAYS[key]
 
 
-def keying_mask(bgr: np.ndarray, depth_m: np.ndarray, calib: CameraCalibration,
+def depth_support(depth_mm: np.ndarray, calib: CameraCalibration, params: KeyingParams = KeyingParams()
+                  ) -> np.ndarray:
+    """(H, W) bool colour pixels hit by a depth measurement above the pad.
+
+    `depth_mm` (Hd, Wd) uint16 in the depth sensor's frame (as recorded): only
+    the points above the pad and inside the workspace are moved to the colour
+    camera and projected (with distortion), so this costs a fraction of a
+    full depth -> colour registration."""
+    from egopressure.rig.registration import depth_pixel_rays
+
+    c, d = calib.color, calib.depth
+    if depth_mm.shape != (d.height, d.width):
+        raise ValueError(f"depth image is {depth_mm.shape}, depth intrinsics say {(d.height, d.width)}")
+    key = ("depth", calib.token, d)
+    if key not in _RAYS:
+        _RAYS[key] = depth_pixel_rays(d).astype(np.float32)
+    rays = _RAYS[key]
+    valid = depth_mm > 0
+    z = depth_mm[valid].astype(np.float32) / 1000.0
+    p_d = rays[valid] * z[:, None]
+    w2d = calib.world_to_depth()
+    d2w = np.linalg.inv(w2d).astype(np.float32)
+    pw = p_d @ d2w[:3, :3].T + d2w[:3, 3]
+    hx, hy, hz = params.workspace_m
+    keep = (pw[:, 2] < -params.min_height_m) & (pw[:, 2] > -hz) & (np.abs(pw[:, 0]) < hx) & (np.abs(pw[:, 1]) < hy)
+    out = np.zeros((c.height, c.width), np.uint8)
+    if keep.any():
+        pc = p_d[keep] @ calib.depth_to_color[:3, :3].T.astype(np.float32) + calib.depth_to_color[:3, 3]
+        pc = pc[pc[:, 2] > 1e-3].astype(np.float64)
+        if len(pc):
+            uv, _ = cv2.projectPoints(pc, np.zeros(3), np.zeros(3), c.K, c.dist)
+            uv = np.floor(uv.reshape(-1, 2) + 0.5).astype(np.int64)
+            ok = (uv[:, 0] >= 0) & (uv[:, 0] < c.width) & (uv[:, 1] >= 0) & (uv[:, 1] < c.height)
+            out[uv[ok, 1], uv[ok, 0]] = 1
+    # The depth sensor is coarser than the colour camera: close the gaps between splats.
+    k = 2 * params.grow_px + 1
+    return cv2.dilate(out, np.ones((k, k), np.uint8)) > 0
+
+
+def keying_mask(bgr: np.ndarray, depth_mm: np.ndarray, calib: CameraCalibration,
                 params: KeyingParams = KeyingParams()) -> np.ndarray:
     """(H, W) bool candidate hand pixels of one static colour view (module docstring).
 
-    `bgr` (H, W, 3) uint8, `depth_m` (H, W) float32 colour-camera z in metres
-    (0 = none, `SequenceFrames.depth_in_color`)."""
-    H, W = bgr.shape[:2]
-    if depth_m.shape != (H, W):
-        raise ValueError(f"depth_in_color is {depth_m.shape}, colour image is {(H, W)}")
-    rays = color_rays(calib)
-    z = depth_m.astype(np.float32)
-    pc = rays * z[..., None]
-    R, T = calib.R.astype(np.float32), calib.T.astype(np.float32)
-    pw = (pc - T) @ R  # R^T (p - T)
-    hx, hy, hz = params.workspace_m
-    above = (z > 0) & (pw[..., 2] < -params.min_height_m) & (pw[..., 2] > -hz) & (np.abs(pw[..., 0]) < hx) \
-        & (np.abs(pw[..., 1]) < hy)
-    k = 2 * params.grow_px + 1
-    support = cv2.dilate(above.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+    `bgr` (H, W, 3) uint8, `depth_mm` (Hd, Wd) uint16 in the depth sensor's
+    frame (`SequenceFrames.depth`)."""
+    support = depth_support(depth_mm, calib, params)
     b, g, r = (bgr[..., i].astype(np.int16) for i in range(3))
     green = (g - np.maximum(r, b)) > params.green_margin
     dark = r < params.dark_red
@@ -105,10 +133,10 @@ def box_of_mask(mask: np.ndarray, min_area_px: int = 1) -> np.ndarray | None:
     return np.array([x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5], np.float32)
 
 
-def rig_hand_box(bgr: np.ndarray, depth_m: np.ndarray, calib: CameraCalibration,
+def rig_hand_box(bgr: np.ndarray, depth_mm: np.ndarray, calib: CameraCalibration,
                  params: KeyingParams = KeyingParams()) -> np.ndarray | None:
     """The hand box of one static view by rig keying, or None (no hand seen)."""
-    m = keying_mask(bgr, depth_m, calib, params)
+    m = keying_mask(bgr, depth_mm, calib, params)
     m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
     return box_of_mask(m, params.min_area_px)
 

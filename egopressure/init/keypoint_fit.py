@@ -9,7 +9,8 @@ shape (10) is fixed or fitted once for the whole batch with an l2 prior.
     min  sum_t sum_k w_tk |MANO(betas, pose_t)_k + transl_t - X_tk|^2
          + prior_weight * |art_t - art_init_t|^2 + betas_weight * |betas|^2
 
-solved with L-BFGS over all frames at once (torch, float64, CPU). Frames
+solved with L-BFGS-B (scipy, gradients from the torch forward) over all
+frames at once (float64, CPU). Frames
 whose keypoints carry no weight keep their initialization.
 """
 
@@ -57,38 +58,47 @@ def fit_mano_to_keypoints(model: HandModel | HandLayer, keypoints: np.ndarray, w
     tr0 = np.asarray(init_transl, dtype=np.float64).reshape(T, 3)
     b0 = np.zeros(10) if betas is None else np.asarray(betas, dtype=np.float64).reshape(10)
     tk, tw = torch.as_tensor(kp), torch.as_tensor(w)
-    go = torch.tensor(fp0[:, :3], requires_grad=True)
-    art = torch.tensor(fp0[:, 3:], requires_grad=True)
-    tr = torch.tensor(tr0, requires_grad=True)
-    bt = torch.tensor(b0[None], requires_grad=fit_betas)
     art0 = torch.as_tensor(fp0[:, 3:])
-    params = [go, art, tr] + ([bt] if fit_betas else [])
-    opt = torch.optim.LBFGS(params, lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe",
-                            tolerance_grad=1e-10, tolerance_change=1e-12)
     norm = max(float(w.sum()), 1e-9)
+    n_b = 10 if fit_betas else 0
 
-    def closure():
-        opt.zero_grad()
+    def unpack(x: np.ndarray):
+        t = torch.as_tensor(x)
+        go, art, tr = t[:3 * T].view(T, 3), t[3 * T:48 * T].view(T, 45), t[48 * T:51 * T].view(T, 3)
+        bt = t[51 * T:].view(1, 10) if fit_betas else torch.as_tensor(b0[None])
+        return go, art, tr, bt
+
+    def loss_grad(x: np.ndarray) -> tuple[float, np.ndarray]:
+        xt = torch.tensor(x, requires_grad=True)
+        go, art, tr, bt = unpack(xt)  # views of xt: gradients flow to it
         out = layer(bt.expand(T, 10), torch.cat([go, art], 1), transl=tr)
         d2 = ((out.keypoints - tk) ** 2).sum(-1)
         loss = (tw * d2).sum() / norm + prior_weight * ((art - art0) ** 2).sum() / T
         if fit_betas:
             loss = loss + betas_weight * (bt ** 2).sum()
         loss.backward()
-        return loss
+        return float(loss), xt.grad.numpy().astype(np.float64)
 
+    x0 = np.concatenate([fp0[:, :3].ravel(), fp0[:, 3:].ravel(), tr0.ravel()] + ([b0] if fit_betas else []))
+    x = x0
     if norm > 1e-9:
-        opt.step(closure)
+        # scipy's L-BFGS-B with the torch gradient (torch.optim would import torch._dynamo: seconds).
+        from scipy.optimize import minimize
+
+        x = minimize(loss_grad, x0, jac=True, method="L-BFGS-B",
+                     options={"maxiter": int(iterations), "ftol": 1e-14, "gtol": 1e-10}).x
     with torch.no_grad():
+        go, art, tr, bt = unpack(x)
         out = layer(bt.expand(T, 10), torch.cat([go, art], 1), transl=tr)
         d2 = ((out.keypoints - tk) ** 2).sum(-1).numpy()
+    fp = torch.cat([go, art], 1).numpy().copy()
+    trn = tr.numpy().copy()
+    betas_out = bt.numpy()[0].copy()
     wsum = w.sum(1)
     resid = np.where(wsum > 0, np.sqrt((w * d2).sum(1) / np.maximum(wsum, 1e-12)), np.nan)
-    fp = torch.cat([go, art], 1).detach().numpy()
-    trn = tr.detach().numpy()
     keep = wsum <= 0
     fp[keep], trn[keep] = fp0[keep], tr0[keep]
-    return KeypointFit(fp, trn, bt.detach().numpy()[0], resid, out.keypoints.numpy())
+    return KeypointFit(fp, trn, betas_out, resid, out.keypoints.numpy())
 
 
 __all__ = ["KeypointFit", "fit_mano_to_keypoints"]

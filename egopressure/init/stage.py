@@ -184,7 +184,11 @@ class InitStageDef(StageDef):
         return self.for_config(config).run(store, upstream, config, compute)
 
 
-STAGE = InitStageDef("init", code=("egopressure.init",), version="1")
+INIT_CODE = ("egopressure.init.stage", "egopressure.init.sam", "egopressure.init.hamer", "egopressure.init.crops",
+             "egopressure.init.boxes", "egopressure.init.triangulation", "egopressure.init.keypoint_fit",
+             "egopressure.init.mediapipe", "egopressure.hand", "egopressure.io.frames", "egopressure.rig")
+"""The modules the stage runs (the training code is covered by the model files' sha256)."""
+STAGE = InitStageDef("init", code=INIT_CODE, version="1")
 """The init stage; its code version includes the default models' sha256."""
 
 
@@ -264,15 +268,16 @@ class Initializer:
         return self._models[side]
 
     # -- one view ---------------------------------------------------------------------
-    def box(self, bgr: np.ndarray, depth_m: np.ndarray | None, calib) -> np.ndarray | None:
+    def box(self, bgr: np.ndarray, depth_mm: np.ndarray | None, calib) -> np.ndarray | None:
+        """Hand box (4,) of one view: detector, else rig keying on the raw depth (Hd, Wd) uint16 mm."""
         from egopressure.init.boxes import rig_hand_box
 
         if self.detector is not None:
             b = self.detector(bgr)
-        elif depth_m is None:
+        elif depth_mm is None:
             return None
         else:
-            b = rig_hand_box(bgr, depth_m, calib, self.keying)
+            b = rig_hand_box(bgr, depth_mm, calib, self.keying)
         if b is None or max(b[2] - b[0], b[3] - b[1]) < self.cfg.min_box_px:
             return None
         return b
@@ -362,7 +367,7 @@ class Initializer:
                 bgr = frames.color(t, tok)
                 if bgr is None:
                     continue
-                depth = frames.depth_in_color(t, tok) if self.detector is None else None
+                depth = frames.depth(t, tok) if self.detector is None else None
                 b = self.box(bgr, depth, cam)
                 if b is None:
                     continue
@@ -416,7 +421,9 @@ class Initializer:
                         kp3_views[t, k] = tk.n_used
                 for i, v in enumerate(use):
                     scale = 0.03 * views[v].window.side / cfg.crop_scale
-                    agree = 1.0 / (1.0 + (np.nanmedian(res_k[i]) / max(scale, 1.0)) ** 2)
+                    r_i = res_k[i][np.isfinite(res_k[i])]
+                    med = float(np.median(r_i)) if len(r_i) else np.inf
+                    agree = 1.0 / (1.0 + (med / max(scale, 1.0)) ** 2)
                     view_conf[t, v] = float(views[v].mask_score) * agree
             elif len(use) == 1:
                 view_conf[t, use[0]] = float(views[use[0]].mask_score)
@@ -427,7 +434,7 @@ class Initializer:
 
         # Shape: one participant and hand per sequence -> the median over used views.
         ok_views = views_used & np.all(np.isfinite(view_betas), -1)
-        betas = np.median(view_betas[ok_views], axis=0) if ok_views.any() else np.zeros(10)
+        betas = np.median(view_betas[ok_views], axis=0).astype(np.float64) if ok_views.any() else np.zeros(10)
         if not np.all(np.isfinite(betas)):
             betas = np.zeros(10)
         j0 = model.rest_joints(betas)[0]
@@ -450,7 +457,8 @@ class Initializer:
         pose_pca = articulation_to_pca(full_pose[:, 3:], model.hands_components, cfg.pca_components)
         flags = np.where(n_used < 2, FLAG_FEW_VIEWS, 0).astype(np.uint8)
         with torch.no_grad():
-            kp_init = layer(torch.as_tensor(np.tile(betas, (T, 1))), torch.as_tensor(full_pose),
+            kp_init = layer(torch.as_tensor(np.tile(betas, (T, 1)), dtype=torch.float64),
+                            torch.as_tensor(full_pose, dtype=torch.float64),
                             transl=torch.as_tensor(np.nan_to_num(transl))).keypoints.numpy()
         kp_init[~np.isfinite(transl).all(1)] = np.nan
 

@@ -17,8 +17,8 @@ def test_keying_keeps_skin_above_the_pad_only():
     img[20:50, 30:60] = (90, 120, 200)  # skin
     img[50:70, 30:60] = (20, 20, 20)  # black stocking
     img[5:15, 5:15] = (230, 230, 230)  # white pad texture
-    depth = np.full((80, 100), 0.5, np.float32)  # the pad plane (camera 0.5 m above)
-    depth[20:70, 30:60] = 0.45  # hand and sleeve 5 cm above the pad
+    depth = np.full((80, 100), 500, np.uint16)  # the pad plane, mm (camera 0.5 m above; depth = colour sensor)
+    depth[20:70, 30:60] = 450  # hand and sleeve 5 cm above the pad
     m = keying_mask(img, depth, cam, KeyingParams(grow_px=0))
     assert m[20:50, 30:60].all()
     assert not m[50:70].any() and not m[5:15, 5:15].any() and not m[:, :25].any()

@@ -65,7 +65,7 @@ def blanked_sequence(tmp_path_factory):
     from sim_helpers import blank_camera, ingest_and_sync
 
     root = tmp_path_factory.mktemp("init_stage")
-    cfg = sim_preset("tiny", calibration=False, frames_per_sequence=12, color_scale=0.25, depth_scale=0.5,
+    cfg = sim_preset("tiny", calibration=False, color_scale=0.25, depth_scale=0.5,
                      forearm=True, workers=1)
     session = simulate_session(root / "session", cfg)
     seq = "p_001_index_press_high_right"
