@@ -6,7 +6,7 @@
 prefect server   http://127.0.0.1:4200       UI + API (/api), DB in <workspace>/services/prefect
 mlflow server    http://127.0.0.1:5000       sqlite DB + artifact store in <workspace>/services/mlflow
 dask scheduler   tcp://127.0.0.1:8786        dashboard http://127.0.0.1:8787/status   (--dask-workers 0: none)
-dask worker      --nworkers N --nthreads 1   --preload tasks.stages (flows use it via runtime.dask_address)
+dask worker      --nworkers N --nthreads 1   --preload deployments.preload (flows use it via runtime.dask_address)
 deployments      python -m deployments.serve  inbox watcher, process-session, rerun-session, backfill
 ```
 
@@ -233,7 +233,7 @@ def start(svc: Service, o: StartOptions) -> dict[str, str]:
             svc.wait_healthy(svc.records()[-1], lambda: _tcp_open(o.dask_port), 60)
             svc.spawn("dask-workers", [str(BIN / "dask"), "worker", sched, "--nworkers", str(o.dask_workers),
                                        "--nthreads", "1", "--host", HOST, "--no-dashboard",
-                                       "--preload", "tasks.stages"], client_env)  # imports paid once, at start
+                                       "--preload", "deployments.preload"], client_env)  # imports paid once, at start
             overrides.append(f"runtime.dask_address={sched}")
         svc.wait_healthy(prefect, lambda: _http_ok(f"{api}/health"), 180)
         svc.wait_healthy(mlflow, lambda: _http_ok(f"{urls['MLflow UI']}/health"), 180)

@@ -37,7 +37,7 @@ DEFAULTS: dict[str, Any] = {
     "processes": 1,
     "memory": "16GB",
     "walltime": "04:00:00",
-    "worker_extra_args": ["--preload", "tasks.stages"],
+    "worker_extra_args": ["--preload", "deployments.preload"],
 }
 """What a SLURMCluster gets unless the lab's YAML says otherwise."""
 

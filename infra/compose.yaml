@@ -109,7 +109,7 @@ services:
     <<: *app
     command: ["dask", "worker", "tcp://dask-scheduler:8786", "--nworkers", "${DASK_WORKER_PROCS:-2}", "--nthreads", "1",
               "--memory-limit", "${DASK_WORKER_MEMORY:-8GiB}", "--dashboard-address", ":8789",
-              "--preload", "tasks.stages"]
+              "--preload", "deployments.preload"]
     environment:
       <<: *client-env
     depends_on:

@@ -17,7 +17,7 @@ cluster:
   interface: ib0                  # network interface the workers reach the scheduler on
   local_directory: $TMPDIR        # node-local scratch for spilling
   log_directory: /shared/egopressure/slurm-logs
-  worker_extra_args: ["--preload", "tasks.stages", "--resources", "GPU=1"]
+  worker_extra_args: ["--preload", "deployments.preload", "--resources", "GPU=1"]
   scheduler_options:
     port: 8786                    # fixed, so lab.yaml's runtime.dask_address does not change
     dashboard_address: ":8787"

@@ -142,7 +142,7 @@ def test_slurm_cluster_job_script_without_submitting(tmp_path):
     for line in ("#SBATCH -p gpu", "#SBATCH -A egopressure", "#SBATCH --cpus-per-task=8", "#SBATCH -t 08:00:00",
                  "#SBATCH --gres=gpu:1", "module load cuda/12.4"):
         assert line in script
-    assert f"dask_worker {address}" in script and "--preload tasks.stages" in script
+    assert f"dask_worker {address}" in script and "--preload deployments.preload" in script
 
 
 def test_slurm_task_runner_points_prefect_at_a_slurm_cluster():

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import pytest
 
-from services import (Service, _spawn, start_dask_scheduler, start_dask_worker, start_mlflow_server,
-                      start_prefect_server, wait_workers)
+from services import (Service, _spawn, free_port, prefect_env, start_dask_scheduler, start_dask_worker,
+                      start_mlflow_server, start_prefect_server, wait_workers)
 
 E2E_DIR = Path(__file__).resolve().parent
 REPO = E2E_DIR.parent.parent
@@ -227,41 +227,59 @@ class Lab:
 
 
 def warm_workers(scheduler: str) -> None:
-    """Import the stage tasks on every worker once, so the first task of a test
-    does not pay for importing MLflow and the stages under load."""
+    """What `--preload deployments.preload` does for `make serve`'s workers:
+    import the stage tasks, MLflow and every stage module once, so the first
+    task of a test does not pay for them."""
     from distributed import Client
 
     with Client(scheduler, timeout=60) as c:
-        c.run(lambda: __import__("tasks.stages") and None)
+        c.run(lambda: __import__("deployments.preload") and None)
 
 
-def _start_all(root: Path, cache: Path) -> tuple[Service, Service, Service, Path | BaseException]:
-    """Prefect server, MLflow server and Dask scheduler in parallel threads,
-    and the simulated session (generated while the servers start)."""
-    out: dict[str, object] = {}
+def _start_all(root: Path, cache: Path) -> dict:
+    """In parallel threads: the Prefect server, the MLflow server, the Dask
+    scheduler with two warmed-up workers, and the simulated session. The
+    ports are chosen first, so the workers know the API URL before the
+    servers answer."""
+    prefect_port, mlflow_port = free_port(), free_port()
+    client_env = {**SERVER_ENV, **prefect_env(root / "prefect", prefect_port),
+                  "MLFLOW_TRACKING_URI": f"http://127.0.0.1:{mlflow_port}"}
+    out: dict[str, object] = {"env": client_env}
+
+    def dask():
+        scheduler = start_dask_scheduler(root)
+        out["scheduler"] = scheduler
+        workers = {f"w{i}": start_dask_worker(root, scheduler.url, f"w{i}", client_env) for i in range(2)}
+        out["workers"] = workers
+        wait_workers(scheduler.url, 2)
+        warm_workers(scheduler.url)
+        return workers
 
     def run(name, fn):
+        t0 = time.monotonic()
         try:
             out[name] = fn()
         except BaseException as exc:  # re-raised below, after every thread ended
             out[name] = exc
+        out[f"{name}_s"] = time.monotonic() - t0
 
-    jobs = {"prefect": lambda: start_prefect_server(root / "prefect", timeout=240),
-            "mlflow": lambda: start_mlflow_server(root / "mlflow", timeout=240),
-            "dask": lambda: start_dask_scheduler(root),
+    jobs = {"prefect": lambda: start_prefect_server(root / "prefect", port=prefect_port, timeout=240),
+            "mlflow": lambda: start_mlflow_server(root / "mlflow", port=mlflow_port, timeout=240),
+            "dask": dask,
             "sim": lambda: simulated_base(cache)}
     threads = [threading.Thread(target=run, args=item) for item in jobs.items()]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    errors = [v for k, v in out.items() if isinstance(v, BaseException) and k != "sim"]
+    errors = [out[k] for k in ("prefect", "mlflow", "dask") if isinstance(out[k], BaseException)]
     if errors:
-        for v in out.values():
+        services = [out.get(k) for k in ("prefect", "mlflow", "scheduler")] + list((out.get("workers") or {}).values())
+        for v in services:
             if isinstance(v, Service):
                 v.stop()
         raise errors[0]
-    return out["prefect"], out["mlflow"], out["dask"], out["sim"]
+    return out
 
 
 _LAB: Lab | None = None
@@ -281,26 +299,23 @@ def lab(tmp_path_factory) -> Lab:
     cache = Path(os.environ.get("EGOPRESSURE_TEST_CACHE", REPO / "out" / "e2e-cache"))
     cache.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    prefect, mlflow, scheduler, base = _start_all(root, cache)
-    timings = {"servers_and_simulation_s": time.monotonic() - t0}
-    env = {**SERVER_ENV, **prefect.env, **mlflow.env}
-    lab = Lab(root, prefect, mlflow, scheduler, {}, root / "inbox", root / "workspace", env, cache=cache,
-              base=base)
+    up = _start_all(root, cache)
+    timings = {f"{k}_s": up[f"{k}_s"] for k in ("prefect", "mlflow", "dask", "sim")}
+    env = up["env"]
+    lab = Lab(root, up["prefect"], up["mlflow"], up["scheduler"], up["workers"], root / "inbox", root / "workspace",
+              env, cache=cache, base=up["sim"])
     _LAB = lab
     try:
         os.environ.update(env)  # this process, and what it starts, talk to these servers
         with temporary_settings({PREFECT_API_URL: env["PREFECT_API_URL"], PREFECT_HOME: env["PREFECT_HOME"]}):
-            for i in range(2):
-                lab.workers[f"w{i}"] = start_dask_worker(root, scheduler.url, f"w{i}", env)
-            wait_workers(scheduler.url, 2)
-            warm_workers(scheduler.url)
-            timings["workers_s"] = time.monotonic() - t0 - sum(timings.values())
             lab.inbox.mkdir()
             lab.config_path = root / "lab.yaml"
-            lab.config_path.write_text(f"runtime:\n  dask_address: {scheduler.url}\n  torch_threads: 1\n"
+            lab.config_path.write_text(f"runtime:\n  dask_address: {lab.scheduler.url}\n  torch_threads: 1\n"
                                        "ingest:\n  workers: 1\n")
+            t1 = time.monotonic()
             lab.start_runner()
-            timings["runner_s"] = time.monotonic() - t0 - sum(timings.values())
+            timings["runner_s"] = time.monotonic() - t1
+            timings["total_s"] = time.monotonic() - t0
             lab.facts["startup"] = timings
             print(f"\nlab up: {', '.join(f'{k} {v:.0f}' for k, v in timings.items())}", flush=True)
             yield lab
@@ -345,6 +360,9 @@ def integration(lab):
         lab.session(f"s{p}", p)
     runs = {sid: lab.wait_session_runs(sid, timeout=300) for sid in INTEGRATION_SESSIONS}
     lab.facts["integration_s"] = time.time() - t0
+    # the undisturbed outputs of lab-102, before later tests re-run it with other configs
+    seqs = set(lab.sequences(INTEGRATION_SESSIONS["lab-102"]))
+    lab.facts["lab-102 outputs"] = {k: v for k, v in fingerprint_store(lab.workspace).items() if k[0] in seqs}
     return {sid: r[0] for sid, r in runs.items()}
 
 

@@ -84,16 +84,18 @@ def _run_and_kill_a_worker(lab, ws: Path, run) -> dict:
     return box
 
 
-def test_worker_killed_mid_sequence_retries_and_matches_undisturbed_run(lab, tmp_path, store_fingerprint):
+def test_worker_killed_mid_sequence_retries_and_matches_undisturbed_run(lab, integration, tmp_path,
+                                                                        store_fingerprint):
     from distributed import Client
 
+    from egopressure.io.store import Workspace
     from flows.process_session import run_process_session
 
-    session = lab.session("s201", 201, into=tmp_path)
+    # lab-102 again (identical bytes), into a fresh workspace; the undisturbed outputs are the integration run's
+    session = lab.session("s102-again", 102, into=tmp_path)
+    calm = lab.facts["lab-102 outputs"]
+    assert calm, "the integration run left no outputs to compare with"
     cfg = load_config(lab.config_path)
-    calm = run_process_session(session, tmp_path / "calm", cfg)
-    assert {r["status"] for r in calm} == {"ran"}
-
     box = _run_and_kill_a_worker(lab, tmp_path / "hit",
                                  lambda: run_process_session(session, tmp_path / "hit", cfg))
     assert "killed" in box, "no stage was writing while the run went: nothing was killed"
@@ -102,9 +104,7 @@ def test_worker_killed_mid_sequence_retries_and_matches_undisturbed_run(lab, tmp
     assert {r["status"] for r in rows} == {"ran"} and len(rows) == len(calm)
 
     # identical outputs: same stage keys, same datasets and attributes (provenance aside)
-    assert store_fingerprint(tmp_path / "hit") == store_fingerprint(tmp_path / "calm")
-    from egopressure.io.store import Workspace
-
+    assert store_fingerprint(tmp_path / "hit") == calm
     hit = Workspace(tmp_path / "hit")
     pids = {hit.sequence(s).info(st).computed_by.split(":")[1] for s in hit.sequences() for st in STAGES}
     assert str(box["killed"]) not in pids, "a stage output claims the killed process wrote it"

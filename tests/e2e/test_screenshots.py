@@ -90,7 +90,7 @@ def test_prefect_flow_run_page(lab, integration, browser, shots):
     out = shots / "prefect-flow-run.png"
     text = _shoot(browser, f"{lab.prefect.url}/runs/flow-run/{run.id}", [run.name, "Completed"], out)
     _assert_not_error(text, "the Prefect flow-run page")
-    assert "session:lab-101" in text  # the tags the run carries
+    assert "participant:p_101" in text and "inbox" in text  # tags the run carries (the UI folds the rest: "+2")
     assert out.stat().st_size > 20_000
 
 
