@@ -48,6 +48,32 @@ tracking:
   interpolation:
     enabled: true
     max_gap_frames: 30
+init:
+  backend: builtin
+  segmenter_encoder: null
+  segmenter_decoder: null
+  segmenter_input_size: null
+  regressor: null
+  regressor_outputs: {}
+  landmarks: null
+  detector: null
+  detector_min_score: 0.3
+  hand_model: null
+  crop_scale: 1.3
+  segment_in_crop: true
+  refine_box_from_mask: true
+  min_mask_score: 0.3
+  min_box_px: 12.0
+  triangulation_sigma_px: 4.0
+  max_residual_px: 15.0
+  keypoint_max_residual_px: 12.0
+  keypoint_refine: true
+  fit_iterations: 60
+  pca_components: 25
+  keying_min_height_m: 0.004
+  keying_green_margin: 18.0
+  keying_dark_red: 55.0
+  threads: 1
 runtime:
   dask_address: null
   n_workers: 2

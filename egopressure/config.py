@@ -23,6 +23,7 @@ import yaml
 from pydantic import Field, ValidationError
 
 from egopressure.configbase import ConfigBase, canonical_json, content_hash
+from egopressure.init.stage import InitConfig
 from egopressure.io.ingest import IngestConfig
 from egopressure.sync.config import SyncConfig
 from egopressure.tracking.config import TrackingConfig
@@ -66,6 +67,7 @@ class PipelineConfig(ConfigBase):
     ingest: IngestConfig = Field(default_factory=IngestConfig)
     sync: SyncConfig = Field(default_factory=SyncConfig)
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
+    init: InitConfig = Field(default_factory=InitConfig)
     runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)
 
     def section(self, name: str) -> ConfigBase:

@@ -42,6 +42,7 @@ STAGES: dict[str, StageEntry] = {
         StageEntry("sync", "egopressure.sync.stage:run_sync", "sync", ("ingest",), "egopressure.sync.stage:STAGE"),
         StageEntry("tracking", "egopressure.tracking.stage:run_tracking", "tracking", ("ingest", "sync"),
                    "egopressure.tracking.stage:STAGE"),
+        StageEntry("init", "egopressure.init.stage:run_init", "init", ("ingest", "sync"), "egopressure.init.stage:STAGE"),
     ]
 }
 

@@ -50,7 +50,7 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
     def section(stage: str) -> dict:
         return cfg.section(stage).model_dump(mode="json")
 
-    ingest, sync, tracking = opts(T.ingest), opts(T.sync), opts(T.tracking)
+    ingest, sync, tracking, init = opts(T.ingest), opts(T.sync), opts(T.tracking), opts(T.init)
     record = RunRecord()
     chains: dict[str, dict[str, Any]] = {}
     seq_runs = {}
@@ -65,6 +65,7 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
             f["sync"] = sync.submit(upstream={"ingest": f["ingest"]}, cfg=section("sync"), **common)
             f["tracking"] = tracking.submit(upstream={"ingest": f["ingest"], "sync": f["sync"]},
                                             cfg=section("tracking"), **common)
+            f["init"] = init.submit(upstream={"ingest": f["ingest"], "sync": f["sync"]}, cfg=section("init"), **common)
         chains[name] = f
 
     failed = []

@@ -118,3 +118,4 @@ def make_stage_task(name: str, retries: int = 1, timeout_seconds: float | None =
 ingest = make_stage_task("ingest")
 sync = make_stage_task("sync")
 tracking = make_stage_task("tracking")
+init = make_stage_task("init")

@@ -13,6 +13,7 @@ CHANGE = {
     "ingest": "ingest.gap_factor=1.6",
     "sync": "sync.pad_mode=linear",
     "tracking": "tracking.pose.max_reprojection_error_px=0.9",
+    "init": "init.min_box_px=11.0",
 }
 SEQS = ["p_001_calibration_routine_right", "p_001_index_press_high_right"]
 
