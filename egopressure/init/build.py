@@ -178,8 +178,8 @@ def train_init_net(views: list[TrainingView], settings: TrainSettings, seed: int
         opt.step()
         sched.step()
         if step % 25 == 0 or step == settings.steps - 1:
-            progress.metric("train/loss", float(loss), step)
-            progress.message(f"init models: step {step}/{settings.steps} loss {float(loss):.4f} "
+            progress.metric("train/loss", float(loss.detach()), step)
+            progress.message(f"init models: step {step}/{settings.steps} loss {float(loss.detach()):.4f} "
                              f"({time.perf_counter() - t0:.0f} s) " +
                              " ".join(f"{k}={float(v):.3f}" for k, v in losses.items()))
         progress.advance("train steps", step + 1, settings.steps)

@@ -77,7 +77,7 @@ def fit_mano_to_keypoints(model: HandModel | HandLayer, keypoints: np.ndarray, w
         if fit_betas:
             loss = loss + betas_weight * (bt ** 2).sum()
         loss.backward()
-        return float(loss), xt.grad.numpy().astype(np.float64)
+        return float(loss.detach()), xt.grad.numpy().astype(np.float64)
 
     x0 = np.concatenate([fp0[:, :3].ravel(), fp0[:, 3:].ravel(), tr0.ravel()] + ([b0] if fit_betas else []))
     x = x0

@@ -3,8 +3,13 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import pytest
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # sim_helpers (the importlib import mode adds no path)
 
 
 @pytest.fixture(scope="session")
@@ -27,3 +32,10 @@ def tiny_onnx(tiny_net, tmp_path_factory):
     from egopressure.init.nets import export_onnx
 
     return export_onnx(tiny_net, tmp_path_factory.mktemp("tiny_onnx"))
+
+
+@pytest.fixture(scope="session")
+def right_hand():
+    from egopressure.hand.synthetic import synthetic_hand
+
+    return synthetic_hand("right")
