@@ -13,6 +13,14 @@ The models the demo uses are versioned in the repository under `models/`
 (`BUILTIN_MODEL_DIR`); `egopressure models build` calls `build_models(out_dir,
 seed)` to reproduce them (the views are cached under `cache_dir`, so an
 interrupted build resumes).
+
+The committed models are `build_models(seed=0)` with the defaults below
+(2148 views, 900 steps of batch 12, width 0.5: ~42 min of training on the
+shared 2-core development machine). Their validation metrics are in the
+manifest; on held-out simulated sequences (benchmarks/init.py) the masks are
+close to the stage's target but the keypoint head is undertrained (root and
+fingertip errors of several cm): a longer build (more views and steps) is
+the lever, the interfaces and the stage do not change.
 """
 
 from __future__ import annotations
