@@ -61,6 +61,8 @@ class TaskState:
     """The state's name: Completed, Cached, Failed, ..."""
     tags: tuple[str, ...]
     run_count: int
+    seconds: float = 0.0
+    """Time spent running (Prefect's total_run_time)."""
 
 
 def task_states(flow_run_id: UUID | str) -> list[TaskState]:
@@ -69,7 +71,8 @@ def task_states(flow_run_id: UUID | str) -> list[TaskState]:
 
     with client() as c:
         runs = c.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[UUID(str(flow_run_id))])))
-    return sorted((TaskState(r.name, r.state.name if r.state else "?", tuple(sorted(r.tags or [])), r.run_count)
+    return sorted((TaskState(r.name, r.state.name if r.state else "?", tuple(sorted(r.tags or [])), r.run_count,
+                             r.total_run_time.total_seconds() if r.total_run_time else 0.0)
                    for r in runs), key=lambda t: t.name)
 
 

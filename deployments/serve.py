@@ -20,9 +20,8 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from egopressure.config import config_to_yaml, load_config
-
 from deployments.names import CONFIG_ENV, DEPLOYMENT
+from egopressure.config import config_to_yaml, load_config
 
 
 @dataclass
@@ -108,9 +107,13 @@ async def _serve(watch: list, work: list, limit: int) -> None:
         await scans.add_deployment(d)
     for d in work:
         await runs.add_deployment(d)
-    from prefect.flows import _display_serve_start_message
+    try:  # Prefect's own banner (a private helper: fall back to a plain one)
+        from prefect.flows import _display_serve_start_message
 
-    _display_serve_start_message(*watch, *work)
+        _display_serve_start_message(*watch, *work)
+    except ImportError:
+        names = ", ".join(f"{d.flow_name}/{d.name}" for d in (*watch, *work))
+        print(f"Your deployments are being served and polling for scheduled runs: {names}", flush=True)
     await asyncio.gather(scans.start(), runs.start())
 
 

@@ -56,6 +56,8 @@ def simulated_base(cache_root: Path) -> Path:
     final = cache_root / f"sim-{key}"
     if (final / "COMPLETE").is_file():
         return final
+    for old in cache_root.glob("sim-*"):  # sessions of an older simulator or config
+        shutil.rmtree(old, ignore_errors=True)
     tmp = cache_root / f".sim-{key}-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.rmtree(Path(str(tmp) + ".groundtruth"), ignore_errors=True)

@@ -150,18 +150,18 @@ def test_prefect_server_restart_while_watching_loses_and_repeats_nothing(lab):
 
 
 def test_corrupt_session_fails_clearly_and_touches_nothing_published(lab):
+    """lab-212 (processed by the restart test above) is delivered again with a
+    truncated colour frame, beside a good new session."""
     from deployments import prefect_api as api
 
-    good = lab.session("s221", 221)
-    runs = lab.wait_session_runs("lab-221", timeout=300)
-    assert runs[0].state.name == "Completed"
+    runs = lab.wait_session_runs("lab-212", timeout=300)
+    assert len(runs) == 1 and runs[0].state.name == "Completed"
     before = _published(lab.workspace)
-    assert any(seq.startswith("p_221_") for seq, _ in before)
+    assert any(seq.startswith("p_212_") for seq, _ in before)
 
-    # lab-221 delivered again, one colour frame truncated; and a good new session beside it
     staging = lab.root / "staging"
-    broken = lab.session("s221-redelivered", 221, into=staging)
-    seq = sorted(p for p in broken.iterdir() if p.name.startswith("p_221_"))[-1]
+    broken = lab.session("s212-redelivered", 212, into=staging)
+    seq = sorted(p for p in broken.iterdir() if p.name.startswith("p_212_"))[-1]
     jpg = sorted((seq / "cam-3" / "color").glob("*.jpg"))[2]
     data = jpg.read_bytes()
     jpg.unlink()  # a hard link to the simulated original: replace it, never write through it
@@ -170,22 +170,27 @@ def test_corrupt_session_fails_clearly_and_touches_nothing_published(lab):
     jpg = lab.inbox / broken.name / jpg.relative_to(broken)
     lab.session("s222", 222)
 
-    runs = lab.wait_session_runs("lab-221", n=2, timeout=300)
-    bad = [r for r in runs if "s221-redelivered" in str(r.parameters.get("session_dir", ""))]
-    assert len(bad) == 1
-    assert bad[0].state.name == "Failed"
+    def redelivered():
+        return [r for r in lab.session_runs("lab-212") if "s212-redelivered" in str(r.parameters.get("session_dir"))]
+
+    lab.wait_session_runs("lab-212", n=2, timeout=300)
+    bad = redelivered()
+    assert len(bad) == 1 and bad[0].state.name == "Failed", [(r.name, r.state.name) for r in bad]
     assert str(jpg) in bad[0].state.message and "truncated" in bad[0].state.message, bad[0].state.message
+    assert api.tag_value(bad[0].tags, "session") == ["lab-212"]
     assert lab.wait_session_runs("lab-222", timeout=300)[0].state.name == "Completed"
 
     after = _published(lab.workspace)
     assert {k: v for k, v in after.items() if k in before} == before, "a published stage file changed"
     assert not _tmp_files(lab.workspace / "store")
-    # the corrupt content is in the ledger: later scans do not start it again
-    time.sleep(2)
-    assert len([r for r in lab.session_runs("lab-221")
-                if "s221-redelivered" in str(r.parameters.get("session_dir", ""))]) == 1
-    assert good.is_dir()
-    assert api.tag_value(bad[0].tags, "session") == ["lab-221"]
+    # the corrupt content is in the ledger: a later scan does not start it again
+    done = bad[0].end_time
+    deadline = time.monotonic() + 120
+    while not [w for w in api.flow_runs(flow_name="inbox-watcher", limit=20, states=["COMPLETED"])
+               if w.start_time > done]:
+        assert time.monotonic() < deadline, "the watcher stopped scanning"
+        time.sleep(1)
+    assert len(redelivered()) == 1
 
 
 # -- full disk, unwritable store -----------------------------------------------------------

@@ -33,28 +33,62 @@ def _cli(lab, *args, timeout=300) -> subprocess.CompletedProcess:
     return p
 
 
-def harmless_override(stage: str) -> str:
-    """A config change of `stage` that keeps it valid: its first float field
-    (depth first through nested sections) times 1.01."""
+def _first_float(stage: str) -> tuple[str, float] | None:
+    """The dotted key and default of `stage`'s first float config field
+    (depth first through nested sections)."""
     from egopressure.configbase import ConfigBase
 
-    def first_float(model, prefix):
+    def walk(model, prefix):
         for name, f in model.model_fields.items():
             ann = f.annotation
             if ann is float:
                 return f"{prefix}{name}", float(f.default)
             if isinstance(ann, type) and issubclass(ann, ConfigBase):
-                hit = first_float(ann, f"{prefix}{name}.")
+                hit = walk(ann, f"{prefix}{name}.")
                 if hit:
                     return hit
         return None
 
     section = STAGES[stage].section
-    hit = first_float(PipelineConfig.model_fields[section].annotation, f"{section}.")
+    return walk(PipelineConfig.model_fields[section].annotation, f"{section}.")
+
+
+def harmless_override(stage: str, factor: float = 1.01) -> str:
+    """A config change of `stage` that keeps it valid: its first float field
+    times `factor`."""
+    hit = _first_float(stage)
     if hit is None:
         pytest.skip(f"stage {stage}: no float config field to change")
     key, default = hit
-    return f"{key}={default * 1.01!r}"
+    return f"{key}={default * factor!r}"
+
+
+def downstream(stage: str) -> set[str]:
+    """`stage` and every stage that depends on it, directly or not."""
+    out = {stage}
+    grew = True
+    while grew:
+        grew = False
+        for name, entry in STAGES.items():
+            if name not in out and any(u in out for u in entry.upstream):
+                out.add(name)
+                grew = True
+    return out
+
+
+def cheapest_stage(run_id) -> str:
+    """The stage whose re-run (it and what depends on it) took the least time
+    in the integration run, among those with a float config field: the
+    re-run and backfill tests change it, so they exercise the cache without
+    recomputing the expensive stages."""
+    from deployments import prefect_api as api
+
+    cost: dict[str, float] = {}
+    for t in api.task_states(run_id):
+        stage = t.name.split("-", 1)[0]
+        cost[stage] = cost.get(stage, 0.0) + t.seconds
+    candidates = [s for s in STAGES if _first_float(s) is not None]
+    return min(candidates, key=lambda s: (sum(cost.get(d, 0.0) for d in downstream(s)), -list(STAGES).index(s)))
 
 
 def test_inbox_sessions_processed_once_with_tags_tasks_and_mlflow(lab, integration):
@@ -159,7 +193,7 @@ def test_rerun_with_override_executes_only_changed_stages(lab, integration):
     from egopressure.io.store import Workspace
 
     names = list(STAGES)
-    target = names[-1]  # the last stage: everything before it must come from the cache
+    target = cheapest_stage(integration["lab-101"].id)
     override = harmless_override(target)
     sid, participant = "lab-101", SESSIONS["lab-101"]
     seqs = lab.sequences(participant)
@@ -173,7 +207,7 @@ def test_rerun_with_override_executes_only_changed_stages(lab, integration):
     child = api.child_flow_runs(reruns[0].id)
     assert len(child) == 1 and child[0].state.name == "Completed"
     states = {t.name: t.state for t in api.task_states(child[0].id)}
-    changed = set(names[names.index(target):])
+    changed = downstream(target)
     for s in seqs:
         for st in names:
             assert states[f"{st}-{s}"] == ("Completed" if st in changed else "Cached"), (st, s, states)
@@ -190,7 +224,8 @@ def test_backfill_reprocesses_every_session_within_limit(lab, integration):
     from deployments.service_flows import config_version
     from egopressure.config import load_config
 
-    override = harmless_override(list(STAGES)[0])
+    target = cheapest_stage(integration["lab-101"].id)
+    override = harmless_override(target, factor=1.02)  # a new config version (the re-run test used 1.01)
     p = _cli(lab, "backfill", "-w", str(lab.workspace), "--set", override, "--max-concurrent", "1",
              *[a for sid in SESSIONS for a in ("--session", sid)], timeout=400)
     assert p.returncode == 0, p.stdout + p.stderr
@@ -201,8 +236,9 @@ def test_backfill_reprocesses_every_session_within_limit(lab, integration):
     assert sorted(api.tag_value(c.tags, "session")[0] for c in children) == sorted(SESSIONS)
     for c in children:
         assert c.state.name == "Completed" and f"config:{version}" in c.tags and "backfill" in c.tags
-        # the first stage's config changed: every stage of every sequence ran again
-        assert {t.state for t in api.task_states(c.id)} == {"Completed"}
+        # the changed stage and its dependents ran again, everything upstream came from the cache
+        for t in api.task_states(c.id):
+            assert t.state == ("Completed" if t.name.split("-", 1)[0] in downstream(target) else "Cached"), t
     # --max-concurrent 1: the runs did not overlap
     a, b = sorted(children, key=lambda c: c.start_time)
     assert a.end_time <= b.start_time
