@@ -5,7 +5,7 @@
 Simulates (or reuses, `--session`) a session whose participants, pad texture
 instances and rig are not those of the built-in models' training views
 (SimConfig seed 11: 2 participants, right and left hand, press_fingers_high,
-12 frames each, the demo's 640 x 360 colour), runs ingest, a sync stand-in
+16 frames each, the demo's 640 x 360 colour), runs ingest, a sync stand-in
 built from the ground-truth timeline, and the init stage, then compares with
 the simulator's ground truth:
 
@@ -44,7 +44,7 @@ def heldout_session(path: Path) -> Path:
     if (path / "COMPLETE").is_file():
         return path
     cfg = SimConfig(seed=11, session_id="init-heldout", participants=2, hands=("right", "left"), calibration=False,
-                    gestures=("press_fingers_high",), frames_per_sequence=12, repetitions=1,
+                    gestures=("press_fingers_high",), frames_per_sequence=16, repetitions=1, marker_on_ms=150.0,
                     textures=("light_wood", "green"), workers=2)
     return simulate_session(path, cfg)
 
