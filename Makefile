@@ -39,5 +39,10 @@ serve: $(STAMP)
 stop:
 	@$(BIN)/python -m deployments.service stop
 
+# The MediaPipe hand-landmark backend: downloads the mediapipe wheel from PyPI
+# (build time only) and converts its tflite model to models/hand_landmark_full.onnx.
+models: $(STAMP)
+	$(BIN)/python scripts/build_mediapipe_onnx.py models
+
 clean:
 	rm -rf $(WORKSPACE) .pytest_cache

@@ -113,6 +113,27 @@ def _write_report(workspace: Path) -> Path | None:
     return write_report(workspace, workspace / "reports")
 
 
+models_app = typer.Typer(no_args_is_help=True, help="The init stage's built-in models.")
+
+
+@models_app.command("build")
+def models_build(out: Path = typer.Option(Path("models"), "--out", help="Where the ONNX files and manifest go."),
+                 seed: int = typer.Option(0, "--seed", help="Seed of the training views and the training."),
+                 cache: Path = typer.Option(Path(".cache/init-views"), "--cache",
+                                            help="Rendered training views (an interrupted build resumes)."),
+                 workers: int = typer.Option(2, "--workers", help="Render processes.")):
+    """Render training views with the simulator, train the built-in segmenter
+    and pose regressor, export them to ONNX and check parity (reproducible from the seed)."""
+    from egopressure.init.build import build_models
+
+    t0 = time.perf_counter()
+    with progress_bars() as bars:
+        manifest = build_models(out_dir=out, seed=seed, cache_dir=cache, workers=workers,
+                                progress=ConsoleProgress(bars))
+    console.print(f"built in {time.perf_counter() - t0:.0f} s: {manifest}")
+
+
 def register(app: typer.Typer) -> None:
     app.command("synth")(synth)
     app.command("demo")(demo)
+    app.add_typer(models_app, name="models")
