@@ -24,7 +24,7 @@ Cameras (`cameras.py`)
 Rasterization (`rasterize.py`, `brute_force.py`, `fragments.py`)
     RasterSettings(faces_per_pixel=1, blur_sigma=0.0, blur_eps=1e-4,
                    tile_size=8, cull_backfaces=False, znear=None,
-                   max_pairs_per_chunk=2**22, ...)
+                   max_pairs_per_chunk=2**20, ...)
         blur_sigma is in pixels^2; 0 rasterizes hard.
     MeshRasterizer(settings)(verts (B, V, 3), faces (F, 3), cameras) -> Fragments
         Tile-binned; cost follows covered pixels. Faces behind or crossing the

@@ -43,6 +43,7 @@ def select_brute_force(setup: FaceSetup, settings: RasterSettings) -> Selection:
         # Culled faces get the padding row, which covers nothing.
         ids = torch.arange(img * f_count, (img + 1) * f_count, device=device)
         cand = torch.where(setup.valid[img], ids, torch.full_like(ids, pad))
+        local = torch.arange(f_count, device=device)
         box = setup.bbox[cand]  # (F, 4)
         offset = setup.key_offset[cand][None, :]
         cf = torch.where(setup.valid[img][:, None, None], coef[img], setup.coef[pad]).permute(1, 2, 0)  # (4, 3, F)
@@ -54,7 +55,7 @@ def select_brute_force(setup: FaceSetup, settings: RasterSettings) -> Selection:
             col, row = (p % w)[:, None], (p // w)[:, None]
             in_box = (col >= box[:, 0]) & (col <= box[:, 1]) & (row >= box[:, 2]) & (row <= box[:, 3])
             val[0] = torch.where(in_box, val[0], torch.full_like(val[0], _PAD_EDGE))
-            face, inside = pick_slots(val, offset, cand[None, :], k, r)
+            face, inside = pick_slots(val, offset, local[None, :], k, r)
             out.face[img * pixels + p] = face
             out.inside[img * pixels + p] = inside
     return out

@@ -77,9 +77,9 @@ class RasterSettings:
     znear: float | None = None
     """Near plane, metres of depth; None takes the camera's (pinhole: 0.01 m,
     pad camera: -inf). Faces with a vertex nearer than it are culled."""
-    max_pairs_per_chunk: int = 1 << 22
+    max_pairs_per_chunk: int = 1 << 20
     """Memory bound of the fine pass: (pixel, candidate) pairs evaluated at
-    once (about 40 bytes each)."""
+    once (about 30 bytes each)."""
     degenerate_area: float = 1e-8
     """Faces with |twice the raster-space signed area| below this (pixels^2)
     are culled as degenerate."""
@@ -257,9 +257,9 @@ def _padding_coef(like: Tensor) -> Tensor:
 
 @dataclass(frozen=True)
 class Selection:
-    """The K nearest faces per pixel, before differentiable evaluation.
+    """The K slots of every pixel, before differentiable evaluation.
 
-    face: (I * H * W, K) long, index into the I * F setup faces, -1 = empty.
+    face: (I * H * W, K) long, face index into the mesh's F faces, -1 = empty.
     inside: (I * H * W, K) bool, the pixel centre is inside the face.
     """
 
@@ -267,9 +267,9 @@ class Selection:
     inside: Tensor
 
 
-def _empty_selection(setup: FaceSetup, k: int, device) -> Selection:
+def _empty_selection(setup: FaceSetup, k: int, device, spare_rows: int = 0) -> Selection:
     h, w = setup.image_size
-    p = setup.num_images * h * w
+    p = setup.num_images * h * w + spare_rows
     return Selection(torch.full((p, k), -1, dtype=torch.long, device=device),
                      torch.zeros((p, k), dtype=torch.bool, device=device))
 
@@ -318,16 +318,17 @@ def select_tiled(setup: FaceSetup, settings: RasterSettings) -> Selection:
     h, w = setup.image_size
     k, t, r = settings.faces_per_pixel, settings.tile_size, settings.blur_radius
     device = setup.coef.device
-    out = _empty_selection(setup, k, device)
     i_count, f_count = setup.num_images, setup.num_faces
     n_pixels = i_count * h * w
+    out = _empty_selection(setup, k, device, spare_rows=1)  # the last row takes pixels beyond the image
+    empty = Selection(out.face[:n_pixels], out.inside[:n_pixels])
     n_tx, n_ty = -(-w // t), -(-h // t)
     tiles_per_image = n_tx * n_ty
 
     # Coarse pass: (tile, face) pairs.
     used = setup.valid.reshape(-1).nonzero().squeeze(1)  # (U,) into I * F
     if used.numel() == 0:
-        return out
+        return empty
     j0, j1, i0, i1 = setup.bbox[used].unbind(-1)
     tj0, ti0 = j0 // t, i0 // t
     wt, ht = j1 // t - tj0 + 1, i1 // t - ti0 + 1
@@ -352,7 +353,7 @@ def select_tiled(setup: FaceSetup, settings: RasterSettings) -> Selection:
     face_of_pair, tj, ti = face_of_pair[reach], tj[reach], ti[reach]
     total = face_of_pair.numel()
     if total == 0:
-        return out
+        return empty
     tile_of_pair = ((face_of_pair // f_count) * n_ty + ti) * n_tx + tj
     tile_sorted, order = torch.sort(tile_of_pair, stable=True)
     face_sorted = face_of_pair[order]
@@ -363,8 +364,6 @@ def select_tiled(setup: FaceSetup, settings: RasterSettings) -> Selection:
     tiles = tiles[o]
 
     # Fine pass, chunk by chunk of tiles with similar candidate counts.
-    face_out = torch.cat([out.face, out.face[:1]])
-    inside_out = torch.cat([out.inside, out.inside[:1]])
     arange_t = torch.arange(t, device=device)
     pad_face = setup.coef.shape[0] - 1
     for s, e in _chunks(cnt.tolist(), t * t, settings.max_pairs_per_chunk):
@@ -387,13 +386,13 @@ def select_tiled(setup: FaceSetup, settings: RasterSettings) -> Selection:
         by[0] = _outside_box(by[0], py[:, :, None], box[:, None, :, 2], box[:, None, :, 3])
         val = ax[:, :, None, :, :] + by[:, :, :, None, :]  # (4, C, Ty, Tx, M)
         offset = setup.key_offset[cand][:, None, None, :]
-        face, inside = pick_slots(val, offset, cand[:, None, None, :], k, r)  # (C, Ty, Tx, K)
-        # Pixels of edge tiles beyond the image go to a spare last row.
+        face, inside = pick_slots(val, offset, (cand % f_count)[:, None, None, :], k, r)  # (C, Ty, Tx, K)
+        # Pixels of edge tiles beyond the image go to the spare last row.
         pix = (img[:, None] * h + py)[:, :, None] * w + px[:, None, :]  # (C, Ty, Tx)
         pix = torch.where((py < h)[:, :, None] & (px < w)[:, None, :], pix, n_pixels).reshape(-1)
-        face_out[pix] = face.reshape(-1, k)
-        inside_out[pix] = inside.reshape(-1, k)
-    return Selection(face_out[:n_pixels], inside_out[:n_pixels])
+        out.face[pix] = face.reshape(-1, k)
+        out.inside[pix] = inside.reshape(-1, k)
+    return empty
 
 
 def _outside_box(val: Tensor, pix: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
@@ -420,7 +419,7 @@ def _chunks(counts_desc: list[int], pixels_per_tile: int, max_pairs: int, ratio:
 
 
 def _face_records(setup: FaceSetup) -> Tensor:
-    """Differentiable per-face constants of the pixel evaluation, (I * F, 7, 3),
+    """Differentiable per-face constants of the pixel evaluation, (7, I * F, 3),
     per edge i (vertex i -> i + 1): start x, y; direction x, y; 1 / length^2;
     1 / (twice the signed area) (the same for the three); and the depth of
     vertex i (pinhole: 1 / depth)."""
@@ -433,7 +432,64 @@ def _face_records(setup: FaceSetup) -> Tensor:
     z = setup.face_z
     if setup.is_perspective:
         z = 1.0 / torch.where(valid, z, torch.ones_like(z))
-    return torch.stack([fx, fy, ex, ey, inv_len2, inv_area2, z], dim=-2).reshape(-1, 7, 3)
+    # Field-major so that each field of the gathered pairs is contiguous.
+    return torch.stack([fx, fy, ex, ey, inv_len2, inv_area2, z]).reshape(7, -1, 3)
+
+
+def _evaluate_pairs(rec: Tensor, x: Tensor, y: Tensor, inside: Tensor, perspective: bool
+                    ) -> tuple[Tensor, Tensor, Tensor]:
+    """Depth (Q,), barycentrics (Q, 3) and signed squared distance (Q,) of
+    (pixel, face) pairs from the faces' records (7, Q, 3) (`_face_records`)
+    and the pixel centres x, y (Q, 1)."""
+    vx, vy, ex, ey, inv_len2, inv_area2, zv = rec.unbind(0)  # (Q, 3) each
+    dx, dy = x - vx, y - vy  # the pixel relative to each edge's start (well conditioned)
+    # Screen-space barycentric of vertex i + 2 from edge i, rolled to vertex order.
+    w_screen = ((ex * dy - ey * dx) * inv_area2).roll(2, dims=-1)
+    # Squared distance to the boundary: nearest point on each edge segment.
+    t = ((dx * ex + dy * ey) * inv_len2).clamp(0.0, 1.0)
+    d2 = ((dx - t * ex).square() + (dy - t * ey).square()).amin(dim=-1)
+    dists = torch.where(inside, -d2, d2)
+    # Outside the face (soft mode) interpolate at the clamped point.
+    clipped = w_screen.clamp_min(0.0)
+    clipped = clipped / clipped.sum(-1, keepdim=True).clamp_min(1e-12)
+    w_screen = torch.where(inside[:, None], w_screen, clipped)
+    if perspective:
+        u = w_screen * zv  # zv holds 1 / depth
+        inv_z = u.sum(-1)
+        return 1.0 / inv_z, u / inv_z[:, None], dists
+    return (w_screen * zv).sum(-1), w_screen, dists
+
+
+class _PairEvaluation(torch.autograd.Function):
+    """`_evaluate_pairs` for the selected pairs without keeping its autograd
+    graph: the backward pass evaluates it again, `chunk` pairs at a time, so
+    memory stays O(chunk) instead of ~40 saved tensors per pair."""
+
+    @staticmethod
+    def forward(ctx, records, fq, x, y, inside, perspective, chunk):
+        ctx.save_for_backward(records, fq, x, y, inside)
+        ctx.perspective, ctx.chunk = perspective, chunk
+        with torch.no_grad():
+            return _evaluate_pairs(records.index_select(1, fq), x, y, inside, perspective)
+
+    @staticmethod
+    def backward(ctx, grad_z, grad_bary, grad_dists):
+        records, fq, x, y, inside = ctx.saved_tensors
+        grad_records = torch.zeros_like(records)
+        for s in range(0, fq.numel(), ctx.chunk):
+            sl = slice(s, s + ctx.chunk)
+            with torch.enable_grad():
+                rec = records.index_select(1, fq[sl]).detach().requires_grad_()
+                outs = _evaluate_pairs(rec, x[sl], y[sl], inside[sl], ctx.perspective)
+                grads = (grad_z[sl], grad_bary[sl], grad_dists[sl])
+                (g,) = torch.autograd.grad(outs, rec, grads, allow_unused=True)
+            if g is not None:
+                grad_records.index_add_(1, fq[sl], g)
+        return grad_records, None, None, None, None, None, None
+
+
+_RECOMPUTE_CHUNK = 1 << 18
+"""Pairs evaluated at once by the backward pass of `_PairEvaluation`."""
 
 
 def evaluate_fragments(setup: FaceSetup, selection: Selection, blur_sigma: float) -> Fragments:
@@ -445,44 +501,25 @@ def evaluate_fragments(setup: FaceSetup, selection: Selection, blur_sigma: float
     f_count = setup.num_faces
     flat = selection.face.reshape(-1)
     q = (flat >= 0).nonzero().squeeze(1)  # (Q,) into I * H * W * K
-    fq = flat[q]
     pixel = q // k
-    x = ((pixel % w).to(setup.face_xy.dtype) + 0.5)[:, None]
-    y = (((pixel // w) % h).to(setup.face_xy.dtype) + 0.5)[:, None]
+    fq = (pixel // (h * w)) * f_count + flat[q]  # into the I * F setup faces
+    dtype = setup.face_xy.dtype
+    x = ((pixel % w).to(dtype) + 0.5)[:, None]
+    y = (((pixel // w) % h).to(dtype) + 0.5)[:, None]
     inside = selection.inside.reshape(-1)[q]
-
-    vx, vy, ex, ey, inv_len2, inv_area2, zv = _face_records(setup)[fq].unbind(1)  # (Q, 3) each
-    dx, dy = x - vx, y - vy  # the pixel relative to each edge's start (well conditioned)
-    # Screen-space barycentric of vertex i + 2 from edge i, rolled to vertex order.
-    w_screen = ((ex * dy - ey * dx) * inv_area2).roll(2, dims=-1)
-
-    # Squared distance to the boundary: nearest point on each edge segment.
-    t = ((dx * ex + dy * ey) * inv_len2).clamp(0.0, 1.0)
-    d2 = ((dx - t * ex).square() + (dy - t * ey).square()).amin(dim=-1)
-    dists = torch.where(inside, -d2, d2)
-
-    # Outside the face (soft mode) interpolate at the clamped point.
-    clipped = w_screen.clamp_min(0.0)
-    clipped = clipped / clipped.sum(-1, keepdim=True).clamp_min(1e-12)
-    w_screen = torch.where(inside[:, None], w_screen, clipped)
-    if setup.is_perspective:
-        u = w_screen * zv  # zv holds 1 / depth
-        inv_z = u.sum(-1)
-        bary = u / inv_z[:, None]
-        z = 1.0 / inv_z
+    records = _face_records(setup)
+    if records.requires_grad:
+        z, bary, dists = _PairEvaluation.apply(records, fq, x, y, inside, setup.is_perspective, _RECOMPUTE_CHUNK)
     else:
-        bary = w_screen
-        z = (w_screen * zv).sum(-1)
+        z, bary, dists = _evaluate_pairs(records.index_select(1, fq), x, y, inside, setup.is_perspective)
 
     total = b * n * h * w * k
-    dense = lambda vals, shape: _scatter(total, q, vals).reshape(shape)  # noqa: E731
     shape = (b, n, h, w, k)
-    face_local = torch.where(selection.face >= 0, selection.face % max(f_count, 1), selection.face)
     return Fragments(
-        pix_to_face=face_local.reshape(shape),
-        zbuf=dense(z, shape),
-        bary_coords=dense(bary, (*shape, 3)),
-        dists=dense(dists, shape),
+        pix_to_face=selection.face.reshape(shape),
+        zbuf=_scatter(total, q, z).reshape(shape),
+        bary_coords=_scatter(total, q, bary).reshape(*shape, 3),
+        dists=_scatter(total, q, dists).reshape(shape),
         inside=selection.inside.reshape(shape),
         blur_sigma=float(blur_sigma),
         is_perspective=setup.is_perspective,
@@ -492,7 +529,7 @@ def evaluate_fragments(setup: FaceSetup, selection: Selection, blur_sigma: float
 def _scatter(total: int, index: Tensor, values: Tensor) -> Tensor:
     """Dense (total, *values.shape[1:]) filled with -1, `values` at `index`."""
     base = torch.full((total, *values.shape[1:]), -1.0, dtype=values.dtype, device=values.device)
-    return base.index_put((index,), values)
+    return base.index_put_((index,), values)
 
 
 # -- the module ---------------------------------------------------------------

@@ -59,25 +59,28 @@ def _check_edge(edge: str) -> str:
     return edge
 
 
-def edge_coverage(fragments: Fragments, sigma: float, edge: EdgeModel = "softras") -> tuple[Tensor, Tensor]:
+def edge_coverage(fragments: Fragments, sigma: float, edge: EdgeModel = "softras", *,
+                  need_coverage: bool = True) -> tuple[Tensor | None, Tensor]:
     """Coverage D and log(1 - D) per slot, both (B, N, H, W, K); D = 0 and
-    log(1 - D) = 0 for empty slots, log(1 - D) = -inf where D = 1."""
+    log(1 - D) = 0 for empty slots, log(1 - D) = -inf where D = 1. With
+    `need_coverage=False` only log(1 - D) is computed (D is None)."""
     valid, dists = fragments.valid, fragments.dists
-    zero = torch.zeros_like(dists)
+    zero = torch.zeros((), dtype=dists.dtype, device=dists.device)
     hit = fragments.inside & valid
     if sigma == 0:
-        return hit.to(dists.dtype), torch.where(hit, -math.inf, zero)
+        return (hit.to(dists.dtype) if need_coverage else None), torch.where(hit, -math.inf, zero)
     if _check_edge(edge) == "softras":
         # 1 - sigmoid(-d / s) = sigmoid(d / s): stable in log space.
-        return (torch.where(valid, torch.sigmoid(-dists / sigma), zero),
-                torch.where(valid, F.logsigmoid(dists / sigma), zero))
+        log_1m = torch.where(valid, F.logsigmoid(dists / sigma), zero)
+        return (torch.where(valid, torch.sigmoid(-dists / sigma), zero) if need_coverage else None), log_1m
     # "dibr": opaque inside; outside exp(-d / s). Clamp so the unused branch
     # of `where` stays finite (its gradient is multiplied by 0).
     x = dists.clamp_min(1e-12) / sigma
     outside = valid & ~fragments.inside
-    d = torch.where(hit, 1.0, torch.where(outside, torch.exp(-x), zero))
     log_1m = torch.where(hit, -math.inf, torch.where(outside, torch.log(-torch.expm1(-x)), zero))
-    return d, log_1m
+    if not need_coverage:
+        return None, log_1m
+    return torch.where(hit, 1.0, torch.where(outside, torch.exp(-x), zero)), log_1m
 
 
 def compositing_weights(fragments: Fragments, sigma: float, edge: EdgeModel = "dibr") -> tuple[Tensor, Tensor]:
@@ -119,7 +122,7 @@ class SoftSilhouetteShader:
         self.sigma, self.edge = sigma, _check_edge(edge)
 
     def __call__(self, fragments: Fragments, faces: Tensor | None = None, **_) -> Tensor:
-        _, log_1m = edge_coverage(fragments, _sigma(fragments, self.sigma), self.edge)
+        _, log_1m = edge_coverage(fragments, _sigma(fragments, self.sigma), self.edge, need_coverage=False)
         return 1 - torch.exp(log_1m.sum(-1))
 
 
