@@ -1,9 +1,9 @@
 """Differentiable rendering for the fitting stages, in pure torch (CPU and CUDA).
 
 Split like PyTorch3D: a rasterizer turns meshes and cameras into `Fragments`
-(per pixel: the K nearest faces, barycentrics, depth, signed edge distance),
-shaders turn fragments into images, and a `Renderer` runs one rasterization
-for several shaders. Units: world metres (origin at the pad centre, pad plane
+(per pixel: K faces, the covering ones nearest first, with barycentrics,
+depth and signed edge distance), shaders turn fragments into images, and a
+`Renderer` runs one rasterization for several shaders. Units: world metres (origin at the pad centre, pad plane
 z = 0, +z down through the pad, the hand at z < 0), depth in metres, image
 distances in pixels.
 
@@ -35,13 +35,18 @@ Rasterization (`rasterize.py`, `brute_force.py`, `fragments.py`)
         bary_coords (B, N, H, W, K, 3); -1 = empty slot.
 
 Shaders (`shaders.py`, `texture.py`): shader(fragments, faces, **inputs)
-    SoftSilhouetteShader(sigma=None)   alpha = 1 - prod_k(1 - sigmoid(-dists/sigma)), (B, N, H, W)
-    HardSilhouetteShader()             covered pixels, (B, N, H, W)
-    DepthShader(mode="hard"|"soft", background=0.0)            (B, N, H, W) metres
-    FeatureShader(features (B|1, V, C), mode="hard"|"soft")    (B, N, H, W, C)
+    SoftSilhouetteShader(sigma=None, edge="softras"|"dibr")       (B, N, H, W)
+        alpha = 1 - prod_k(1 - D_k); "softras": D = sigmoid(-dists / sigma);
+        "dibr": D = 1 on covered pixels, exp(-d^2 / sigma) around them.
+    HardSilhouetteShader()                                         (B, N, H, W)
+    DepthShader(mode="hard"|"soft", background=0.0)                (B, N, H, W) metres
+    FeatureShader(features (B|1, V, C), mode="hard"|"soft")        (B, N, H, W, C)
     TextureShader(uv (Nuv, 2), uv_faces (F, 3), texture (B|1, C, Ht, Wt))
         bilinear, differentiable w.r.t. texture and uv: the appearance texture
         (C = 3) and the 224 x 224 pressure UV map (C = 1), (B, N, H, W, C).
+    sigma defaults to the rasterizer's blur_sigma. "hard" = the z-buffer
+    (gradients through barycentrics); "soft" = front-to-back compositing with
+    the DIB-R edge (covered pixels keep their z-buffer value).
 
 Composition and depth culling (`renderer.py`, `obstacles.py`)
     Renderer(rasterizer, {"mask": ..., "depth": ...})(verts, faces, cameras,
@@ -55,7 +60,7 @@ Example, a pose-optimization step over B frames x 7 views::
     cams = PinholeCameras(K, R, T, (256, 256))             # K (B, 7, 3, 3) crops
     renderer = Renderer(
         MeshRasterizer(RasterSettings(faces_per_pixel=4, blur_sigma=0.5)),
-        {"mask": SoftSilhouetteShader(), "depth": DepthShader(),
+        {"mask": SoftSilhouetteShader(edge="dibr"), "depth": DepthShader(),
          "rgb": TextureShader(uv, uv_faces, texture)},
     )
     out = renderer(verts, faces, cams, obstacle_depth=d_o)  # out["mask"] (B, 7, 256, 256)

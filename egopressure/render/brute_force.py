@@ -27,7 +27,7 @@ from egopressure.render.rasterize import (
 
 
 def select_brute_force(setup: FaceSetup, settings: RasterSettings) -> Selection:
-    """The K nearest covering faces of every pixel, testing all faces."""
+    """The K slots of every pixel (see `pick_slots`), testing all faces."""
     h, w = setup.image_size
     k, r = settings.faces_per_pixel, settings.blur_radius
     device = setup.coef.device

@@ -10,18 +10,23 @@ from torch import Tensor
 
 @dataclass(frozen=True)
 class Fragments:
-    """Per pixel, the K nearest faces of B frames x N views.
+    """Per pixel, K faces of B frames x N views.
 
-    Slots are ordered by depth at the pixel (nearest first); empty slots have
-    `pix_to_face == -1` and -1 in every other field (mask with
-    `pix_to_face >= 0`; after depth culling empty slots can sit between
+    Slot order: first the faces that cover the pixel centre (`inside`),
+    nearest in depth first, so slot 0 is the z-buffer wherever the pixel is
+    covered; then (soft rasterization) the faces within the blur radius that
+    do not cover it, nearest to the pixel in the image first. Empty slots have
+    `pix_to_face == -1` and -1 in every other field; mask with
+    `pix_to_face >= 0` (after depth culling empty slots can sit between
     filled ones).
 
     Fields:
         pix_to_face: (B, N, H, W, K) long, face index into the (F, 3) faces of
             the mesh, -1 = empty.
         zbuf: (B, N, H, W, K) camera depth of the face at the pixel, metres
-            (camera z for pinhole views, -z_world for the pad camera).
+            (camera z for pinhole views, -z_world for the pad camera); for a
+            face that does not cover the pixel, the depth at its clamped
+            point (see bary_coords).
         bary_coords: (B, N, H, W, K, 3) barycentric weights of the face's
             vertices at the pixel, perspective-correct for pinhole views; for a
             pixel outside the face (soft mode) those of the clamped point

@@ -17,22 +17,30 @@ Algorithm (per frame b and view n, all of them batched together):
    face becomes four linear functions of the pixel position: its three edge
    distances (pixels, positive inside) and a depth key (smaller = nearer).
 2. Coarse pass (no autograd): every face box, grown by the blur radius, is
-   binned into the `tile_size` x `tile_size` screen tiles it overlaps; the
-   (tile, face) pairs are sorted by tile into candidate lists. Tiles are
-   grouped by candidate count into chunks of at most `max_pairs_per_chunk`
-   (pixel, candidate) pairs, which bounds memory.
+   binned into the `tile_size` x `tile_size` screen tiles it overlaps, less
+   the tiles that no pixel of the face's reach can touch (a linear function
+   peaks at a corner of the tile); the (tile, face) pairs are sorted by tile
+   into candidate lists. Tiles are grouped by candidate count into chunks of
+   at most `max_pairs_per_chunk` (pixel, candidate) pairs, which bounds
+   memory and the padding of the candidate lists.
 3. Fine pass (no autograd): per chunk, the four functions are evaluated for
    every (pixel, candidate) pair as separable sums (row term + column term,
-   one add per pair), and the K nearest candidates by depth among those that
-   cover the pixel or lie within the blur radius are kept (`topk`). The blur
-   test is conservative: a pixel beyond every edge line by less than the
-   radius is kept, so faces slightly beyond it near a sharp vertex can occupy
-   a slot (their coverage is below `blur_eps`).
+   one add per pair) and `topk` picks the K slots (`pick_slots`): first the
+   faces that cover the pixel centre, nearest in depth first (the z-buffer);
+   then, in soft mode, the faces within the blur radius, nearest to the pixel
+   in the image first (those that cover it most). The blur test is
+   conservative: a pixel beyond every edge line by less than the radius (and
+   inside the grown box) passes, so faces slightly beyond it near a sharp
+   vertex can take a slot (their coverage is below ~`blur_eps`).
 4. Evaluation (autograd): only the selected (pixel, face) pairs are evaluated
    again from the differentiable vertex positions: barycentrics,
    perspective-correct depth, and the signed squared distance to the face
-   boundary. The backward pass therefore costs O(covered pixels x K), not
-   O(pixels x faces).
+   boundary (`_PairEvaluation`, which evaluates them once more in chunks in
+   the backward pass instead of keeping ~40 intermediate tensors per pair).
+   Forward and backward cost O(covered pixels x K), not O(pixels x faces).
+
+Host syncs: the coarse pass reads a few sizes (pair count, chunk bounds) back
+from the device; nothing else leaves it.
 
 `egopressure.render.brute_force` runs the same selection over all pixels x
 faces; it is the reference for the tiles and the speed baseline.
@@ -62,7 +70,9 @@ class RasterSettings:
     """How to rasterize."""
 
     faces_per_pixel: int = 1
-    """K, the number of nearest faces kept per pixel (1 for a hard z-buffer)."""
+    """K, the number of faces kept per pixel: the covering ones nearest first,
+    then (soft mode) the blurred ones nearest to the pixel first; 1 for a
+    hard z-buffer."""
     blur_sigma: float = 0.0
     """Width of the soft edge, pixels^2: coverage is sigmoid(-dists / sigma).
     0 rasterizes hard (only faces that cover the pixel centre)."""

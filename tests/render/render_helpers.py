@@ -60,3 +60,13 @@ def raycast_depth(mesh, cameras: PinholeCameras) -> tuple[np.ndarray, np.ndarray
 def mesh_tensors(mesh, dtype=torch.float64):
     return (torch.tensor(np.asarray(mesh.vertices), dtype=dtype)[None],
             torch.tensor(np.asarray(mesh.faces), dtype=torch.long))
+
+
+def bumpy_sphere(seed=0, subdivisions=2):
+    """A closed mesh without coplanar neighbours (so depth ties are rare)."""
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions, radius=0.05)
+    rng = np.random.default_rng(seed)
+    m.vertices = m.vertices * (1 + 0.15 * rng.uniform(-1, 1, size=(len(m.vertices), 1))) + [0, 0.01, -0.05]
+    return m

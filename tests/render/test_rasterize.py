@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from render_helpers import mesh_tensors, raycast_depth, seven_views
+from render_helpers import bumpy_sphere, mesh_tensors, raycast_depth, seven_views
 
 from egopressure.render import (
     BruteForceMeshRasterizer,
@@ -97,58 +97,8 @@ def test_perspective_correct_barycentrics():
     assert (frags.bary_coords[valid] >= -1e-9).all()
 
 
-def _bumpy_sphere(seed=0, subdivisions=2) -> trimesh.Trimesh:
-    """A closed mesh without coplanar neighbours (so depth ties are rare)."""
-    m = trimesh.creation.icosphere(subdivisions, radius=0.05)
-    rng = np.random.default_rng(seed)
-    m.vertices = m.vertices * (1 + 0.15 * rng.uniform(-1, 1, size=(len(m.vertices), 1))) + [0, 0.01, -0.05]
-    return m
-
-
-@pytest.mark.parametrize(
-    "settings",
-    [
-        RasterSettings(faces_per_pixel=1, tile_size=8),
-        RasterSettings(faces_per_pixel=3, tile_size=5),
-        RasterSettings(faces_per_pixel=4, blur_sigma=0.5, tile_size=4),
-        RasterSettings(faces_per_pixel=6, blur_sigma=2.0, tile_size=16, max_pairs_per_chunk=2000),
-        RasterSettings(faces_per_pixel=2, blur_sigma=1.0, tile_size=1, cull_backfaces=True),
-    ],
-)
-def test_tiles_match_brute_force(settings):
-    verts, faces = mesh_tensors(_bumpy_sphere())
-    verts = torch.cat([verts, verts + 0.02])  # two frames
-    cams = seven_views((40, 40))[[0, 2, 6]]
-    ours = MeshRasterizer(settings)(verts, faces, cams)
-    ref = BruteForceMeshRasterizer(settings)(verts, faces, cams)
-    assert ours.pix_to_face.shape == (2, 3, 40, 40, settings.faces_per_pixel)
-    assert (ref.pix_to_face >= 0).sum() > 1000
-    # Faces whose clipped points are the same shared vertex tie exactly in
-    # depth, and either may take the last slot: compare the depths in order,
-    # and every field where the slots hold the same faces.
-    assert torch.allclose(ours.zbuf.sort(-1).values, ref.zbuf.sort(-1).values, atol=1e-9)
-    assert torch.equal(ours.inside.sum(-1), ref.inside.sum(-1))
-    a, b = _face_ordered(ours), _face_ordered(ref)
-    same = (a["pix_to_face"] == b["pix_to_face"]).all(-1)
-    drawn = (ref.pix_to_face >= 0).any(-1)
-    assert same[drawn].double().mean() > 0.999
-    assert torch.equal(ours.pix_to_face[same], ref.pix_to_face[same]) or settings.blur_sigma > 0
-    for name in ("zbuf", "dists", "bary_coords"):
-        assert torch.allclose(a[name][same], b[name][same], atol=1e-9), name
-    assert torch.equal(a["inside"][same], b["inside"][same])
-
-
-def _face_ordered(frags) -> dict:
-    key = torch.where(frags.pix_to_face >= 0, frags.pix_to_face, torch.iinfo(torch.long).max)
-    order = key.argsort(dim=-1)
-    out = {name: torch.gather(getattr(frags, name), -1, order)
-           for name in ("pix_to_face", "zbuf", "dists", "inside")}
-    out["bary_coords"] = torch.gather(frags.bary_coords, -2, order[..., None].expand_as(frags.bary_coords))
-    return out
-
-
 def test_hard_slots_are_sorted_by_depth():
-    verts, faces = mesh_tensors(_bumpy_sphere(1))
+    verts, faces = mesh_tensors(bumpy_sphere(1))
     frags = MeshRasterizer(RasterSettings(faces_per_pixel=4))(verts, faces, seven_views((48, 48)))
     z, valid = frags.zbuf, frags.pix_to_face >= 0
     assert (valid[..., 1].sum() > 0) and frags.inside[valid].all()
@@ -158,7 +108,7 @@ def test_hard_slots_are_sorted_by_depth():
 
 
 def test_soft_mode_keeps_faces_near_the_edge():
-    verts, faces = mesh_tensors(_bumpy_sphere())
+    verts, faces = mesh_tensors(bumpy_sphere())
     cams = seven_views((48, 48))[[0]]
     settings = RasterSettings(faces_per_pixel=4, blur_sigma=1.0)
     frags = MeshRasterizer(settings)(verts, faces, cams)
@@ -306,7 +256,7 @@ def test_degenerate_faces_are_not_drawn_and_keep_gradients_finite():
 
 
 def test_mesh_outside_the_view_renders_nothing():
-    verts, faces = mesh_tensors(_bumpy_sphere())
+    verts, faces = mesh_tensors(bumpy_sphere())
     frags = MeshRasterizer(RasterSettings(faces_per_pixel=2, blur_sigma=1.0))(
         (verts + torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)).requires_grad_(), faces, seven_views((32, 32)))
     assert (frags.pix_to_face == -1).all() and (frags.zbuf == -1).all()
@@ -314,7 +264,7 @@ def test_mesh_outside_the_view_renders_nothing():
 
 def test_empty_inputs():
     cams = seven_views((16, 24))
-    verts, faces = mesh_tensors(_bumpy_sphere())
+    verts, faces = mesh_tensors(bumpy_sphere())
     r = MeshRasterizer(RasterSettings(faces_per_pixel=2))
     empty_batch = r(verts[:0], faces, cams)
     assert empty_batch.pix_to_face.shape == (0, 7, 16, 24, 2) and empty_batch.bary_coords.shape == (0, 7, 16, 24, 2, 3)
