@@ -104,7 +104,7 @@ class SleeveBuilder:
         self.num_vertices = rings * L + 1
         # The elbow is toward the participant (+y), lower than the head, and out to the hand's side.
         lateral = 0.3 if model.side == "right" else -0.3
-        d = np.array([lateral, 0.85, -0.45])
+        d = np.array([lateral, 0.9, -0.3])  # ~17 deg up: the wrist flexes, the forearm stays low
         self.elbow_dir = d / np.linalg.norm(d)
 
     def build(self, hand_vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -115,7 +115,7 @@ class SleeveBuilder:
         n = vt[2]
         if (hand_vertices.mean(axis=0) - c) @ n > 0:
             n = -n  # point away from the hand (proximal)
-        target = n + 1.5 * self.elbow_dir
+        target = 0.3 * n + self.elbow_dir
         target /= np.linalg.norm(target)
         s = np.linspace(0.0, 1.0, self.rings)
         pts, centre = [], c - 0.003 * n
@@ -123,7 +123,7 @@ class SleeveBuilder:
         prev_s = 0.0
         d = n
         for i, si in enumerate(s):
-            w = min(1.0, si / 0.35)
+            w = min(1.0, si / 0.2)
             d = (1 - w) * n + w * target
             d /= np.linalg.norm(d)
             centre = centre + d * (si - prev_s) * self.length
