@@ -60,13 +60,13 @@ CPU_PRESETS: dict[str, dict[str, Any]] = {
                                                              "decoder_segmentation_channels": 32}},
     "pressure_vision_net_keypoints": {"preset": "light", "overrides": {"decoder_pyramid_channels": 64,
                                                                        "decoder_segmentation_channels": 32}},
-    "pressure_former": {"preset": "tiny", "overrides": {"backbone_depth": 4, "decoder_dim": 96, "decoder_depth": 2,
-                                                        "decoder_heads": 4, "decoder_mlp_dim": 192,
+    "pressure_former": {"preset": "tiny", "overrides": {"backbone_depth": 4, "decoder_dim": 64, "decoder_depth": 1,
+                                                        "decoder_heads": 4, "decoder_mlp_dim": 128,
                                                         "uv_feature_dim": 16, "conv_hidden": 16}},
 }
 """The CPU presets of the benchmarks: PressureVisionNet = FPN + ResNet-18 with
 narrow decoders (the paper: SE-ResNeXt50, preset "paper"); PressureFormer =
-a 4-block ViT-Ti/16 and a 2-layer 96-wide decoder (the paper: HaMeR's ViT-H)."""
+a 4-block ViT-Ti/16 and a 1-layer 64-wide decoder (the paper: HaMeR's ViT-H, 6 x 1024)."""
 
 
 class ModelSpec(ConfigBase):
