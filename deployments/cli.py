@@ -105,6 +105,10 @@ def show_config(defaults: bool = typer.Option(False, "--defaults", help="Print t
         sys.stdout.write(config_to_yaml(_load(config, set_, preset)))
 
 
+from deployments.learn_commands import register as _register_learn_commands  # noqa: E402
+
+_register_learn_commands(app)  # train, evaluate, export-release, import-release, dataset-report
+
 from deployments.commands import print_prefect_runs, register as _register_service_commands  # noqa: E402
 
 _register_service_commands(app)  # serve, rerun, backfill (docs/operations.md)
