@@ -470,17 +470,55 @@ def _evaluate_pairs(rec: Tensor, x: Tensor, y: Tensor, inside: Tensor, perspecti
     return (w_screen * zv).sum(-1), w_screen, dists
 
 
+def _evaluate_pairs_backward(rec: Tensor, x: Tensor, y: Tensor, inside: Tensor, perspective: bool,
+                             grad_z: Tensor, grad_bary: Tensor, grad_dists: Tensor) -> Tensor:
+    """Gradient (7, Q, 3) w.r.t. the records of `_evaluate_pairs`, by hand
+    (it recomputes the forward intermediates; no autograd graph).
+
+    The squared distance to an edge segment is min_t |d - t e|^2, so its
+    gradient at the optimal (or clamped) t is that of |d - t e|^2 at fixed t
+    (the derivative in t vanishes there): 1 / |e|^2 gets none."""
+    vx, vy, ex, ey, inv_len2, inv_area2, zv = rec.unbind(0)
+    dx, dy = x - vx, y - vy
+    c = ex * dy - ey * dx
+    ws = (c * inv_area2).roll(2, dims=-1)
+    ins = inside[:, None]
+    cw = ws.clamp_min(0.0)
+    cw_sum = cw.sum(-1, keepdim=True).clamp_min(1e-12)
+    wc = torch.where(ins, ws, cw / cw_sum)
+    if perspective:
+        u = wc * zv
+        inv_u = 1.0 / u.sum(-1, keepdim=True)
+        g_u = (grad_bary - (grad_z[:, None] + (grad_bary * u).sum(-1, keepdim=True)) * inv_u) * inv_u
+        g_wc, g_zv = g_u * zv, g_u * wc
+    else:
+        g_wc, g_zv = grad_bary + grad_z[:, None] * zv, grad_z[:, None] * wc
+    g_clip = (g_wc - (g_wc * wc).sum(-1, keepdim=True)) / cw_sum * (ws > 0)
+    g_ca = torch.where(ins, g_wc, g_clip).roll(-2, dims=-1)  # gradient of c * inv_area2
+    g_c, g_area = g_ca * inv_area2, g_ca * c
+    # Signed squared distance: only the nearest edge carries it.
+    t = ((dx * ex + dy * ey) * inv_len2).clamp(0.0, 1.0)
+    qx, qy = dx - t * ex, dy - t * ey
+    nearest = (qx.square() + qy.square()).argmin(dim=-1, keepdim=True)
+    g_d2 = torch.zeros_like(qx).scatter_(-1, nearest, torch.where(inside, -grad_dists, grad_dists)[:, None])
+    g_qx, g_qy = 2 * qx * g_d2, 2 * qy * g_d2
+    g_dx = g_qx - g_c * ey
+    g_dy = g_qy + g_c * ex
+    g_ex = g_c * dy - t * g_qx
+    g_ey = -g_c * dx - t * g_qy
+    return torch.stack([-g_dx, -g_dy, g_ex, g_ey, torch.zeros_like(g_dx), g_area, g_zv])
+
+
 class _PairEvaluation(torch.autograd.Function):
-    """`_evaluate_pairs` for the selected pairs without keeping its autograd
-    graph: the backward pass evaluates it again, `chunk` pairs at a time, so
-    memory stays O(chunk) instead of ~40 saved tensors per pair."""
+    """`_evaluate_pairs` for the selected pairs with a hand-written backward
+    (`_evaluate_pairs_backward`), evaluated `chunk` pairs at a time: no
+    autograd graph of ~40 tensors per pair is kept."""
 
     @staticmethod
     def forward(ctx, records, fq, x, y, inside, perspective, chunk):
         ctx.save_for_backward(records, fq, x, y, inside)
         ctx.perspective, ctx.chunk = perspective, chunk
-        with torch.no_grad():
-            return _evaluate_pairs(records.index_select(1, fq), x, y, inside, perspective)
+        return _evaluate_pairs(records.index_select(1, fq), x, y, inside, perspective)
 
     @staticmethod
     def backward(ctx, grad_z, grad_bary, grad_dists):
@@ -488,13 +526,9 @@ class _PairEvaluation(torch.autograd.Function):
         grad_records = torch.zeros_like(records)
         for s in range(0, fq.numel(), ctx.chunk):
             sl = slice(s, s + ctx.chunk)
-            with torch.enable_grad():
-                rec = records.index_select(1, fq[sl]).detach().requires_grad_()
-                outs = _evaluate_pairs(rec, x[sl], y[sl], inside[sl], ctx.perspective)
-                grads = (grad_z[sl], grad_bary[sl], grad_dists[sl])
-                (g,) = torch.autograd.grad(outs, rec, grads, allow_unused=True)
-            if g is not None:
-                grad_records.index_add_(1, fq[sl], g)
+            g = _evaluate_pairs_backward(records.index_select(1, fq[sl]), x[sl], y[sl], inside[sl],
+                                         ctx.perspective, grad_z[sl], grad_bary[sl], grad_dists[sl])
+            grad_records.index_add_(1, fq[sl], g)
         return grad_records, None, None, None, None, None, None
 
 

@@ -330,3 +330,33 @@ def test_cuda_matches_cpu(hand_trimesh):
     hard_cpu = MeshRasterizer(HARD)(verts, faces, cams)
     hard_gpu = MeshRasterizer(HARD)(verts.cuda(), faces.cuda(), cams.to("cuda"))
     assert torch.allclose(hard_gpu.zbuf.cpu(), hard_cpu.zbuf, atol=1e-5)
+
+
+@pytest.mark.parametrize("perspective", [True, False])
+def test_hand_written_pair_backward_matches_autograd(perspective):
+    """The rasterizer's backward is written by hand: it must equal autograd
+    through the forward formulas, w.r.t. the vertices (inside and outside
+    pixels, clipped barycentrics, segment ends)."""
+    from egopressure.render.rasterize import _evaluate_pairs, _evaluate_pairs_backward
+
+    g = torch.Generator().manual_seed(0)
+    q = 3000
+    verts = (torch.rand(q, 3, 2, generator=g, dtype=torch.float64) * 10).requires_grad_()
+    depth = (torch.rand(q, 3, generator=g, dtype=torch.float64) + 0.5).requires_grad_()
+    fx, fy = verts[..., 0], verts[..., 1]
+    ex, ey = fx.roll(-1, -1) - fx, fy.roll(-1, -1) - fy
+    area2 = ex[:, :1] * -ey[:, 2:] - ey[:, :1] * -ex[:, 2:]
+    rec = torch.stack([fx, fy, ex, ey, 1 / (ex**2 + ey**2), (1 / area2).expand_as(ex),
+                       1 / depth if perspective else depth])
+    x, y = (torch.rand(2, q, 1, generator=g, dtype=torch.float64) * 12 - 1).unbind(0)
+    with torch.no_grad():
+        inside = (((ex * (y - fy) - ey * (x - fx)) / area2) >= 0).all(-1)
+    grads = (torch.randn(q, generator=g, dtype=torch.float64), torch.randn(q, 3, generator=g, dtype=torch.float64),
+             torch.randn(q, generator=g, dtype=torch.float64))
+    expect = torch.autograd.grad(_evaluate_pairs(rec, x, y, inside, perspective), (verts, depth), grads,
+                                 retain_graph=True)
+    by_hand = _evaluate_pairs_backward(rec.detach(), x, y, inside, perspective, *grads)
+    got = torch.autograd.grad(rec, (verts, depth), by_hand)
+    assert 0.02 < inside.double().mean() < 0.5
+    for a, b in zip(got, expect):
+        assert torch.allclose(a, b, atol=1e-9)
