@@ -24,7 +24,7 @@ demo: $(STAMP)
 	$(BIN)/egopressure demo $(WORKSPACE)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest --durations=30 $(PYTEST_ARGS)
 
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -m "not slow and not services" $(PYTEST_ARGS)

@@ -11,6 +11,13 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "90")
 
 
+def pytest_collection_modifyitems(session, config, items):
+    """tests/e2e last: its lab (servers, workers, a watcher) is stopped right
+    after its last test, and nothing after it may meet the settings it left."""
+    e2e = ROOT / "tests" / "e2e"
+    items.sort(key=lambda it: e2e in Path(str(it.fspath)).parents)  # stable: order kept within each part
+
+
 @pytest.fixture
 def tiny_session(tmp_path):
     from tiny_session import write_tiny_session

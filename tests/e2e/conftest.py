@@ -121,6 +121,8 @@ class Lab:
     runner: Service | None = None
     config_path: Path | None = None
     closed: bool = False
+    saved_env: dict = field(default_factory=dict)
+    """The environment before the lab set its servers' addresses; restored by close()."""
     facts: dict = field(default_factory=dict)
     """Results later tests reuse (ids of the integration run's flow runs)."""
 
@@ -226,6 +228,11 @@ class Lab:
         for svc in [self.runner, *self.workers.values(), self.scheduler, self.mlflow, self.prefect]:
             if svc is not None:
                 svc.stop()
+        for k, v in self.saved_env.items():  # nothing after the lab may talk to its stopped servers
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def warm_workers(scheduler: str) -> None:
@@ -306,6 +313,7 @@ def lab(tmp_path_factory) -> Lab:
     env = up["env"]
     lab = Lab(root, up["prefect"], up["mlflow"], up["scheduler"], up["workers"], root / "inbox", root / "workspace",
               env, cache=cache, base=up["sim"])
+    lab.saved_env = saved
     _LAB = lab
     try:
         os.environ.update(env)  # this process, and what it starts, talk to these servers

@@ -1,0 +1,207 @@
+"""Typed configs of the fitting stages: β-calibration, pose optimization and
+shape refinement (the paper's "Annotation refinement").
+
+Every weight, learning rate, iteration count and schedule lives here, with
+its unit. Weights multiply losses whose units are given in
+`egopressure.fit.losses` (mask / depth IoU losses and normal consistency are
+dimensionless, appearance is an MSE of [0, 1] colours, geometry terms are in
+millimetres, the temporal term in millimetres per frame^2).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, field_validator
+
+from egopressure.configbase import ConfigBase
+
+# Scene obstacles of the rig (world metres, +z down through the pad): the
+# Sensel Morph body, the marker frame plate under it, the tripod head and the
+# pedestal column (paper, supplementary "Depth Culling").
+DEFAULT_OBSTACLE_BOXES: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = (
+    ((-0.125, -0.08475, 0.0), (0.125, 0.08475, 0.0065)),
+    ((-0.175, -0.115, 0.0065), (0.175, 0.102, 0.0125)),
+    ((-0.05, -0.05, 0.0125), (0.05, 0.05, 0.0375)),
+    ((-0.022, -0.022, 0.0375), (0.022, 0.022, 0.28)),
+)
+
+FIT_CODE = ("egopressure.fit.calibration", "egopressure.fit.config", "egopressure.fit.inputs",
+            "egopressure.fit.intersection", "egopressure.fit.losses", "egopressure.fit.objective",
+            "egopressure.fit.observations", "egopressure.fit.pose_optimization", "egopressure.fit.raster",
+            "egopressure.hand", "egopressure.render", "egopressure.io.frames", "egopressure.rig.registration")
+"""Library modules whose source is the fitting stages' code version."""
+
+Box = tuple[tuple[float, float, float], tuple[float, float, float]]
+
+
+class RenderObjectiveConfig(ConfigBase):
+    """The render objective L_R (paper, supplementary eq. render_loss) and the
+    hand-centred crops it is evaluated on."""
+
+    weight_mask: float = Field(1.0, ge=0)
+    """lambda_M, weight of the mask IoU loss L_M (dimensionless)."""
+    weight_appearance: float = Field(1.0, ge=0)
+    """lambda_A, weight of the appearance MSE L_A (colours in [0, 1])."""
+    weight_depth: float = Field(1.0, ge=0)
+    """lambda_D, weight of the depth volumetric IoU loss L_D (dimensionless)."""
+    crop_margin: float = Field(1.3, ge=1.0)
+    """Side of the square crop around the hand box, as a multiple of the box's longer side."""
+    crop_schedule: tuple[tuple[int, int], ...] = ((32, 24), (64, 12))
+    """Coarse-to-fine levels: (crop side in pixels, Adam iterations) per level, run in order."""
+    blur_sigma: float = Field(0.5, gt=0)
+    """Soft-silhouette width, pixels^2 of the crop at its level (DIB-R exp(-d^2 / sigma) outside faces)."""
+    blur_eps: float = Field(1e-3, gt=0, lt=0.5)
+    """Coverage below which a face is not kept at a pixel (sets the blur radius)."""
+    texture_size: int = Field(32, ge=4)
+    """Side (texels) of the appearance texture shared by all views and frames of a batch."""
+    depth_culling: bool = True
+    """Cut the rendered mask, depth and appearance where the scene obstacles are in front (M_dc = 1[D_o > R_D])."""
+    obstacle_boxes: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = DEFAULT_OBSTACLE_BOXES
+    """Scene obstacles for depth culling: axis-aligned boxes [min corner, max corner], world metres."""
+    min_mask_pixels: int = Field(40, ge=1)
+    """A view is usable for a frame if its hand mask has at least this many pixels (full image)."""
+    min_views: int = Field(2, ge=1)
+    """Frames with fewer usable views are not annotated (kept at their initial pose and flagged)."""
+
+    @field_validator("crop_schedule")
+    @classmethod
+    def _schedule(cls, v):
+        if not v:
+            raise ValueError("crop_schedule: at least one (size, iterations) level")
+        for size, iters in v:
+            if size < 8 or iters < 0:
+                raise ValueError(f"crop_schedule: size must be >= 8 and iterations >= 0, got ({size}, {iters})")
+        return v
+
+
+class IntersectionConfig(ConfigBase):
+    """The mesh intersection loss L_insec: colliding triangle pairs from a
+    broad phase over triangle boxes and an exact narrow phase, penalised with
+    the conical distance field of Tzionas et al.; plus the pad's collision box."""
+
+    sigma_mm: float = Field(0.5, gt=0)
+    """Penetration depth (mm) where the penalty turns from quadratic to linear."""
+    cone_height_factor: float = Field(2.0, gt=0)
+    """Height of each receiver triangle's cone into the mesh, in circumradii."""
+    ignore_adjacent_parts: bool = True
+    """Skip pairs of triangles on the same or on parent/child skinning parts (skin folds at joints)."""
+    pad_box: tuple[tuple[float, float, float], tuple[float, float, float]] = DEFAULT_OBSTACLE_BOXES[0]
+    """The pad's collision box [min corner, max corner], world metres: vertices inside are pushed out through its top."""
+    pad_tolerance_mm: float = Field(4.0, ge=0)
+    """Penetration of the collision box that costs nothing (soft tissue compresses; the pose
+    stage's mesh has no displacement to flatten it), mm."""
+
+
+class PoseConfig(ConfigBase):
+    """Pose optimization: 25 PCA pose coefficients, global orientation and
+    translation per frame, temporal batches of B frames over all static
+    views; objective L_R + L_insec (+ pad collision box) + L_temp."""
+
+    hand_model: str = "synthetic"
+    """"synthetic" (the platform's MANO-format hand) or the path of an official MANO_{RIGHT,LEFT}.pkl folder."""
+    render: RenderObjectiveConfig = Field(default_factory=RenderObjectiveConfig)
+    """The render objective and crops."""
+    batch_size: int = Field(8, ge=1)
+    """B, consecutive frames optimized together (temporal continuity inside a batch)."""
+    first_batch_iterations_factor: float = Field(2.0, ge=1.0)
+    """The first batch (cold start from init) runs this many times the schedule's iterations."""
+    warm_start: bool = True
+    """Start a batch's orientation and articulation from the previous batch's last frame
+    (translation: init plus the previous batch's mean correction)."""
+    align_translation: bool = True
+    """Before the render iterations, move each frame's translation so that the rendered
+    silhouettes' centroids and median depths match the observed ones (Gauss-Newton, no rasterizer gradients)."""
+    lr_orient: float = Field(0.02, gt=0)
+    """Adam learning rate of the global orientation, rad."""
+    lr_pose: float = Field(0.06, gt=0)
+    """Adam learning rate of the 25 PCA coefficients."""
+    lr_transl: float = Field(0.002, gt=0)
+    """Adam learning rate of the translation, metres."""
+    lr_texture: float = Field(0.05, gt=0)
+    """Adam learning rate of the appearance texture."""
+    lr_decay: float = Field(0.5, gt=0, le=1)
+    """Learning rates are multiplied by this at every new crop level."""
+    intersection: IntersectionConfig = Field(default_factory=IntersectionConfig)
+    """Collision detection and penalty."""
+    weight_intersection: float = Field(0.002, ge=0)
+    """Weight of the self-intersection loss L_insec (conical distance field, mm^2)."""
+    weight_pad_collision: float = Field(0.01, ge=0)
+    """Weight of the pad collision-box term (squared penetration below the pad top, mm^2)."""
+    weight_temporal: float = Field(0.005, ge=0)
+    """Weight of L_temp (second-order joint differences, mm per frame^2)."""
+    weight_pose_prior: float = Field(0.0, ge=0)
+    """l2 on the PCA coefficients (0: off, as in the paper)."""
+    intersection_every: int = Field(6, ge=1)
+    """Re-detect colliding triangle pairs every this many iterations (the penalty is evaluated every iteration)."""
+    n_pca: int = Field(25, ge=1, le=45)
+    """PCA components of the articulation (paper: 25)."""
+    betas_fallback: Literal["error", "init"] = "error"
+    """Without a calibration result: "error" (the default) or use init's betas (median over frames), flagged."""
+
+
+class CalibrationConfig(ConfigBase):
+    """β-calibration on a participant's calibration sequence: MANO betas
+    (l2-regularized) optimized jointly with per-frame pose and translation,
+    with the pose-optimization objective."""
+
+    pose: PoseConfig = Field(default_factory=PoseConfig)
+    """The pose objective, schedule and batches used during calibration."""
+    frame_stride: int = Field(2, ge=1)
+    """Optimize every k-th usable frame of the calibration sequence (betas need a subset)."""
+    lr_betas: float = Field(0.05, gt=0)
+    """Adam learning rate of the betas."""
+    weight_betas: float = Field(0.002, ge=0)
+    """l2 regularization weight on the betas (sum of squares)."""
+    betas_start: Literal["zero", "init"] = "init"
+    """Start from zero betas or from init's (median over frames)."""
+    max_abs_beta: float = Field(3.0, gt=0)
+    """Betas are clamped to [-max, max] after each step."""
+
+
+class ShapeConfig(ConfigBase):
+    """Shape refinement: pose and translation fixed; per-vertex displacement
+    along the normals of the pose-stage mesh and the pressure UV map T_P;
+    objective L_R + L_G + the virtual pressure render."""
+
+    render: RenderObjectiveConfig = Field(default_factory=lambda: RenderObjectiveConfig(crop_schedule=((64, 14),)))
+    """The render objective and crops."""
+    batch_size: int = Field(8, ge=1)
+    """Frames refined together (they share the appearance texture)."""
+    lr_displacement: float = Field(3e-4, gt=0)
+    """Adam learning rate of the displacement, metres."""
+    lr_pressure: float = Field(0.1, gt=0)
+    """Adam learning rate of the pressure UV map (units of pressure_scale_kpa)."""
+    lr_texture: float = Field(0.05, gt=0)
+    """Adam learning rate of the appearance texture."""
+    pressure_iterations: int = Field(30, ge=0)
+    """Extra Adam iterations on T_P alone after the joint ones (cheap: no camera views rendered)."""
+    intersection: IntersectionConfig = Field(default_factory=lambda: IntersectionConfig(pad_tolerance_mm=0.5))
+    """Collision detection and penalty (the displaced mesh may not sink into the pad)."""
+    weight_intersection: float = Field(0.1, ge=0)
+    """L_insec weight (mm^2), self-intersection and the pad collision box."""
+    weight_arap: float = Field(1.0, ge=0)
+    """L_arap weight: mean | |e*| - |e_p| | over edges, mm, against the pose-stage mesh."""
+    weight_normal: float = Field(0.1, ge=0)
+    """L_n weight: 1 - cos between normals of faces sharing an edge."""
+    weight_laplacian: float = Field(1.0, ge=0)
+    """L_lap weight: change of the uniform-Laplacian coordinates against the pose-stage mesh, mm."""
+    weight_offset: float = Field(0.5, ge=0)
+    """L_offset weight: mean squared displacement, mm^2."""
+    weight_pressure: float = Field(1.0, ge=0)
+    """Weight of MSE(rendered pressure, measured pressure), in units of pressure_scale_kpa."""
+    weight_contact: float = Field(2.0, ge=0)
+    """Weight of the L1 pull of rendered depth to the pad plane where pressure > contact_threshold_kpa, mm."""
+    contact_threshold_kpa: float = Field(0.5, ge=0)
+    """Measured pressure above this counts as contact (the paper's noise floor)."""
+    pressure_scale_kpa: float = Field(10.0, gt=0)
+    """Unit of the optimized pressure values (keeps the MSE near 1)."""
+    pressure_uv_size: int = Field(224, ge=8)
+    """Side of the pressure UV map T_P (the release: 224)."""
+    max_displacement_m: float = Field(0.008, gt=0)
+    """Displacements are clamped to [-max, max] metres after each step."""
+    intersection_every: int = Field(5, ge=1)
+    """Re-detect colliding triangle pairs every this many iterations."""
+
+
+__all__ = ["Box", "FIT_CODE", "CalibrationConfig", "DEFAULT_OBSTACLE_BOXES", "IntersectionConfig", "PoseConfig", "RenderObjectiveConfig", "ShapeConfig"]
