@@ -202,6 +202,14 @@ class ShapeConfig(ConfigBase):
     """Displacements are clamped to [-max, max] metres after each step."""
     intersection_every: int = Field(5, ge=1)
     """Re-detect colliding triangle pairs every this many iterations."""
+    pad_supersample: int = Field(2, ge=1, le=8)
+    """The virtual pad camera renders each sensel as f x f sub-pixels and averages them (1: one sample per cell)."""
+    pressure_bake_init: bool = True
+    """Start T_P from the measured grid baked onto the pose mesh's lowest surface (False: from 0)."""
+    bake_tolerance_m: float = Field(0.003, gt=0)
+    """A texel's surface point is on the lowest surface if within this of the rendered height, metres."""
+    visibility_tol_m: float = Field(0.004, gt=0)
+    """visible_vertices: a vertex is visible in a view if within this of the hard render's depth, metres."""
 
 
 __all__ = ["Box", "FIT_CODE", "CalibrationConfig", "DEFAULT_OBSTACLE_BOXES", "IntersectionConfig", "PoseConfig", "RenderObjectiveConfig", "ShapeConfig"]

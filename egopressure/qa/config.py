@@ -1,0 +1,51 @@
+"""Config of the QA stage: how the annotation-quality metrics are computed
+and the thresholds a frame is flagged at."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from egopressure.configbase import ConfigBase
+from egopressure.fit.config import DEFAULT_OBSTACLE_BOXES, RenderObjectiveConfig
+
+
+class QaConfig(ConfigBase):
+    """The QA stage (docs/store-layout.md `qa`): hard-rendered L_M / L_D of
+    every stage's mesh, the pressure reprojection error of the shape stage,
+    errors against the simulator's ground truth where it exists, flags."""
+
+    crop_size: int = Field(64, ge=8)
+    """Side (pixels) of the hand-centred crops the hard L_M / L_D are rendered at."""
+    crop_margin: float = Field(1.3, ge=1.0)
+    """Crop side as a multiple of the init box's longer side (as the fitting stages)."""
+    depth_culling: bool = True
+    """Cut the rendered hand where the scene obstacles (pad, pedestal) are in front."""
+    obstacle_boxes: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = DEFAULT_OBSTACLE_BOXES
+    """Scene obstacles for depth culling, world metres."""
+    min_mask_pixels: int = Field(40, ge=1)
+    """A view takes part if its hand mask has at least this many pixels (full image)."""
+    hand_model: str | None = None
+    """Hand model of the init mesh; None: the pose stage's `hand_model` attribute."""
+    contact_threshold_kpa: float = Field(1.0, ge=0)
+    """Pressure above this is contact (PressureVision's 1.0 kPa): the with/without-contact split and contact IoU."""
+    pad_supersample: int = Field(2, ge=1, le=8)
+    """Sub-pixels per sensel side of the virtual pad render of the pressure map."""
+    max_mask_loss: float = Field(0.4, gt=0)
+    """Flag bit 1: the shape stage's hard L_M (mean over views) above this."""
+    max_depth_loss: float = Field(0.5, gt=0)
+    """Flag bit 2: the shape stage's hard L_D (mean over views) above this."""
+    min_pressure_contact_iou: float = Field(0.3, ge=0, le=1)
+    """Flag bit 4: contact IoU of the rendered vs measured pressure below this (frames with contact in either)."""
+    max_mpjpe_mm: float = Field(20.0, gt=0)
+    """Flag bit 16 (ground truth only): the shape stage's MPJPE above this, mm."""
+    groundtruth_max_dt_us: int = Field(16000, ge=0)
+    """A ground-truth pulse matches a timeline frame within this OS-time difference, microseconds."""
+
+    def render_config(self) -> RenderObjectiveConfig:
+        """The crops and culling as the fitting stages' render config (no iterations)."""
+        return RenderObjectiveConfig(crop_margin=self.crop_margin, crop_schedule=((self.crop_size, 0),),
+                                     depth_culling=self.depth_culling, obstacle_boxes=self.obstacle_boxes,
+                                     min_mask_pixels=self.min_mask_pixels, weight_appearance=0.0)
+
+
+__all__ = ["QaConfig"]
