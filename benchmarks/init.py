@@ -82,7 +82,7 @@ def model_timings(cfg, repeats: int = 20) -> dict[str, float]:
     return out
 
 
-def evaluate(session: Path, store_root: Path, cfg) -> dict:
+def evaluate(session: Path, store_root: Path, cfg, sequences: list[str] | None = None) -> dict:
     from egopressure.init.stage import run_init
     from egopressure.io.raw import read_raw_session
     from egopressure.rig.camera import STATIC_TOKENS
@@ -93,6 +93,8 @@ def evaluate(session: Path, store_root: Path, cfg) -> dict:
     ious, box_ious, root_err, tip_err, kp_err, tri_kp_err, s_frame, flagged, views_used = [], [], [], [], [], [], [], 0, []
     per_seq = {}
     for seq in raw.sequences:
+        if sequences and seq not in sequences:
+            continue
         store, ing, sync = ingest_and_sync(session, seq, store_root)
         t0 = time.perf_counter()
         res = run_init(store, ing, sync, cfg)
@@ -158,11 +160,15 @@ def main() -> None:
     ap.add_argument("--store", type=Path, default=None)
     ap.add_argument("--backend", default="builtin", choices=["builtin", "mediapipe"])
     ap.add_argument("--no-refine", action="store_true", help="single-view pose (no keypoint refinement)")
+    ap.add_argument("--sequences", default="", help="comma-separated subset of the sequences (default: all 4)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
+                    help="InitConfig override, e.g. --set depth_refine=false (repeatable)")
     args = ap.parse_args()
     session = heldout_session(args.session)
-    cfg = InitConfig(backend=args.backend, keypoint_refine=not args.no_refine)
+    over = {k: json.loads(v) for k, v in (a.split("=", 1) for a in args.set)}
+    cfg = InitConfig(backend=args.backend, keypoint_refine=not args.no_refine, **over)
     store = args.store or args.session.parent / f"store-{args.backend}{'-norefine' if args.no_refine else ''}"
-    r = evaluate(session, store, cfg)
+    r = evaluate(session, store, cfg, [s for s in args.sequences.split(",") if s])
     r.update(model_timings(cfg))
     rows = [
         ("mask IoU, median (target >= 0.95)", r["mask_iou_median"]),

@@ -70,6 +70,18 @@ init:
   keypoint_refine: true
   fit_iterations: 60
   pca_components: 25
+  mask_and_keying: true
+  mask_keying_grow_px: 1
+  depth_refine: true
+  depth_orientation_candidates: true
+  depth_erode_px: 2
+  depth_points_per_view: 300
+  depth_iterations: 5
+  depth_scale_m: 0.004
+  depth_min_points: 60
+  depth_articulated: false
+  depth_articulated_iterations: 20
+  depth_silhouette_weight: 0.3
   keying_min_height_m: 0.004
   keying_green_margin: 18.0
   keying_dark_red: 55.0

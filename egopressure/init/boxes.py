@@ -119,6 +119,21 @@ def keying_mask(bgr: np.ndarray, depth_mm: np.ndarray, calib: CameraCalibration,
     return support & ~green & ~dark
 
 
+def keying_masks(bgr: np.ndarray, depth_mm: np.ndarray, calib: CameraCalibration,
+                 params: KeyingParams = KeyingParams(), fine_grow_px: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(`keying_mask` with `params.grow_px`, the same with the depth support grown by
+    `fine_grow_px` <= grow_px only): one depth projection for both. The fine one is
+    tighter at the silhouette (for cleaning a segmenter's mask), the coarse one has
+    fewer holes (for the box)."""
+    g = min(int(fine_grow_px), params.grow_px)
+    fine = depth_support(depth_mm, calib, KeyingParams(**{**params.__dict__, "grow_px": g}))
+    k = 2 * (params.grow_px - g) + 1
+    coarse = cv2.dilate(fine.astype(np.uint8), np.ones((k, k), np.uint8)) > 0 if k > 1 else fine
+    b, gr, r = (bgr[..., i].astype(np.int16) for i in range(3))
+    colour = ((gr - np.maximum(r, b)) <= params.green_margin) & (r >= params.dark_red)
+    return coarse & colour, fine & colour
+
+
 def box_of_mask(mask: np.ndarray, min_area_px: int = 1) -> np.ndarray | None:
     """Bounding box (4,) float32 (x0, y0, x1, y1, pixel edges) of the largest
     connected component of `mask`, None if it is smaller than `min_area_px`."""
@@ -133,12 +148,16 @@ def box_of_mask(mask: np.ndarray, min_area_px: int = 1) -> np.ndarray | None:
     return np.array([x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5], np.float32)
 
 
+def hand_box_of_keying(keyed: np.ndarray, params: KeyingParams = KeyingParams()) -> np.ndarray | None:
+    """The hand box of a keying mask (H, W) bool (`keying_mask`), or None (no hand seen)."""
+    m = cv2.morphologyEx(keyed.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
+    return box_of_mask(m, params.min_area_px)
+
+
 def rig_hand_box(bgr: np.ndarray, depth_mm: np.ndarray, calib: CameraCalibration,
                  params: KeyingParams = KeyingParams()) -> np.ndarray | None:
     """The hand box of one static view by rig keying, or None (no hand seen)."""
-    m = keying_mask(bgr, depth_mm, calib, params)
-    m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
-    return box_of_mask(m, params.min_area_px)
+    return hand_box_of_keying(keying_mask(bgr, depth_mm, calib, params), params)
 
 
 class DetectorBoxes:
@@ -179,4 +198,5 @@ class DetectorBoxes:
         return b.astype(np.float32)
 
 
-__all__ = ["DetectorBoxes", "KeyingParams", "box_of_mask", "color_rays", "keying_mask", "rig_hand_box"]
+__all__ = ["DetectorBoxes", "KeyingParams", "box_of_mask", "color_rays", "hand_box_of_keying", "keying_mask", "keying_masks",
+           "rig_hand_box"]

@@ -111,6 +111,33 @@ class InitConfig(ConfigBase):
     fit_iterations: int = Field(60, ge=1)
     pca_components: int = Field(25, ge=1, le=45)
     """PCA components of `pose_pca` (the paper optimizes 25)."""
+    mask_and_keying: bool = True
+    """Keep only the mask pixels the rig keying also calls hand (depth above the pad, not green, not the
+    dark stocking): removes the segmenter's background and forearm spill."""
+    mask_keying_grow_px: int = Field(1, ge=0, le=3)
+    """Growth of the depth support of the keying used by `mask_and_keying`, pixels (the box keying grows 3)."""
+    depth_refine: bool = True
+    """Refine root, translation and orientation by a rigid fit of the init hand to the used views'
+    depth points inside their masks (`egopressure.init.depth_fit`); `root` is then the fitted wrist."""
+    depth_orientation_candidates: bool = True
+    """Try every used view's regressor pose (besides the keypoint-refined one) in the depth fit and keep
+    the one whose fitted surface explains the depth points best (multi-view consistency)."""
+    depth_erode_px: int = Field(2, ge=0)
+    """Mask erosion before taking a view's depth pixels (mixed silhouette pixels), colour pixels."""
+    depth_points_per_view: int = Field(300, ge=10)
+    """Depth points per view kept for the fit (deterministic subsample)."""
+    depth_iterations: int = Field(5, ge=1)
+    """ICP iterations (correspondence updates) of the rigid depth fit."""
+    depth_scale_m: float = Field(0.004, gt=0)
+    """Final soft-l1 scale of the depth residuals, metres (the first iteration uses 5x)."""
+    depth_min_points: int = Field(60, ge=10)
+    """Frames with fewer depth points keep the keypoint-based root."""
+    depth_articulated: bool = False
+    """After the rigid fit, also fit articulation (PCA), orientation and translation to the depth points
+    and the masks (slower; small gain on the benchmark)."""
+    depth_articulated_iterations: int = Field(20, ge=1)
+    depth_silhouette_weight: float = Field(0.3, ge=0)
+    """Weight of the silhouette term of the articulated depth fit."""
     keying_min_height_m: float = 0.004
     keying_green_margin: float = 18.0
     keying_dark_red: float = 55.0
@@ -186,6 +213,7 @@ class InitStageDef(StageDef):
 
 INIT_CODE = ("egopressure.init.stage", "egopressure.init.sam", "egopressure.init.hamer", "egopressure.init.crops",
              "egopressure.init.boxes", "egopressure.init.triangulation", "egopressure.init.keypoint_fit",
+             "egopressure.init.depth_fit",
              "egopressure.init.mediapipe", "egopressure.hand", "egopressure.io.frames", "egopressure.rig")
 """The modules the stage runs (the training code is covered by the model files' sha256)."""
 STAGE = InitStageDef("init", code=INIT_CODE, version="1")
@@ -268,16 +296,20 @@ class Initializer:
         return self._models[side]
 
     # -- one view ---------------------------------------------------------------------
-    def box(self, bgr: np.ndarray, depth_mm: np.ndarray | None, calib) -> np.ndarray | None:
-        """Hand box (4,) of one view: detector, else rig keying on the raw depth (Hd, Wd) uint16 mm."""
-        from egopressure.init.boxes import rig_hand_box
+    def box(self, bgr: np.ndarray, depth_mm: np.ndarray | None, calib, keyed: np.ndarray | None = None
+            ) -> np.ndarray | None:
+        """Hand box (4,) of one view: detector, else rig keying on the raw depth (Hd, Wd) uint16 mm
+        (`keyed`: its keying mask when already computed)."""
+        from egopressure.init.boxes import hand_box_of_keying, keying_mask
 
         if self.detector is not None:
             b = self.detector(bgr)
         elif depth_mm is None:
             return None
         else:
-            b = rig_hand_box(bgr, depth_mm, calib, self.keying)
+            if keyed is None:
+                keyed = keying_mask(bgr, depth_mm, calib, self.keying)
+            b = hand_box_of_keying(keyed, self.keying)
         if b is None or max(b[2] - b[0], b[3] - b[1]) < self.cfg.min_box_px:
             return None
         return b
@@ -327,7 +359,8 @@ class Initializer:
 
         from egopressure.hand.lbs import HandLayer
         from egopressure.hand.pca import articulation_to_pca
-        from egopressure.init.boxes import box_of_mask
+        from egopressure.init.boxes import box_of_mask, keying_masks
+        from egopressure.init.depth_fit import hand_cloud, hand_points_world
         from egopressure.init.keypoint_fit import fit_mano_to_keypoints
         from egopressure.init.triangulation import projection_matrix, triangulate_robust
 
@@ -359,16 +392,25 @@ class Initializer:
         kp3 = np.full((T, 21, 3), np.nan)
         kp3_views = np.zeros((T, 21), np.int16)
         chosen = np.full(T, -1, np.int16)
+        clouds: list = [None] * T
         t_start = time.perf_counter()
         for t in range(T):
             views: dict[int, ViewResult] = {}
             imgs: dict[int, np.ndarray] = {}
+            depths: dict[int, np.ndarray] = {}
+            keyed: dict[int, np.ndarray] = {}
             for v, (tok, cam) in enumerate(zip(STATIC_TOKENS, cams)):
                 bgr = frames.color(t, tok)
                 if bgr is None:
                     continue
-                depth = frames.depth(t, tok) if self.detector is None else None
-                b = self.box(bgr, depth, cam)
+                depth = frames.depth(t, tok) if (self.detector is None or cfg.depth_refine or
+                                                 cfg.mask_and_keying) else None
+                box_keyed = None
+                if depth is not None:
+                    depths[v] = depth
+                    if self.detector is None or cfg.mask_and_keying:
+                        box_keyed, keyed[v] = keying_masks(bgr, depth, cam, self.keying, cfg.mask_keying_grow_px)
+                b = self.box(bgr, depth, cam, box_keyed)
                 if b is None:
                     continue
                 imgs[v] = bgr
@@ -379,6 +421,8 @@ class Initializer:
                        views[v].keypoints_2d[0] for v, c in enumerate(cams) if v in views}
             for v in list(views):
                 self.segment(imgs[v], views[v], root_uv[v], side)
+                if cfg.mask_and_keying and v in keyed and views[v].mask is not None:
+                    views[v].mask = views[v].mask & keyed[v]
                 if cfg.refine_box_from_mask and views[v].mask is not None and views[v].mask.any():
                     b2 = box_of_mask(views[v].mask)
                     if b2 is not None and max(b2[2] - b2[0], b2[3] - b2[1]) >= cfg.min_box_px:
@@ -427,6 +471,10 @@ class Initializer:
                     view_conf[t, v] = float(views[v].mask_score) * agree
             elif len(use) == 1:
                 view_conf[t, use[0]] = float(views[use[0]].mask_score)
+            if cfg.depth_refine:
+                pv = {v: hand_points_world(depths[v], cams[v], views[v].mask, cfg.depth_erode_px,
+                                           cfg.keying_min_height_m) for v in use if v in depths}
+                clouds[t] = hand_cloud(pv, {v: cams[v].center for v in pv}, cfg.depth_points_per_view, rng_seed=t)
             if use and self.regressor is not None:
                 chosen[t] = use[int(np.argmax(view_conf[t, use]))]
             progress.advance("init frames", t + 1, T)
@@ -454,6 +502,10 @@ class Initializer:
                                         iterations=cfg.fit_iterations)
             full_pose = np.where(fit_ok[:, None], fit.full_pose, full_pose)
             transl = np.where(fit_ok[:, None], fit.transl, transl)
+        depth_fitted = np.zeros(T, bool)
+        if cfg.depth_refine:
+            full_pose, transl, root, depth_fitted = self._depth_refine(
+                layer, betas, full_pose, transl, root, clouds, view_pose, views_used, masks, cams)
         pose_pca = articulation_to_pca(full_pose[:, 3:], model.hands_components, cfg.pca_components)
         flags = np.where(n_used < 2, FLAG_FEW_VIEWS, 0).astype(np.uint8)
         with torch.no_grad():
@@ -491,9 +543,70 @@ class Initializer:
         out.metrics.update({
             "frames": float(T), "flagged_frames": float((flags & FLAG_FEW_VIEWS > 0).sum()),
             "views_used_median": float(np.median(n_used)) if T else 0.0,
-            "detections": float(has_detection.sum()), "s_per_frame": t_views / max(T, 1),
+            "detections": float(has_detection.sum()), "s_per_frame": (time.perf_counter() - t_start) / max(T, 1),
+            "views_s_per_frame": t_views / max(T, 1), "depth_fitted_frames": float(depth_fitted.sum()),
         })
         out.summary["models"] = {k: file_digest(p) for k, p in resolved_models(cfg).items()}
+
+    def _depth_refine(self, layer, betas, full_pose, transl, root, clouds, view_pose, views_used, masks, cams):
+        """Rigid (optionally articulated) fit of the init hand to each frame's depth cloud
+        (`egopressure.init.depth_fit`); returns full_pose, transl, root (the fitted wrist) and
+        the frames fitted (T,) bool. Frames without enough depth points keep their input."""
+        import torch
+
+        from egopressure.init.depth_fit import Silhouette, fit_mano_to_clouds, fit_rigid_to_points, \
+            sample_surface, surface_samples
+
+        cfg = self.cfg
+        T = len(full_pose)
+        full_pose, transl, root = full_pose.copy(), transl.copy(), root.copy()
+        fitted = np.zeros(T, bool)
+        sid, sw = surface_samples(layer.model.faces)
+        b1 = torch.as_tensor(np.asarray(betas, np.float64)[None])
+        for t in range(T):
+            c = clouds[t]
+            if c is None or len(c) < cfg.depth_min_points or not np.all(np.isfinite(transl[t])):
+                continue
+            cands = [full_pose[t]]
+            if cfg.depth_orientation_candidates:
+                cands += [view_pose[t, v].astype(np.float64) for v in np.nonzero(views_used[t])[0]
+                          if np.all(np.isfinite(view_pose[t, v]))]
+            best = None
+            with torch.no_grad():
+                outs = layer(b1.expand(len(cands), 10), torch.as_tensor(np.stack(cands)),
+                             transl=torch.as_tensor(np.tile(transl[t], (len(cands), 1))))
+            for i, p in enumerate(cands):
+                vs = sample_surface(outs.vertices[i].numpy(), sid, sw)
+                ns = sample_surface(outs.normals[i].numpy(), sid, sw)
+                wrist = outs.keypoints[i, 0].numpy()
+                fit = fit_rigid_to_points(vs, ns, wrist, c, iterations=cfg.depth_iterations,
+                                          scale_start_m=5 * cfg.depth_scale_m, scale_end_m=cfg.depth_scale_m)
+                if best is None or fit.cost < best[0].cost:
+                    best = (fit, p, wrist)
+            fit, p, wrist = best
+            if not np.isfinite(fit.cost):
+                continue
+            go = (Rotation.from_matrix(fit.R) * Rotation.from_rotvec(p[:3])).as_rotvec()
+            full_pose[t] = np.concatenate([go, p[3:]])
+            # MANO's global orientation turns the hand about its root joint, the pivot of the fit:
+            # the rotated hand is the pose with the composed orientation, and the translation adds.
+            transl[t] = transl[t] + fit.t
+            fitted[t] = True
+        if cfg.depth_articulated and fitted.any():
+            sils = [[Silhouette.from_mask(masks[t, v] > 0, cams[v].R, cams[v].T, cams[v].color)
+                     for v in np.nonzero(views_used[t])[0]] if fitted[t] else [] for t in range(T)]
+            cf = fit_mano_to_clouds(layer, [clouds[t] if fitted[t] else None for t in range(T)], sils,
+                                    full_pose, transl, betas, layer.model.hands_components,
+                                    n_pca=cfg.pca_components, iterations=cfg.depth_articulated_iterations,
+                                    scale_m=cfg.depth_scale_m, silhouette_weight=cfg.depth_silhouette_weight)
+            full_pose = np.where(cf.fitted[:, None], cf.full_pose, full_pose)
+            transl = np.where(cf.fitted[:, None], cf.transl, transl)
+        if fitted.any():
+            with torch.no_grad():
+                kp = layer(b1.expand(T, 10), torch.as_tensor(full_pose),
+                           transl=torch.as_tensor(np.nan_to_num(transl))).keypoints.numpy()
+            root = np.where(fitted[:, None], kp[:, 0], root)
+        return full_pose, transl, root, fitted
 
     def _triangulate_root(self, views: dict, cams, P):
         from egopressure.init.triangulation import triangulate_robust

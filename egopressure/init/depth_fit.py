@@ -1,0 +1,421 @@
+"""Root and orientation of the init hand from the static views' depth.
+
+Every static camera is RGB-D. The hand's depth pixels of all views, taken
+where the view's hand mask says "hand", form one world point cloud of the
+visible hand surface; fitting the MANO-format hand (at the regressor's pose)
+to it fixes the translation, which the per-view 2D keypoints of a small
+regressor get wrong by centimetres.
+
+`hand_points_world` (one view): valid depth pixels are back-projected with
+the depth intrinsics, moved to the world, kept when they lie above the pad
+(z < -`min_height_m`, the pad is z = 0) inside the workspace, projected into
+the colour view (distortion applied) and kept when they land inside the
+view's mask eroded by `erode_px` (mixed pixels at the silhouette and the
+mask's own edge errors are left out). The camera centre of each point is
+kept: only mesh vertices facing that camera may explain it.
+
+`fit_rigid_to_points` (one frame): the posed hand's vertices (articulation
+fixed) are moved rigidly, rotation about the wrist joint then translation,
+
+    min_{r, t}  sum_i rho( n_j . (p_i - v_j(r, t)) )^2 + w_pt |p_i - v_j|^2 terms
+
+with v_j the nearest front-facing vertex of p_i (ICP: correspondences
+re-found each outer iteration; scipy least_squares with a soft-l1 loss
+whose scale shrinks from `scale_start_m` to `scale_end_m`). Before the
+first iteration the translation moves the front-facing vertices' centroid
+onto the points' (the keypoint root may be centimetres off). The cost of the
+final correspondences ranks candidate orientations (`choose_orientation`).
+
+Units: metres, radians; world frame (pad top z = 0, the hand at z < 0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from egopressure.rig.camera import CameraCalibration
+
+
+@dataclass(frozen=True)
+class HandCloud:
+    """Hand surface points of one frame over all views.
+
+    `points` (N, 3) world metres; `centers` (V, 3) camera centres of the views
+    that gave points; `view` (N,) int index into `centers` per point."""
+
+    points: np.ndarray
+    centers: np.ndarray
+    view: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+_RAYS: dict = {}
+
+
+def hand_points_world(depth_mm: np.ndarray, calib: CameraCalibration, mask: np.ndarray,
+                      erode_px: int = 2, min_height_m: float = 0.004,
+                      workspace_m: tuple[float, float, float] = (0.30, 0.30, 0.40)) -> np.ndarray:
+    """World points (N, 3) metres of the depth pixels of one static view that
+    land inside `mask` (H, W) bool (eroded by `erode_px`) and lie above the pad.
+
+    `depth_mm` (Hd, Wd) uint16 in the depth sensor's frame (`SequenceFrames.depth`)."""
+    from egopressure.rig.registration import depth_pixel_rays
+
+    c, d = calib.color, calib.depth
+    if depth_mm.shape != (d.height, d.width):
+        raise ValueError(f"depth image is {depth_mm.shape}, depth intrinsics say {(d.height, d.width)}")
+    if mask.shape != (c.height, c.width):
+        raise ValueError(f"mask is {mask.shape}, colour intrinsics say {(c.height, c.width)}")
+    m = mask.astype(np.uint8)
+    if erode_px > 0:
+        m = cv2.erode(m, np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8))
+    if not m.any():
+        return np.zeros((0, 3))
+    key = (calib.token, d)
+    if key not in _RAYS:
+        _RAYS[key] = depth_pixel_rays(d)
+    rays = _RAYS[key]
+    valid = depth_mm > 0
+    p_d = rays[valid] * (depth_mm[valid].astype(np.float64) / 1000.0)[:, None]
+    d2w = np.linalg.inv(calib.world_to_depth())
+    pw = p_d @ d2w[:3, :3].T + d2w[:3, 3]
+    hx, hy, hz = workspace_m
+    keep = (pw[:, 2] < -min_height_m) & (pw[:, 2] > -hz) & (np.abs(pw[:, 0]) < hx) & (np.abs(pw[:, 1]) < hy)
+    if not keep.any():
+        return np.zeros((0, 3))
+    pw, p_d = pw[keep], p_d[keep]
+    pc = p_d @ calib.depth_to_color[:3, :3].T + calib.depth_to_color[:3, 3]
+    front = pc[:, 2] > 1e-3
+    pw, pc = pw[front], pc[front]
+    if not len(pc):
+        return np.zeros((0, 3))
+    uv, _ = cv2.projectPoints(pc, np.zeros(3), np.zeros(3), c.K, c.dist)
+    uv = np.floor(uv.reshape(-1, 2) + 0.5).astype(np.int64)
+    ok = (uv[:, 0] >= 0) & (uv[:, 0] < c.width) & (uv[:, 1] >= 0) & (uv[:, 1] < c.height)
+    ok[ok] = m[uv[ok, 1], uv[ok, 0]] > 0
+    return pw[ok]
+
+
+def hand_cloud(points_per_view: dict[int, np.ndarray], centers: dict[int, np.ndarray],
+               max_points_per_view: int = 1500, rng_seed: int = 0) -> HandCloud:
+    """Join the views' points (a deterministic subsample of at most
+    `max_points_per_view` each, so one close camera does not dominate)."""
+    pts, idx, cen = [], [], []
+    rng = np.random.default_rng(rng_seed)
+    for v in sorted(points_per_view):
+        p = np.asarray(points_per_view[v], np.float64).reshape(-1, 3)
+        if not len(p):
+            continue
+        if len(p) > max_points_per_view:
+            p = p[np.sort(rng.choice(len(p), max_points_per_view, replace=False))]
+        idx.append(np.full(len(p), len(cen)))
+        cen.append(np.asarray(centers[v], np.float64))
+        pts.append(p)
+    if not pts:
+        return HandCloud(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64))
+    return HandCloud(np.concatenate(pts), np.stack(cen), np.concatenate(idx))
+
+
+@dataclass(frozen=True)
+class RigidFit:
+    """`R` (3, 3) rotation about `pivot` then translation `t` (3,) applied to
+    the input vertices; `cost` robust mean residual (m) of the final
+    correspondences; `inliers` fraction of points within 3 x the final scale."""
+
+    R: np.ndarray
+    t: np.ndarray
+    cost: float
+    inliers: float
+
+    def apply(self, x: np.ndarray, pivot: np.ndarray) -> np.ndarray:
+        return (np.asarray(x) - pivot) @ self.R.T + pivot + self.t
+
+
+def _correspond(verts: np.ndarray, normals: np.ndarray, cloud: HandCloud, min_facing: float = 0.0):
+    """Per point the nearest vertex facing the point's camera: (index (N,), ok (N,) bool)."""
+    N = len(cloud)
+    j = np.zeros(N, np.int64)
+    ok = np.zeros(N, bool)
+    for c in range(len(cloud.centers)):
+        sel = np.nonzero(cloud.view == c)[0]
+        if not len(sel):
+            continue
+        to_cam = cloud.centers[c] - verts
+        facing = np.einsum("ij,ij->i", normals, to_cam) > min_facing * np.linalg.norm(to_cam, axis=1)
+        ids = np.nonzero(facing)[0]
+        if len(ids) < 4:
+            continue
+        _, k = cKDTree(verts[ids]).query(cloud.points[sel])
+        j[sel] = ids[k]
+        ok[sel] = True
+    return j, ok
+
+
+def fit_rigid_to_points(verts: np.ndarray, normals: np.ndarray, pivot: np.ndarray, cloud: HandCloud,
+                        rotate: bool = True, iterations: int = 8, scale_start_m: float = 0.02,
+                        scale_end_m: float = 0.004, point_weight: float = 0.1,
+                        center_first: bool = True) -> RigidFit:
+    """Rigid ICP of the posed hand (`verts`, `normals` (778, 3) world, `pivot`
+    (3,) the wrist) to `cloud` (module docstring)."""
+    verts = np.asarray(verts, np.float64)
+    normals = np.asarray(normals, np.float64)
+    pivot = np.asarray(pivot, np.float64)
+    R = np.eye(3)
+    t = np.zeros(3)
+    if len(cloud) < 10:
+        return RigidFit(R, t, np.inf, 0.0)
+    if center_first:
+        j, ok = _correspond(verts, normals, cloud)
+        facing = np.unique(j[ok])
+        if len(facing):
+            t = np.median(cloud.points, 0) - np.median(verts[facing], 0)
+    sw = np.sqrt(point_weight)
+    scales = np.geomspace(scale_start_m, scale_end_m, max(iterations, 1))
+    P = cloud.points
+    x = np.concatenate([np.zeros(3), t])
+    for it in range(iterations):
+        Rx = Rotation.from_rotvec(x[:3]).as_matrix() @ R
+        vw = (verts - pivot) @ Rx.T + pivot + x[3:]
+        nw = normals @ Rx.T
+        j, ok = _correspond(vw, nw, cloud)
+        if ok.sum() < 10:
+            break
+        # Correspondences in the input (unmoved) mesh frame: residuals are smooth in x.
+        pj, vj, nj = P[ok], verts[j[ok]], normals[j[ok]]
+        R = Rx
+        t0 = x[3:].copy()
+
+        def res(y):
+            Ry = Rotation.from_rotvec(y[:3]).as_matrix() @ R
+            v = (vj - pivot) @ Ry.T + pivot + y[3:]
+            n = nj @ Ry.T
+            d = pj - v
+            return np.concatenate([np.einsum("ij,ij->i", d, n), sw * d.ravel()])
+
+        y0 = np.concatenate([np.zeros(3), t0])
+        if not rotate:
+            def res_t(y3):
+                return res(np.concatenate([np.zeros(3), y3]))
+            sol = least_squares(res_t, t0, loss="soft_l1", f_scale=scales[it], max_nfev=30, x_scale=0.01)
+            x = np.concatenate([np.zeros(3), sol.x])
+        else:
+            sol = least_squares(res, y0, loss="soft_l1", f_scale=scales[it], max_nfev=30,
+                                x_scale=np.array([0.1, 0.1, 0.1, 0.01, 0.01, 0.01]))
+            x = sol.x
+    Rf = Rotation.from_rotvec(x[:3]).as_matrix() @ R
+    t = x[3:]
+    vw = (verts - pivot) @ Rf.T + pivot + t
+    j, ok = _correspond(vw, normals @ Rf.T, cloud)
+    d = np.linalg.norm(P[ok] - vw[j[ok]], axis=1)
+    s = scale_end_m
+    cost = float(np.mean(2 * s * (np.sqrt(1 + (d / s) ** 2) - 1))) if len(d) else np.inf
+    inl = float(np.mean(d < 3 * s)) if len(d) else 0.0
+    # Points no vertex faces count as misses (a wrong orientation hides them).
+    cost = cost * len(P) / max(ok.sum(), 1)
+    return RigidFit(Rf, t, cost, inl * ok.mean())
+
+
+
+
+
+# -- articulated fit to the clouds and silhouettes of all frames ------------------------
+
+
+def surface_samples(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Dense barycentric sampling of the mesh surface: every vertex, every edge
+    midpoint and every face centroid (point-to-vertex distances of a 7 mm mesh
+    would otherwise bias the fit tangentially). Returns vertex ids (S, 3)
+    int64 and weights (S, 3) (a sample is sum_k w_k v_ids_k)."""
+    f = np.asarray(faces, np.int64)
+    nv = int(f.max()) + 1
+    e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1), axis=0)
+    ids = np.concatenate([np.repeat(np.arange(nv)[:, None], 3, 1), np.concatenate([e, e[:, :1]], 1), f])
+    w = np.concatenate([np.tile([1.0, 0.0, 0.0], (nv, 1)), np.tile([0.5, 0.5, 0.0], (len(e), 1)),
+                        np.full((len(f), 3), 1.0 / 3.0)])
+    return ids, w
+
+
+def sample_surface(x, ids, w):
+    """Surface samples (..., S, 3) of vertices x (..., V, 3) (numpy or torch; `surface_samples`)."""
+    return (x[..., ids, :] * w[..., None]).sum(-2)
+
+
+@dataclass(frozen=True)
+class Silhouette:
+    """One view's mask for the silhouette term: `dist_px` (H, W) float32
+    distance (pixels) to the mask outside it (0 inside), with the view's
+    world -> colour `R` (3, 3), `T` (3,) and colour intrinsics `intr`."""
+
+    dist_px: np.ndarray
+    R: np.ndarray
+    T: np.ndarray
+    intr: object
+
+    @staticmethod
+    def from_mask(mask: np.ndarray, R, T, intr, grow_px: int = 1) -> "Silhouette":
+        m = mask.astype(np.uint8)
+        if grow_px > 0:
+            m = cv2.dilate(m, np.ones((2 * grow_px + 1, 2 * grow_px + 1), np.uint8))
+        dist = cv2.distanceTransform((1 - m).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float32)
+        return Silhouette(dist, np.asarray(R, np.float64), np.asarray(T, np.float64), intr)
+
+
+def _project_torch(x, R, T, intr):
+    """World points (B, N, 3) -> distorted pixels (B, N, 2) and camera z (B, N) (OpenCV model)."""
+    import torch
+
+    pc = x @ torch.as_tensor(R, dtype=x.dtype).T + torch.as_tensor(T, dtype=x.dtype)
+    z = pc[..., 2].clamp_min(1e-4)
+    a, b = pc[..., 0] / z, pc[..., 1] / z
+    d = np.zeros(8)
+    dd = np.asarray(intr.dist, np.float64).ravel()
+    d[:len(dd)] = dd[:8]
+    k1, k2, p1, p2, k3, k4, k5, k6 = d
+    r2 = a * a + b * b
+    rad = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    xd = a * rad + 2 * p1 * a * b + p2 * (r2 + 2 * a * a)
+    yd = b * rad + p1 * (r2 + 2 * b * b) + 2 * p2 * a * b
+    return torch.stack([intr.fx * xd + intr.cx, intr.fy * yd + intr.cy], -1), z
+
+
+@dataclass(frozen=True)
+class CloudFit:
+    """Per frame: `full_pose` (T, 48), `transl` (T, 3), `point_rms_m` (T,) RMS
+    point-to-surface distance of the inlier points after the fit (NaN: no fit),
+    `fitted` (T,) bool."""
+
+    full_pose: np.ndarray
+    transl: np.ndarray
+    point_rms_m: np.ndarray
+    fitted: np.ndarray
+
+
+def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], silhouettes: list[list[Silhouette]],
+                       init_full_pose: np.ndarray, init_transl: np.ndarray, betas: np.ndarray,
+                       components: np.ndarray, n_pca: int = 25, outer: int = 4, iterations: int = 25,
+                       scale_m: float = 0.004, silhouette_weight: float = 0.3, pca_prior: float = 1e-3,
+                       orient_prior: float = 0.0, max_points: int = 3000) -> CloudFit:
+    """Articulated MANO fit of all frames to their clouds and silhouettes.
+
+    Unknowns per frame: global orientation (3), an articulation change in the
+    first `n_pca` PCA components (`components` (45, 45) rows) and the
+    translation (3); betas fixed. Per outer iteration the correspondences
+    (nearest front-facing surface sample of each point) are re-found, then
+    L-BFGS-B minimises
+
+        mean_i rho(n . (p_i - s_i)) + 0.05 |p_i - s_i|^2 terms          (points)
+        + w_s mean_{views, vertices} rho(dist_px(uv) z / f)             (silhouettes)
+        + pca_prior |delta_pca|^2
+
+    (rho soft-l1 at `scale_m`). Frames with no cloud keep their initialization."""
+    import torch
+    from scipy.optimize import minimize
+
+    T = len(clouds)
+    fp0 = np.asarray(init_full_pose, np.float64).reshape(T, 48)
+    tr0 = np.asarray(init_transl, np.float64).reshape(T, 3)
+    ok = np.array([c is not None and len(c) >= 30 and np.all(np.isfinite(fp0[t])) and np.all(np.isfinite(tr0[t]))
+                   for t, c in enumerate(clouds)])
+    out_fp, out_tr = fp0.copy(), tr0.copy()
+    rms = np.full(T, np.nan)
+    if not ok.any():
+        return CloudFit(out_fp, out_tr, rms, ok)
+    idx = np.nonzero(ok)[0]
+    B = len(idx)
+    dt = torch.float64
+    betas_t = torch.as_tensor(np.tile(np.asarray(betas, np.float64).reshape(1, 10), (B, 1)))
+    comp = torch.as_tensor(np.array(components, np.float64)[:n_pca])
+    art0 = torch.as_tensor(fp0[idx, 3:])
+    faces = np.asarray(layer.model.faces)
+    sid, sw_ = surface_samples(faces)
+    sid, sw_ = torch.as_tensor(sid), torch.as_tensor(sw_)
+    rng = np.random.default_rng(0)
+    clouds_b = []
+    for t in idx:
+        c = clouds[t]
+        if len(c) > max_points:
+            keep = np.sort(rng.choice(len(c), max_points, replace=False))
+            c = HandCloud(c.points[keep], c.centers, c.view[keep])
+        clouds_b.append(c)
+    # Silhouette samplers: distance maps as (1, 1, H, W) tensors per (frame, view).
+    sils = [[(torch.as_tensor(s.dist_px)[None, None].to(dt), s) for s in silhouettes[t]] for t in idx]
+
+    x = np.concatenate([fp0[idx, :3].ravel(), np.zeros(B * n_pca), tr0[idx].ravel()])
+
+    def unpack(xt):
+        go = xt[:3 * B].view(B, 3)
+        dp = xt[3 * B:3 * B + n_pca * B].view(B, n_pca)
+        tr = xt[3 * B + n_pca * B:].view(B, 3)
+        return go, dp, tr
+
+    def forward(xt):
+        go, dp, tr = unpack(xt)
+        pose = torch.cat([go, art0 + dp @ comp], 1)
+        o = layer(betas_t, pose, transl=tr)
+        return o, dp
+
+    s = scale_m
+    rho = lambda r2: 2 * s * s * (torch.sqrt(1 + r2 / (s * s)) - 1)  # soft-l1 of a squared residual, m^2
+    for it in range(outer):
+        with torch.no_grad():
+            o, _ = forward(torch.as_tensor(x))
+            samp = sample_surface(o.vertices, sid, sw_)  # (B, S, 3)
+            nrm = sample_surface(o.normals, sid, sw_)
+            nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        P, J, M = [], [], []
+        for b, c in enumerate(clouds_b):
+            j, okc = _correspond(samp[b].numpy(), nrm[b].numpy(), c)
+            P.append(torch.as_tensor(c.points[okc]))
+            J.append(torch.as_tensor(j[okc]))
+        def loss_grad(xv):
+            xt = torch.tensor(xv, requires_grad=True)
+            o, dp = forward(xt)
+            loss = torch.zeros((), dtype=dt)
+            for b in range(B):
+                if not len(P[b]):
+                    continue
+                d = P[b] - sample_surface(o.vertices[b], sid[J[b]], sw_[J[b]])
+                n = sample_surface(o.normals[b], sid[J[b]], sw_[J[b]])
+                n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+                rn = (d * n).sum(-1)
+                loss = loss + (rho(rn ** 2) + 0.05 * rho((d ** 2).sum(-1))).mean()
+                if silhouette_weight > 0 and sils[b]:
+                    ls = 0.0
+                    for dist_t, sv in sils[b]:
+                        uv, z = _project_torch(o.vertices[b:b + 1], sv.R, sv.T, sv.intr)
+                        H, W = sv.dist_px.shape
+                        g = torch.stack([(uv[..., 0] + 0.5) / W * 2 - 1, (uv[..., 1] + 0.5) / H * 2 - 1], -1)
+                        dpx = torch.nn.functional.grid_sample(dist_t, g[:, None], mode="bilinear",
+                                                              padding_mode="border", align_corners=False)[0, 0, 0]
+                        ls = ls + rho((dpx * z[0] / sv.intr.fx) ** 2).mean()
+                    loss = loss + silhouette_weight * ls / len(sils[b])
+            loss = loss / B + pca_prior * (dp ** 2).sum() / B
+            loss.backward()
+            return float(loss.detach()), xt.grad.numpy().astype(np.float64)
+        x = minimize(loss_grad, x, jac=True, method="L-BFGS-B",
+                     options={"maxiter": int(iterations), "ftol": 1e-15, "gtol": 1e-12}).x
+    with torch.no_grad():
+        o, dp = forward(torch.as_tensor(x))
+        go, _, tr = unpack(torch.as_tensor(x))
+        pose = torch.cat([go, art0 + dp @ comp], 1).numpy()
+        samp = sample_surface(o.vertices, sid, sw_).numpy()
+        nrm = sample_surface(o.normals, sid, sw_).numpy()
+    for b, t in enumerate(idx):
+        out_fp[t], out_tr[t] = pose[b], tr.numpy()[b]
+        j, okc = _correspond(samp[b], nrm[b], clouds_b[b])
+        d = np.linalg.norm(clouds_b[b].points[okc] - samp[b][j[okc]], axis=1)
+        d = d[d < 3 * scale_m]
+        rms[t] = float(np.sqrt(np.mean(d ** 2))) if len(d) else np.nan
+    return CloudFit(out_fp, out_tr, rms, ok)
+
+
+__all__ = ["CloudFit", "HandCloud", "RigidFit", "Silhouette", "fit_mano_to_clouds", "fit_rigid_to_points",
+           "hand_cloud", "hand_points_world", "sample_surface", "surface_samples"]
