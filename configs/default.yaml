@@ -86,6 +86,234 @@ init:
   keying_green_margin: 18.0
   keying_dark_red: 55.0
   threads: 1
+calibration:
+  pose:
+    hand_model: synthetic
+    render:
+      weight_mask: 1.0
+      weight_appearance: 1.0
+      weight_depth: 1.0
+      crop_margin: 1.3
+      crop_schedule:
+      - - 32
+        - 24
+      - - 64
+        - 12
+      blur_sigma: 0.5
+      blur_eps: 0.001
+      texture_size: 32
+      depth_culling: true
+      obstacle_boxes:
+      - - - -0.125
+          - -0.08475
+          - 0.0
+        - - 0.125
+          - 0.08475
+          - 0.0065
+      - - - -0.175
+          - -0.115
+          - 0.0065
+        - - 0.175
+          - 0.102
+          - 0.0125
+      - - - -0.05
+          - -0.05
+          - 0.0125
+        - - 0.05
+          - 0.05
+          - 0.0375
+      - - - -0.022
+          - -0.022
+          - 0.0375
+        - - 0.022
+          - 0.022
+          - 0.28
+      min_mask_pixels: 40
+      min_views: 2
+    batch_size: 8
+    first_batch_iterations_factor: 2.0
+    warm_start: true
+    align_translation: true
+    lr_orient: 0.02
+    lr_pose: 0.06
+    lr_transl: 0.002
+    lr_texture: 0.05
+    lr_decay: 0.5
+    intersection:
+      sigma_mm: 0.5
+      cone_height_factor: 2.0
+      ignore_adjacent_parts: true
+      pad_box:
+      - - -0.125
+        - -0.08475
+        - 0.0
+      - - 0.125
+        - 0.08475
+        - 0.0065
+      pad_tolerance_mm: 4.0
+    weight_intersection: 0.002
+    weight_pad_collision: 0.01
+    weight_temporal: 0.005
+    weight_pose_prior: 0.0
+    intersection_every: 6
+    n_pca: 25
+    betas_fallback: error
+  frame_stride: 2
+  lr_betas: 0.05
+  weight_betas: 0.002
+  betas_start: init
+  max_abs_beta: 3.0
+pose:
+  hand_model: synthetic
+  render:
+    weight_mask: 1.0
+    weight_appearance: 1.0
+    weight_depth: 1.0
+    crop_margin: 1.3
+    crop_schedule:
+    - - 32
+      - 24
+    - - 64
+      - 12
+    blur_sigma: 0.5
+    blur_eps: 0.001
+    texture_size: 32
+    depth_culling: true
+    obstacle_boxes:
+    - - - -0.125
+        - -0.08475
+        - 0.0
+      - - 0.125
+        - 0.08475
+        - 0.0065
+    - - - -0.175
+        - -0.115
+        - 0.0065
+      - - 0.175
+        - 0.102
+        - 0.0125
+    - - - -0.05
+        - -0.05
+        - 0.0125
+      - - 0.05
+        - 0.05
+        - 0.0375
+    - - - -0.022
+        - -0.022
+        - 0.0375
+      - - 0.022
+        - 0.022
+        - 0.28
+    min_mask_pixels: 40
+    min_views: 2
+  batch_size: 8
+  first_batch_iterations_factor: 2.0
+  warm_start: true
+  align_translation: true
+  lr_orient: 0.02
+  lr_pose: 0.06
+  lr_transl: 0.002
+  lr_texture: 0.05
+  lr_decay: 0.5
+  intersection:
+    sigma_mm: 0.5
+    cone_height_factor: 2.0
+    ignore_adjacent_parts: true
+    pad_box:
+    - - -0.125
+      - -0.08475
+      - 0.0
+    - - 0.125
+      - 0.08475
+      - 0.0065
+    pad_tolerance_mm: 4.0
+  weight_intersection: 0.002
+  weight_pad_collision: 0.01
+  weight_temporal: 0.005
+  weight_pose_prior: 0.0
+  intersection_every: 6
+  n_pca: 25
+  betas_fallback: error
+shape:
+  render:
+    weight_mask: 1.0
+    weight_appearance: 1.0
+    weight_depth: 1.0
+    crop_margin: 1.3
+    crop_schedule:
+    - - 64
+      - 14
+    blur_sigma: 0.5
+    blur_eps: 0.001
+    texture_size: 32
+    depth_culling: true
+    obstacle_boxes:
+    - - - -0.125
+        - -0.08475
+        - 0.0
+      - - 0.125
+        - 0.08475
+        - 0.0065
+    - - - -0.175
+        - -0.115
+        - 0.0065
+      - - 0.175
+        - 0.102
+        - 0.0125
+    - - - -0.05
+        - -0.05
+        - 0.0125
+      - - 0.05
+        - 0.05
+        - 0.0375
+    - - - -0.022
+        - -0.022
+        - 0.0375
+      - - 0.022
+        - 0.022
+        - 0.28
+    min_mask_pixels: 40
+    min_views: 2
+  batch_size: 8
+  lr_displacement: 0.0003
+  lr_pressure: 0.1
+  lr_texture: 0.05
+  pressure_iterations: 30
+  intersection:
+    sigma_mm: 0.5
+    cone_height_factor: 2.0
+    ignore_adjacent_parts: true
+    pad_box:
+    - - -0.125
+      - -0.08475
+      - 0.0
+    - - 0.125
+      - 0.08475
+      - 0.0065
+    pad_tolerance_mm: 0.5
+  weight_intersection: 0.1
+  weight_arap: 1.0
+  weight_normal: 0.1
+  weight_laplacian: 1.0
+  weight_offset: 0.5
+  weight_pressure: 1.0
+  weight_contact: 2.0
+  contact_threshold_kpa: 0.5
+  pressure_scale_kpa: 10.0
+  pressure_uv_size: 224
+  max_displacement_m: 0.008
+  intersection_every: 5
+  pad_supersample: 2
+  pressure_bake_init: true
+  bake_tolerance_m: 0.003
+  visibility_tol_m: 0.004
+export:
+  release_dir: release
+  row_group_frames: 8
+  compression: zstd
+  mask_source: init
+  mano_dir: null
+  png_compression: 3
 runtime:
   dask_address: null
   n_workers: 2

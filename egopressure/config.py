@@ -23,8 +23,10 @@ import yaml
 from pydantic import Field, ValidationError
 
 from egopressure.configbase import ConfigBase, canonical_json, content_hash
+from egopressure.fit.config import CalibrationConfig, PoseConfig, ShapeConfig
 from egopressure.init.stage import InitConfig
 from egopressure.io.ingest import IngestConfig
+from egopressure.io.release import ExportConfig
 from egopressure.sync.config import SyncConfig
 from egopressure.tracking.config import TrackingConfig
 
@@ -68,6 +70,10 @@ class PipelineConfig(ConfigBase):
     sync: SyncConfig = Field(default_factory=SyncConfig)
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
     init: InitConfig = Field(default_factory=InitConfig)
+    calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
+    pose: PoseConfig = Field(default_factory=PoseConfig)
+    shape: ShapeConfig = Field(default_factory=ShapeConfig)
+    export: ExportConfig = Field(default_factory=ExportConfig)
     runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)
 
     def section(self, name: str) -> ConfigBase:

@@ -18,13 +18,24 @@ from dataclasses import dataclass
 @dataclass(frozen=True)
 class StageEntry:
     """`run` is "module:function"; `upstream` names the keyword arguments that
-    receive upstream references (StageRef or RawRef)."""
+    receive upstream references (StageRef or RawRef); `optional` those of them
+    that may be None (pose without a β-calibration falls back to init's betas
+    if its config allows). `device`: the function takes `device=` (a torch
+    device; runtime config, never part of the stage key)."""
 
     name: str
     run: str
     section: str
     upstream: tuple[str, ...]
     stage_def: str
+    optional: tuple[str, ...] = ()
+    device: bool = False
+    sequences: str = "all"
+    """Which sequences get the stage: "all", "calibration" (β-calibration
+    sequences only) or "annotated" (every other sequence)."""
+
+    def applies_to(self, is_calibration: bool) -> bool:
+        return self.sequences == "all" or (self.sequences == "calibration") == is_calibration
 
     def load(self) -> Callable:
         module, fn = self.run.split(":")
@@ -43,8 +54,29 @@ STAGES: dict[str, StageEntry] = {
         StageEntry("tracking", "egopressure.tracking.stage:run_tracking", "tracking", ("ingest", "sync"),
                    "egopressure.tracking.stage:STAGE"),
         StageEntry("init", "egopressure.init.stage:run_init", "init", ("ingest", "sync"), "egopressure.init.stage:STAGE"),
+        # per participant and hand, on its calibration sequence; the other sequences' pose depends on it
+        StageEntry("calibration", "egopressure.fit.calibration:run_calibration", "calibration",
+                   ("ingest", "sync", "init"), "egopressure.fit.calibration:STAGE", device=True, sequences="calibration"),
+        StageEntry("pose", "egopressure.fit.pose_optimization:run_pose", "pose",
+                   ("ingest", "sync", "init", "calibration"), "egopressure.fit.pose_optimization:STAGE",
+                   optional=("calibration",), device=True, sequences="annotated"),
     ]
 }
+
+
+def stages_for(is_calibration: bool) -> list[str]:
+    """The stages a sequence gets, in pipeline order."""
+    return [n for n, e in STAGES.items() if e.applies_to(is_calibration)]
+
+
+def is_calibration_sequence(store) -> bool | None:
+    """From the sequence.json its ingest recorded; None before ingest."""
+    if not store.has("ingest"):
+        return None
+    from egopressure.io.ingest import IngestedSequence
+
+    with IngestedSequence(store.stage_path("ingest")) as s:
+        return bool(s.meta.is_calibration)
 
 
 def stage(name: str) -> StageEntry:

@@ -17,6 +17,7 @@ from prefect import flow, get_run_logger, tags
 from prefect.artifacts import create_markdown_artifact
 
 from egopressure.config import PipelineConfig, config_to_yaml, validate_config
+from egopressure.fit.calibration import calibration_plan
 from egopressure.io.ingest import raw_ref
 from egopressure.io.raw import read_raw_session
 from flows.monitoring import publish_run_views, session_tags, tag_current_flow_run
@@ -51,14 +52,20 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
         return cfg.section(stage).model_dump(mode="json")
 
     ingest, sync, tracking, init = opts(T.ingest), opts(T.sync), opts(T.tracking), opts(T.init)
+    calibration, pose = opts(T.calibration), opts(T.pose)
     record = RunRecord()
     chains: dict[str, dict[str, Any]] = {}
     seq_runs = {}
-    for name, seq in session.sequences.items():
+    # β-calibration sequences first: every other sequence of that participant and hand waits for its betas
+    plan = calibration_plan({name: seq.meta for name, seq in session.sequences.items()})
+    order = sorted(session.sequences, key=lambda n: plan[n] != n)
+    for name in order:
+        seq = session.sequences[name]
         seq_runs[name] = create_run(uri, cfg.runtime.mlflow_experiment, name, parent_run_id=parent.run_id, tags={
             "session": session.session_id, "sequence": name, "participant": seq.meta.participant_id,
             "hand_side": seq.meta.hand_side, "gesture": seq.meta.gesture})
         common = dict(store_root=str(ws.store_root), sequence=name, mlflow=seq_runs[name], torch_threads=threads)
+        fit = dict(common, device=cfg.runtime.device)
         with tags(f"sequence:{name}", f"participant:{seq.meta.participant_id}"):
             f = {}
             f["ingest"] = ingest.submit(upstream={"raw": raw_ref(session, name)}, cfg=section("ingest"), **common)
@@ -66,6 +73,12 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
             f["tracking"] = tracking.submit(upstream={"ingest": f["ingest"], "sync": f["sync"]},
                                             cfg=section("tracking"), **common)
             f["init"] = init.submit(upstream={"ingest": f["ingest"], "sync": f["sync"]}, cfg=section("init"), **common)
+            frame_inputs = {"ingest": f["ingest"], "sync": f["sync"], "init": f["init"]}
+            if plan[name] == name:
+                f["calibration"] = calibration.submit(upstream=frame_inputs, cfg=section("calibration"), **fit)
+            else:
+                calib = chains[plan[name]]["calibration"] if plan[name] is not None else None
+                f["pose"] = pose.submit(upstream={**frame_inputs, "calibration": calib}, cfg=section("pose"), **fit)
         chains[name] = f
 
     failed = []

@@ -41,8 +41,20 @@ def stage_config(name: str, cfg: dict):
     return model.model_validate(cfg)
 
 
+def as_refs(name: str, upstream: dict[str, Any]) -> dict[str, StageRef | RawRef | None]:
+    """Upstream refs by argument name; None only where the stage allows it."""
+    optional = stage_entry(name).optional
+    out = {}
+    for k, v in upstream.items():
+        if v is None and k not in optional:
+            raise TypeError(f"stage {name}: upstream {k!r} is None")
+        out[k] = None if v is None else as_ref(v)
+    return out
+
+
 def expected_key(name: str, upstream: dict[str, Any], cfg: dict) -> str:
-    refs = [as_ref(v) for v in upstream.values()]
+    by_name = as_refs(name, upstream)
+    refs = [by_name[k] for k in stage_entry(name).upstream if by_name.get(k) is not None]  # the stage's order
     return stage_entry(name).definition().key(refs, stage_config(name, cfg))
 
 
@@ -94,14 +106,16 @@ def make_stage_task(name: str, retries: int = 1, timeout_seconds: float | None =
         timeout_seconds=timeout_seconds,
     )
     def stage_task(store_root: str, sequence: str, upstream: dict[str, Any], cfg: dict,
-                   mlflow: MlflowTarget | None = None, torch_threads: int | None = None) -> StageResult:
+                   mlflow: MlflowTarget | None = None, torch_threads: int | None = None,
+                   device: str = "auto") -> StageResult:
         logger = get_run_logger()
         _set_torch_threads(torch_threads)
         store = SequenceStore(store_root, sequence)
         progress = MlflowProgress(mlflow, logger)
-        refs = {k: as_ref(v) for k, v in upstream.items()}
+        refs = as_refs(name, upstream)
+        extra = {"device": None if device == "auto" else device} if entry.device else {}
         try:
-            result = entry.load()(store, **refs, cfg=stage_config(name, cfg), progress=progress.child(name))
+            result = entry.load()(store, **refs, cfg=stage_config(name, cfg), progress=progress.child(name), **extra)
             if result.computed:
                 progress.params(cfg, prefix=f"{name}.")
                 for k, v in result.metrics.items():
@@ -119,3 +133,5 @@ ingest = make_stage_task("ingest")
 sync = make_stage_task("sync")
 tracking = make_stage_task("tracking")
 init = make_stage_task("init")
+calibration = make_stage_task("calibration")
+pose = make_stage_task("pose")

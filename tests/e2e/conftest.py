@@ -320,7 +320,9 @@ def lab(tmp_path_factory) -> Lab:
         with temporary_settings({PREFECT_API_URL: env["PREFECT_API_URL"], PREFECT_HOME: env["PREFECT_HOME"]}):
             lab.inbox.mkdir()
             lab.config_path = root / "lab.yaml"
-            lab.config_path.write_text(f"runtime:\n  dask_address: {lab.scheduler.url}\n  torch_threads: 1\n"
+            # the quick preset's budget for the fitting stages (configs/presets/quick.yaml), one ingest worker
+            lab.config_path.write_text((REPO / "configs" / "presets" / "quick.yaml").read_text()
+                                       + f"runtime:\n  dask_address: {lab.scheduler.url}\n  torch_threads: 1\n"
                                        "ingest:\n  workers: 1\n")
             t1 = time.monotonic()
             lab.start_runner()

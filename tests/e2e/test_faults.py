@@ -106,7 +106,8 @@ def test_worker_killed_mid_sequence_retries_and_matches_undisturbed_run(lab, int
     # identical outputs: same stage keys, same datasets and attributes (provenance aside)
     assert store_fingerprint(tmp_path / "hit") == calm
     hit = Workspace(tmp_path / "hit")
-    pids = {hit.sequence(s).info(st).computed_by.split(":")[1] for s in hit.sequences() for st in STAGES}
+    pids = {hit.sequence(s).info(st).computed_by.split(":")[1] for s in hit.sequences() for st in STAGES
+            if hit.sequence(s).has(st)}
     assert str(box["killed"]) not in pids, "a stage output claims the killed process wrote it"
     assert not _tmp_files(tmp_path / "hit" / "store"), "the killed write's temporary file was left behind"
     with Client(lab.scheduler.url) as c:

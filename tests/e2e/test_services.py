@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from egopressure.config import PipelineConfig
-from egopressure.stages import STAGES
+from egopressure.stages import STAGES, is_calibration_sequence, stages_for
 
 pytestmark = [pytest.mark.services, pytest.mark.slow]
 
@@ -61,6 +61,13 @@ def harmless_override(stage: str, factor: float = 1.01) -> str:
         pytest.skip(f"stage {stage}: no float config field to change")
     key, default = hit
     return f"{key}={default * factor!r}"
+
+
+def seq_stages(workspace, sequence: str) -> list[str]:
+    """The stages `sequence` gets (β-calibration on calibration sequences, pose on the others)."""
+    from egopressure.io.store import Workspace
+
+    return stages_for(bool(is_calibration_sequence(Workspace(workspace).sequence(sequence))))
 
 
 def downstream(stage: str) -> set[str]:
@@ -135,9 +142,9 @@ def test_inbox_sessions_processed_once_with_tags_tasks_and_mlflow(lab, integrati
 
         # one task run per stage and sequence, each Completed, tagged with its sequence
         tasks = {t.name: t for t in api.task_states(fr.id)}
-        assert set(tasks) == {f"{st}-{s}" for st in STAGES for s in seqs}
+        assert set(tasks) == {f"{st}-{s}" for s in seqs for st in seq_stages(lab.workspace, s)}
         for s in seqs:
-            for st in STAGES:
+            for st in seq_stages(lab.workspace, s):
                 t = tasks[f"{st}-{s}"]
                 assert t.state == "Completed" and f"sequence:{s}" in t.tags, t
 
@@ -155,7 +162,7 @@ def test_inbox_sessions_processed_once_with_tags_tasks_and_mlflow(lab, integrati
 
         # the stages ran in the Dask workers, not in the flow's process
         for s in seqs:
-            for st in STAGES:
+            for st in seq_stages(lab.workspace, s):
                 info = ws.sequence(s).info(st)
                 assert info.computed_by.split(":")[1] in worker_pids, (info.computed_by, worker_pids)
         assert (ws.reports_dir / f"{sid}.html").is_file()
@@ -192,13 +199,13 @@ def test_rerun_with_override_executes_only_changed_stages(lab, integration):
     from deployments import prefect_api as api
     from egopressure.io.store import Workspace
 
-    names = list(STAGES)
     target = cheapest_stage(integration["lab-101"].id)
     override = harmless_override(target)
     sid, participant = "lab-101", SESSIONS["lab-101"]
     seqs = lab.sequences(participant)
     ws = Workspace(lab.workspace)
-    before = {(s, st): ws.sequence(s).info(st).write_id for s in seqs for st in names}
+    per_seq = {s: seq_stages(lab.workspace, s) for s in seqs}
+    before = {(s, st): ws.sequence(s).info(st).write_id for s in seqs for st in per_seq[s]}
 
     p = _cli(lab, "rerun", sid, "-w", str(lab.workspace), "--set", override)
     assert p.returncode == 0, p.stdout + p.stderr
@@ -209,14 +216,14 @@ def test_rerun_with_override_executes_only_changed_stages(lab, integration):
     states = {t.name: t.state for t in api.task_states(child[0].id)}
     changed = downstream(target)
     for s in seqs:
-        for st in names:
+        for st in per_seq[s]:
             assert states[f"{st}-{s}"] == ("Completed" if st in changed else "Cached"), (st, s, states)
             assert (ws.sequence(s).info(st).write_id == before[(s, st)]) == (st not in changed)
     assert "completed" in p.stdout
     arts = {a.key: a.data for a in api.artifacts(reruns[0].id)}
-    assert override in arts[f"rerun-{sid}"] and f"Cached ({len(seqs) * (len(names) - len(changed))})" in \
-        arts[f"rerun-{sid}"]
-    assert p.stdout.count("cached") >= len(seqs) * (len(names) - len(changed))
+    n_cached = sum(st not in changed for s in seqs for st in per_seq[s])
+    assert override in arts[f"rerun-{sid}"] and f"Cached ({n_cached})" in arts[f"rerun-{sid}"]
+    assert p.stdout.count("cached") >= n_cached
 
 
 def test_backfill_reprocesses_every_session_within_limit(lab, integration):

@@ -14,8 +14,23 @@ CHANGE = {
     "sync": "sync.pad_mode=linear",
     "tracking": "tracking.pose.max_reprojection_error_px=0.9",
     "init": "init.min_box_px=11.0",
+    "calibration": "calibration.weight_betas=0.003",
+    "pose": "pose.weight_temporal=0.004",
 }
-SEQS = ["p_001_calibration_routine_right", "p_001_index_press_high_right"]
+CALIB, GESTURE = SEQS = ["p_001_calibration_routine_right", "p_001_index_press_high_right"]
+PER_SEQUENCE = {CALIB: [s for s in STAGES if s != "pose"], GESTURE: [s for s in STAGES if s != "calibration"]}
+"""The stages each sequence gets: β-calibration on the calibration sequence, pose on the others."""
+QUICK = "quick"
+"""The preset with the fitting stages' budget cut (configs/presets/quick.yaml)."""
+
+
+def downstream(stage: str) -> set[str]:
+    """`stage` and every stage that depends on it (pose depends on the other sequence's calibration)."""
+    out = {stage}
+    for name, entry in STAGES.items():  # in pipeline order: upstream entries come first
+        if out & set(entry.upstream):
+            out.add(name)
+    return out
 
 
 def _write_ids(ws: Workspace) -> dict:
@@ -31,44 +46,54 @@ def test_incremental_reruns_count_real_executions(prefect_server, sim_session, t
     ws_dir = tmp_path / "ws"
     ws = Workspace(ws_dir)
     base = ["runtime.n_workers=2"]
-    seqs = SEQS
-    everything = sorted((s, st) for s in seqs for st in STAGES)
+    everything = sorted((s, st) for s in SEQS for st in PER_SEQUENCE[s])
 
-    rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base))
+    rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base, preset=QUICK))
     assert _ran(rows) == everything
     ids = _write_ids(ws)
+    check_mlflow_records(ws_dir)
 
     # 1. unchanged config, separate flow run: every stage served from cache
-    rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base))
+    rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base, preset=QUICK))
     assert _ran(rows) == [] and {r["state"] for r in rows} == {"Cached"}
     assert _write_ids(ws) == ids
 
-    # 2. one stage's config changed: that stage and everything after it re-run, nothing before it
-    names = list(STAGES)
-    target = names[1] if len(names) > 1 and names[1] in CHANGE else names[0]
-    rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base + [CHANGE[target]]))
-    downstream = names[names.index(target):]
-    assert _ran(rows) == sorted((s, st) for s in seqs for st in downstream)
+    # 2. the calibration's config changed: it re-runs, and the other sequence's pose that takes its betas;
+    #    nothing upstream of it
+    target = "calibration"
+    rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base + [CHANGE[target]], preset=QUICK))
+    affected = downstream(target)
+    assert affected == {"calibration", "pose"}
+    assert _ran(rows) == sorted(k for k in everything if k[1] in affected)
     now = _write_ids(ws)
     for (seq, st), wid in ids.items():
-        assert (now[(seq, st)] == wid) == (st not in downstream)
+        assert (now[(seq, st)] == wid) == (st not in affected)
 
-    # 3. raw content changed in one sequence: all of its stages re-run, the other sequence is cached
-    ir = tiny_session / seqs[1] / "cam-3" / "ir" / "000002.png"
+    # 3. raw content changed in the gesture sequence: all of its stages re-run, the calibration is cached
+    ir = tiny_session / GESTURE / "cam-3" / "ir" / "000002.png"
     import cv2
     img = cv2.imread(str(ir), -1)
     img[0, 0] ^= 1  # one IR count in one pixel: new content, same outcome
     cv2.imwrite(str(ir), img)
-    rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base + [CHANGE[target]]))
-    assert _ran(rows) == sorted((seqs[1], st) for st in STAGES)
+    rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base + [CHANGE[target]], preset=QUICK))
+    assert _ran(rows) == sorted((GESTURE, st) for st in PER_SEQUENCE[GESTURE])
 
 
-def test_mlflow_records_one_run_per_flow_and_nested_per_sequence(prefect_server, sim_session_dir, tmp_path):
-    tiny_session = sim_session_dir
+def test_every_stage_change_invalidates_what_depends_on_it():
+    """The CHANGE map covers every stage, each override is valid and changes
+    exactly its own section's hash (what the cache keys on)."""
+    assert set(CHANGE) == set(STAGES)
+    base = load_config(preset=QUICK).stage_hashes()
+    for stage, item in CHANGE.items():
+        changed = load_config(overrides=[item], preset=QUICK).stage_hashes()
+        assert {k for k in base if base[k] != changed[k]} == {STAGES[stage].section}
+
+
+def check_mlflow_records(ws) -> None:
+    """One MLflow run per flow run (params = the resolved config, the config
+    file as an artifact), one nested run per sequence with its stages' metrics."""
     from mlflow.tracking import MlflowClient
 
-    ws = tmp_path / "ws"
-    run_process_session(tiny_session, ws, load_config(overrides=["ingest.workers=1"]))
     client = MlflowClient(f"sqlite:///{ws / 'mlflow.db'}")
     exp = client.get_experiment_by_name("egopressure")
     runs = client.search_runs([exp.experiment_id])
@@ -76,7 +101,8 @@ def test_mlflow_records_one_run_per_flow_and_nested_per_sequence(prefect_server,
     children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
     assert len(parents) == 1 and len(children) == 2
     parent = parents[0]
-    assert parent.data.params["ingest.workers"] == "1"       # params = resolved config
+    assert parent.data.params["runtime.n_workers"] == "2"       # params = resolved config
+    assert parent.data.params["pose.render.crop_schedule"] == "[[24, 4]]"  # ... with the preset applied
     assert parent.info.status == "FINISHED"
     assert [a.path for a in client.list_artifacts(parent.info.run_id, "config")] == ["config/config.yaml"]
     for child in children:
@@ -85,7 +111,10 @@ def test_mlflow_records_one_run_per_flow_and_nested_per_sequence(prefect_server,
         assert child.data.metrics["ingest/frames_d"] > 0     # stage summary metrics
         assert child.data.metrics["tracking/tracked_share"] > 0.9
         assert child.data.params["ingest.compression"] == "lzf"
-    assert {c.data.tags["sequence"] for c in children} == set(SEQS)
+    by_seq = {c.data.tags["sequence"]: c for c in children}
+    assert set(by_seq) == set(SEQS)
+    assert by_seq[CALIB].data.metrics["calibration/frames_fitted"] > 0
+    assert by_seq[GESTURE].data.metrics["pose/frames_annotated"] > 0
 
 
 def test_local_cluster_with_two_worker_processes(prefect_server, mlflow_server, sim_session_dir, tmp_path):
@@ -94,7 +123,7 @@ def test_local_cluster_with_two_worker_processes(prefect_server, mlflow_server, 
 
     ws = tmp_path / "ws"
     cfg = load_config(overrides=["runtime.processes=true", "runtime.n_workers=2",
-                                 f"runtime.mlflow_tracking_uri={mlflow_server.url}"])
+                                 f"runtime.mlflow_tracking_uri={mlflow_server.url}"], preset=QUICK)
     rows = run_process_session(tiny_session, ws, cfg)
     assert {r["status"] for r in rows} == {"ran"}
     w = Workspace(ws)
