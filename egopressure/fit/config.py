@@ -208,6 +208,9 @@ class ShapeConfig(ConfigBase):
     """Start T_P from the measured grid baked onto the pose mesh's lowest surface (False: from 0)."""
     bake_tolerance_m: float = Field(0.003, gt=0)
     """A texel's surface point is on the lowest surface if within this of the rendered height, metres."""
+    contact_reach_m: float = Field(0.01, gt=0)
+    """The contact term pulls only contact cells whose rendered height is below this, metres: a surface
+    farther off is a pose error that displacement cannot fix (the QA flags the frame instead)."""
     visibility_tol_m: float = Field(0.004, gt=0)
     """visible_vertices: a vertex is visible in a view if within this of the hard render's depth, metres."""
 

@@ -12,6 +12,9 @@ eq. geo_loss) is, per frame,
             + w_arap L_arap + w_n L_n + w_lap L_lap + w_off L_offset      L_G
             + w_P MSE(R_P, P_gt) + w_c |1[P_gt > thr] (R_D - Z_v2p)|_1     the virtual render
 
+(the contact term over the contact cells the hand covers within
+`contact_reach_m` of the pad: farther is a pose error, not a shape one)
+
 R_P, R_D come from `VirtualPressureRenderer` (orthographic camera under the
 pad, one image cell per sensel). Per batch:
 
@@ -145,7 +148,8 @@ class ShapeRefiner:
         pr = self.vrender.render(verts, tex_p)
         f.timer.add("pressure_render", time.perf_counter() - t)
         L["L_P"] = pressure_mse_loss(pr.pressure, measured)
-        L["L_contact"] = contact_depth_loss(pr.height, pr.covered, contact)
+        reach = pr.covered & (pr.height.detach().abs() < self.cfg.contact_reach_m)
+        L["L_contact"] = contact_depth_loss(pr.height, reach, contact)
         L["loss_total"] = self.total(L)
         return L
 
