@@ -65,6 +65,13 @@ def missing_calibration_message(meta: SequenceMeta) -> str:
             f"such frames are flagged)")
 
 
+def betas_step_scale(model) -> np.ndarray:
+    """(10,) per-beta step scale: mean vertex displacement per unit beta
+    (norm of the shape blend shape, averaged over vertices) over the largest."""
+    effect = np.linalg.norm(np.asarray(model.shapedirs, dtype=np.float64), axis=1).mean(0)
+    return effect / max(float(effect.max()), 1e-12)
+
+
 def run_calibration(store: SequenceStore, ingest: StageRef, sync: StageRef, init: StageRef, cfg: CalibrationConfig,
                     progress: Progress = NULL_PROGRESS, *, device=None) -> StageResult:
     """β-calibration on the calibration sequence in `store` (layout:
@@ -96,10 +103,12 @@ def _calibrate(out: StageWriter, ingest, sync, init, cfg: CalibrationConfig, pro
                                    f"usable views to calibrate on")
         chosen = usable[::cfg.frame_stride]
         start = est.median_betas() if cfg.betas_start == "init" else np.zeros(est.betas.shape[1])
-        betas = fitter.tensor(start).clone().requires_grad_(True)
+        start = np.clip(start, -cfg.max_abs_beta, cfg.max_abs_beta)
+        betas = fitter.tensor(start).clone()
+        scale = fitter.tensor(betas_step_scale(fitter.model)) if cfg.betas_step_by_effect else None
         res = optimize_sequence(fitter, src, est, start, pcfg, frames=chosen, betas_param=betas,
                                 betas_lr=cfg.lr_betas, betas_weight=cfg.weight_betas, max_abs_beta=cfg.max_abs_beta,
-                                progress=progress, prefix="calibration")
+                                betas_step_scale=scale, progress=progress, prefix="calibration")
         est.close()
     T = len(res.has_annotation)
     full_pose = np.full((T, 48), np.nan)
@@ -136,5 +145,5 @@ def _calibrate(out: StageWriter, ingest, sync, init, cfg: CalibrationConfig, pro
         progress.metric(f"calibration/{k}", v)
 
 
-__all__ = ["CalibrationError", "CalibrationMissingError", "FIT_CODE", "STAGE", "calibration_plan",
+__all__ = ["CalibrationError", "CalibrationMissingError", "FIT_CODE", "STAGE", "betas_step_scale", "calibration_plan",
            "missing_calibration_message", "run_calibration"]

@@ -112,12 +112,13 @@ class PoseConfig(ConfigBase):
     align_translation: bool = True
     """Before the render iterations, move each frame's translation so that the rendered
     silhouettes' centroids and median depths match the observed ones (Gauss-Newton, no rasterizer gradients)."""
-    lr_orient: float = Field(0.02, gt=0)
-    """Adam learning rate of the global orientation, rad."""
-    lr_pose: float = Field(0.06, gt=0)
-    """Adam learning rate of the 25 PCA coefficients."""
-    lr_transl: float = Field(0.002, gt=0)
-    """Adam learning rate of the translation, metres."""
+    lr_orient: float = Field(0.005, gt=0)
+    """Adam learning rate of the global orientation, rad (Adam's first steps are about this
+    size in every coordinate: 4x larger made the first iterations overshoot and some frames diverge)."""
+    lr_pose: float = Field(0.015, gt=0)
+    """Adam learning rate of the 25 PCA coefficients (dimensionless, ~rad)."""
+    lr_transl: float = Field(0.0005, gt=0)
+    """Adam learning rate of the translation, metres (0.5 mm per step; `align_translation` does the coarse move)."""
     lr_texture: float = Field(0.05, gt=0)
     """Adam learning rate of the appearance texture."""
     lr_decay: float = Field(0.5, gt=0, le=1)
@@ -128,8 +129,11 @@ class PoseConfig(ConfigBase):
     """Weight of the self-intersection loss L_insec (conical distance field, mm^2)."""
     weight_pad_collision: float = Field(0.01, ge=0)
     """Weight of the pad collision-box term (squared penetration below the pad top, mm^2)."""
-    weight_temporal: float = Field(0.005, ge=0)
+    weight_temporal: float = Field(0.001, ge=0)
     """Weight of L_temp (second-order joint differences, mm per frame^2)."""
+    temporal_max_gap_frames: int = Field(1, ge=1)
+    """L_temp counts a triplet of fitted frames only where both timeline gaps are at most this many
+    frames (1: consecutive captures, as the paper; a strided subset then has no temporal term)."""
     weight_pose_prior: float = Field(0.0, ge=0)
     """l2 on the PCA coefficients (0: off, as in the paper)."""
     intersection_every: int = Field(6, ge=1)
@@ -157,6 +161,10 @@ class CalibrationConfig(ConfigBase):
     """Start from zero betas or from init's (median over frames)."""
     max_abs_beta: float = Field(3.0, gt=0)
     """Betas are clamped to [-max, max] after each step."""
+    betas_step_by_effect: bool = True
+    """Scale each beta's Adam step by how far it moves the mesh (mean vertex displacement per unit,
+    relative to the largest): Adam's step ignores the gradient's size, so otherwise a beta the
+    silhouettes barely see drifts (under the l2 pull and noise) as fast as one they see."""
 
 
 class ShapeConfig(ConfigBase):

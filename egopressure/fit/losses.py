@@ -17,7 +17,8 @@ has L_insec):
 - `offset_loss`: mean squared displacement, mm^2.
 
 Temporal continuity (supplementary eq. temp_con): `temporal_continuity_loss`,
-mean norm of the joints' second differences, millimetres per frame^2.
+mean norm of the joints' second differences over consecutive frames,
+millimetres per frame^2.
 
 Virtual render (main paper eq. virtual_render): `pressure_mse_loss` and
 `contact_depth_loss` (see `egopressure.fit.shape_refinement`).
@@ -85,19 +86,51 @@ def depth_volumetric_iou_loss(rendered: Tensor, target: Tensor, valid: Tensor | 
     return torch.where(den > _EPS, 1.0 - num / den.clamp_min(_EPS), torch.zeros_like(den))
 
 
-def temporal_continuity_loss(joints: Tensor, context: Tensor | None = None) -> Tensor:
-    """L_temp = 1/(B-2) sum_i || J_{i+2} - 2 J_{i+1} + J_i ||_2, millimetres.
+def temporal_continuity_loss(joints: Tensor, context: Tensor | None = None, frames=None, context_frames=None,
+                              max_gap: int = 1) -> Tensor:
+    """L_temp = 1/(B-2) sum_i || J_{i+2} - 2 J_{i+1} + J_i ||_2, millimetres per frame^2.
 
-    joints: (B, J, 3) metres, consecutive frames; context: (C, J, 3) metres,
-    fixed frames just before the batch (e.g. the previous batch's last two),
-    prepended so that batches join smoothly. The norm is over all J x 3
-    coordinates of a frame. Returns a scalar (0 with fewer than 3 frames)."""
+    joints: (B, J, 3) metres; context: (C, J, 3) metres, fixed frames just
+    before the batch (e.g. the previous batch's last two), prepended so that
+    batches join smoothly. The norm is over all J x 3 coordinates of a frame.
+
+    frames (B,) and context_frames (C,): timeline indices (None: consecutive).
+    The paper's term is over *consecutive* captures; with indices, a triplet
+    takes part only where both of its gaps are at most `max_gap` frames, and
+    its second difference is taken over the uneven spacing (h1, h2):
+    2 / (h1 + h2) ((J2 - J1) / h2 - (J1 - J0) / h1), which is the formula
+    above for h1 = h2 = 1. So a strided subset (β-calibration) or a frame
+    left out of a batch does not count its skipped motion as acceleration.
+    Returns a scalar: the mean over the counted triplets (0 if none)."""
     if joints.ndim != 3 or joints.shape[-1] != 3:
         raise ValueError(f"temporal_continuity_loss: joints must be (B, J, 3), got {tuple(joints.shape)}")
-    seq = joints if context is None or len(context) == 0 else torch.cat([context.to(joints), joints], 0)
+    has_ctx = context is not None and len(context) > 0
+    seq = torch.cat([context.to(joints), joints], 0) if has_ctx else joints
     if seq.shape[0] < 3:
         return joints.new_zeros(())
-    acc = (seq[2:] - 2 * seq[1:-1] + seq[:-2]) * MM
+    if frames is None:
+        acc = seq[2:] - 2 * seq[1:-1] + seq[:-2]
+    else:
+        idx = np.asarray(frames, dtype=np.float64).reshape(-1)
+        if len(idx) != joints.shape[0]:
+            raise ValueError(f"temporal_continuity_loss: {len(idx)} frame indices for {joints.shape[0]} frames")
+        if has_ctx:
+            if context_frames is None:
+                raise ValueError("temporal_continuity_loss: context_frames are needed with frames and a context")
+            idx = np.concatenate([np.asarray(context_frames, dtype=np.float64).reshape(-1), idx])
+        h = np.diff(idx)
+        if np.any(h <= 0):
+            raise ValueError(f"temporal_continuity_loss: frame indices must increase, got {idx.tolist()}")
+        h1, h2 = h[:-1], h[1:]
+        keep = np.flatnonzero((h1 <= max_gap) & (h2 <= max_gap))
+        if len(keep) == 0:
+            return joints.new_zeros(())
+        a1 = joints.new_tensor(1.0 / h1[keep])[:, None, None]
+        a2 = joints.new_tensor(1.0 / h2[keep])[:, None, None]
+        c = joints.new_tensor(2.0 / (h1[keep] + h2[keep]))[:, None, None]
+        k = torch.as_tensor(keep, device=joints.device)
+        acc = c * ((seq[k + 2] - seq[k + 1]) * a2 - (seq[k + 1] - seq[k]) * a1)
+    acc = acc * MM
     return (acc.square().sum((-2, -1)) + _EPS).sqrt().mean()
 
 

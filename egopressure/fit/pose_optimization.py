@@ -199,17 +199,21 @@ def _frame_loss_start(fitter: Fitter, betas: Tensor, orient, pca, transl, views:
 
 def pose_optimization(fitter: Fitter, source: ObservationSource, frames: np.ndarray, betas: Tensor,
                       start: dict[str, np.ndarray], cfg: PoseConfig, *, candidates: list[dict[str, np.ndarray]] = (),
-                      context: Tensor | None = None, iterations_factor: float = 1.0,
-                      betas_param: Tensor | None = None, betas_lr: float = 0.0, betas_weight: float = 0.0,
-                      max_abs_beta: float = 3.0, progress: Progress = NULL_PROGRESS, step: int = 0,
-                      prefix: str = "pose") -> BatchResult:
+                      context: Tensor | None = None, context_frames: np.ndarray | None = None,
+                      iterations_factor: float = 1.0, betas_param: Tensor | None = None, betas_lr: float = 0.0,
+                      betas_weight: float = 0.0, max_abs_beta: float = 3.0, betas_step_scale: Tensor | None = None,
+                      progress: Progress = NULL_PROGRESS, step: int = 0, prefix: str = "pose") -> BatchResult:
     """Optimize one temporal batch (see the module docstring).
 
     frames (B,) timeline indices; betas (10,); start: {"orient" (B, 3),
     "pca" (B, n), "transl" (B, 3)}; candidates: other starts, each frame
-    takes the one with the lowest L_R; context (C, 21, 3) fixed joints before
-    the batch. With `betas_param` (a (10,) leaf tensor) the betas are
-    optimized too (β-calibration) with `betas_lr` and an l2 weight.
+    takes the one with the lowest L_R; context (C, 21, 3) fixed joints of the
+    timeline frames `context_frames` (C,) before the batch. With
+    `betas_param` (a (10,) tensor) the betas are optimized too (β-calibration)
+    with `betas_lr`, an l2 weight and clamping to +-`max_abs_beta`, and
+    written back into it. `betas_step_scale` (10,) scales each beta's Adam
+    step (Adam's step does not depend on the gradient's size, so without it a
+    beta that barely changes the mesh moves as fast as one that does).
     Reports `<prefix>/loss_total` etc. per iteration through `progress`
     (step = `step` + iteration)."""
     rcfg = cfg.render
@@ -219,7 +223,19 @@ def pose_optimization(fitter: Fitter, source: ObservationSource, frames: np.ndar
     all_views = {size: source.batch(frames, size) for size, _ in levels}
     fitter.timer.add("observations", time.perf_counter() - t0)
     first = all_views[levels[0][0]]
-    use_betas = betas_param if betas_param is not None else betas
+    if betas_param is not None:
+        # betas = base + scale * z with z the Adam variable: per-beta step sizes.
+        betas_base = betas_param.detach().clone()
+        betas_scale = (torch.ones_like(betas_base) if betas_step_scale is None
+                       else betas_step_scale.to(betas_base).clamp_min(1e-6))
+        betas_z = torch.zeros_like(betas_base, requires_grad=True)
+
+        def current_betas() -> Tensor:
+            return betas_base + betas_scale * betas_z
+    else:
+        def current_betas() -> Tensor:
+            return betas
+    use_betas = current_betas().detach()
     texture = fitter.objective.init_texture(all_views[levels[-1][0]]).requires_grad_(rcfg.weight_appearance > 0)
 
     def tens(d):
@@ -245,7 +261,7 @@ def pose_optimization(fitter: Fitter, source: ObservationSource, frames: np.ndar
     if texture.requires_grad:
         groups.append({"params": [texture], "lr": cfg.lr_texture})
     if betas_param is not None:
-        groups.append({"params": [betas_param], "lr": betas_lr})
+        groups.append({"params": [betas_z], "lr": betas_lr})
     base_lr = [g["lr"] for g in groups]
     opt = torch.optim.Adam(groups)
     collisions = torch.zeros((0, 3), dtype=torch.long, device=fitter.device)
@@ -258,6 +274,7 @@ def pose_optimization(fitter: Fitter, source: ObservationSource, frames: np.ndar
             g["lr"] = lr * cfg.lr_decay ** level
         for _ in range(iters):
             opt.zero_grad(set_to_none=True)
+            use_betas = current_betas()
             out = fitter.forward(use_betas, orient, pca, transl)
             rend = fitter.render(out.vertices, views, texture if texture.requires_grad else None)
             L = fitter.objective.losses(rend, views)
@@ -274,31 +291,36 @@ def pose_optimization(fitter: Fitter, source: ObservationSource, frames: np.ndar
                 l_insec = l_r.new_zeros(l_r.shape)
             l_pad = (pad_collision_loss(out.vertices, icfg.pad_box, icfg.pad_tolerance_mm) if cfg.weight_pad_collision > 0
                      else l_r.new_zeros(l_r.shape))
-            l_temp = temporal_continuity_loss(out.keypoints, context) if cfg.weight_temporal > 0 else l_r.new_zeros(())
+            l_temp = (temporal_continuity_loss(out.keypoints, context, frames, context_frames, cfg.temporal_max_gap_frames)
+                      if cfg.weight_temporal > 0 else l_r.new_zeros(()))
             per_frame = l_r + cfg.weight_intersection * l_insec + cfg.weight_pad_collision * l_pad
             total = per_frame.mean() + cfg.weight_temporal * l_temp
             if cfg.weight_pose_prior > 0:
                 total = total + cfg.weight_pose_prior * pca.square().sum(-1).mean()
             if betas_param is not None and betas_weight > 0:
-                total = total + betas_weight * betas_param.square().sum()
+                total = total + betas_weight * use_betas.square().sum()
             total.backward()
             opt.step()
             if betas_param is not None:
                 with torch.no_grad():
-                    betas_param.clamp_(-max_abs_beta, max_abs_beta)
+                    clamped = (betas_base + betas_scale * betas_z).clamp(-max_abs_beta, max_abs_beta)
+                    betas_z.copy_((clamped - betas_base) / betas_scale)
             with torch.no_grad():
                 texture.clamp_(0.0, 1.0)
             s = step + it
-            progress.metric(f"{prefix}/loss_total", float(total), s)
+            progress.metric(f"{prefix}/loss_total", float(total.detach()), s)
             for k in ("L_M", "L_A", "L_D"):
                 if k in L:
-                    progress.metric(f"{prefix}/{k}", float(_view_mean(L[k], views)), s)
-            progress.metric(f"{prefix}/L_insec", float(l_insec.mean()), s)
-            progress.metric(f"{prefix}/L_temp", float(l_temp), s)
+                    progress.metric(f"{prefix}/{k}", float(_view_mean(L[k].detach(), views)), s)
+            progress.metric(f"{prefix}/L_insec", float(l_insec.detach().mean()), s)
+            progress.metric(f"{prefix}/L_temp", float(l_temp.detach()), s)
             it += 1
     # Final state: losses at the finest level.
     views = all_views[levels[-1][0]]
     with torch.no_grad():
+        use_betas = current_betas()
+        if betas_param is not None:
+            betas_param.copy_(use_betas)
         out = fitter.forward(use_betas, orient, pca, transl)
         rend = fitter.render(out.vertices, views, texture if texture.requires_grad else None)
         L = fitter.objective.losses(rend, views)
@@ -307,7 +329,7 @@ def pose_optimization(fitter: Fitter, source: ObservationSource, frames: np.ndar
                                        fitter.part_filter if icfg.ignore_adjacent_parts else None)
         l_insec = mesh_intersection_loss(out.vertices, fitter.faces, collisions, icfg.sigma_mm, icfg.cone_height_factor)
         l_pad = pad_collision_loss(out.vertices, icfg.pad_box, icfg.pad_tolerance_mm)
-        l_temp = temporal_continuity_loss(out.keypoints, context)
+        l_temp = temporal_continuity_loss(out.keypoints, context, frames, context_frames, cfg.temporal_max_gap_frames)
         nv = views.valid.sum(-1).clamp_min(1)
         last = {
             "L_R": l_r, "L_M": L["L_M"].sum(-1) / nv, "L_D": L["L_D"].sum(-1) / nv,
@@ -358,7 +380,7 @@ def annotatable_frames(source: ObservationSource, init: InitEstimate, min_views:
 def optimize_sequence(fitter: Fitter, source: ObservationSource, init: InitEstimate, betas: np.ndarray,
                       cfg: PoseConfig, frames: np.ndarray | None = None, *, betas_param: Tensor | None = None,
                       betas_lr: float = 0.0, betas_weight: float = 0.0, max_abs_beta: float = 3.0,
-                      progress: Progress = NULL_PROGRESS, prefix: str = "pose") -> SequenceFit:
+                      betas_step_scale: Tensor | None = None, progress: Progress = NULL_PROGRESS, prefix: str = "pose") -> SequenceFit:
     """Pose optimization over the frames of a sequence in temporal batches.
 
     frames: the timeline frames to fit (default: every annotatable frame);
@@ -380,16 +402,18 @@ def optimize_sequence(fitter: Fitter, source: ObservationSource, init: InitEstim
     for bi, fr in enumerate(batches):
         start = {"orient": init.full_pose[fr, :3], "pca": init_pca[fr], "transl": init.transl[fr] + correction}
         cands = []
-        context = None
+        context = context_frames = None
         if prev is not None and cfg.warm_start:
             cands.append({"orient": np.repeat(prev.orient[-1:], len(fr), 0), "pca": np.repeat(prev.pca[-1:], len(fr), 0),
                           "transl": start["transl"]})
-        if prev is not None and fr[0] - prev.frames[-1] <= 2 * max(1, int(np.median(np.diff(todo))) if len(todo) > 1 else 1):
-            context = prev.joints_tensor[-2:]
+        if prev is not None:
+            context, context_frames = prev.joints_tensor[-2:], prev.frames[-2:]
         r = pose_optimization(fitter, source, fr, betas_t, start, cfg, candidates=cands, context=context,
+                              context_frames=context_frames,
                               iterations_factor=cfg.first_batch_iterations_factor if bi == 0 else 1.0,
                               betas_param=betas_param, betas_lr=betas_lr, betas_weight=betas_weight,
-                              max_abs_beta=max_abs_beta, progress=progress, step=step, prefix=prefix)
+                              max_abs_beta=max_abs_beta, betas_step_scale=betas_step_scale, progress=progress,
+                              step=step, prefix=prefix)
         step += r.steps
         correction = np.mean(r.transl - init.transl[fr], axis=0)
         res.orient[fr], res.pca[fr], res.transl[fr] = r.orient, r.pca, r.transl
