@@ -27,6 +27,7 @@ from egopressure.fit.config import CalibrationConfig, PoseConfig, ShapeConfig
 from egopressure.init.stage import InitConfig
 from egopressure.io.ingest import IngestConfig
 from egopressure.io.release import ExportConfig
+from egopressure.qa.config import QaConfig
 from egopressure.sync.config import SyncConfig
 from egopressure.tracking.config import TrackingConfig
 
@@ -73,6 +74,7 @@ class PipelineConfig(ConfigBase):
     calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     pose: PoseConfig = Field(default_factory=PoseConfig)
     shape: ShapeConfig = Field(default_factory=ShapeConfig)
+    qa: QaConfig = Field(default_factory=QaConfig)
     export: ExportConfig = Field(default_factory=ExportConfig)
     runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)
 

@@ -60,6 +60,14 @@ STAGES: dict[str, StageEntry] = {
         StageEntry("pose", "egopressure.fit.pose_optimization:run_pose", "pose",
                    ("ingest", "sync", "init", "calibration"), "egopressure.fit.pose_optimization:STAGE",
                    optional=("calibration",), device=True, sequences="annotated"),
+        StageEntry("shape", "egopressure.fit.shape_refinement:run_shape", "shape", ("ingest", "sync", "init", "pose"),
+                   "egopressure.fit.shape_refinement:STAGE", device=True, sequences="annotated"),
+        # groundtruth: the simulator's `<session>.groundtruth/<sequence>.h5` where there is one (errors vs truth)
+        StageEntry("qa", "egopressure.qa.stage:run_qa", "qa", ("ingest", "sync", "init", "pose", "shape", "groundtruth"),
+                   "egopressure.qa.stage:STAGE", optional=("groundtruth",), device=True, sequences="annotated"),
+        StageEntry("export", "egopressure.io.release:run_export", "export",
+                   ("ingest", "sync", "tracking", "shape", "init"), "egopressure.io.release:STAGE",
+                   optional=("init",), sequences="annotated"),
     ]
 }
 

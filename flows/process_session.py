@@ -20,6 +20,7 @@ from egopressure.config import PipelineConfig, config_to_yaml, validate_config
 from egopressure.fit.calibration import calibration_plan
 from egopressure.io.ingest import raw_ref
 from egopressure.io.raw import read_raw_session
+from egopressure.qa.stage import groundtruth_for
 from flows.monitoring import publish_run_views, session_tags, tag_current_flow_run
 from flows.runtime import (RunRecord, artifact_location, make_task_runner, torch_threads, tracking_uri,
                            workspace_dirs)
@@ -52,7 +53,8 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
         return cfg.section(stage).model_dump(mode="json")
 
     ingest, sync, tracking, init = opts(T.ingest), opts(T.sync), opts(T.tracking), opts(T.init)
-    calibration, pose = opts(T.calibration), opts(T.pose)
+    calibration, pose, shape, qa, export = (opts(T.calibration), opts(T.pose), opts(T.shape), opts(T.qa),
+                                            opts(T.export))
     record = RunRecord()
     chains: dict[str, dict[str, Any]] = {}
     seq_runs = {}
@@ -79,6 +81,13 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
             else:
                 calib = chains[plan[name]]["calibration"] if plan[name] is not None else None
                 f["pose"] = pose.submit(upstream={**frame_inputs, "calibration": calib}, cfg=section("pose"), **fit)
+                f["shape"] = shape.submit(upstream={**frame_inputs, "pose": f["pose"]}, cfg=section("shape"), **fit)
+                f["qa"] = qa.submit(upstream={**frame_inputs, "pose": f["pose"], "shape": f["shape"],
+                                              "groundtruth": groundtruth_for(raw=raw_ref(session, name))},
+                                    cfg=section("qa"), **fit)
+                f["export"] = export.submit(upstream={"ingest": f["ingest"], "sync": f["sync"],
+                                                      "tracking": f["tracking"], "shape": f["shape"],
+                                                      "init": f["init"]}, cfg=section("export"), **common)
         chains[name] = f
 
     failed = []

@@ -16,6 +16,9 @@ CHANGE = {
     "init": "init.min_box_px=11.0",
     "calibration": "calibration.weight_betas=0.003",
     "pose": "pose.weight_temporal=0.004",
+    "shape": "shape.weight_normal=0.11",
+    "qa": "qa.max_mpjpe_mm=31.0",
+    "export": "export.png_compression=4",
 }
 CALIB, GESTURE = SEQS = ["p_001_calibration_routine_right", "p_001_index_press_high_right"]
 PER_SEQUENCE = {CALIB: [s for s in STAGES if s != "pose"], GESTURE: [s for s in STAGES if s != "calibration"]}
@@ -63,7 +66,7 @@ def test_incremental_reruns_count_real_executions(prefect_server, sim_session, t
     target = "calibration"
     rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base + [CHANGE[target]], preset=QUICK))
     affected = downstream(target)
-    assert affected == {"calibration", "pose"}
+    assert affected == {"calibration", "pose", "shape", "qa", "export"}
     assert _ran(rows) == sorted(k for k in everything if k[1] in affected)
     now = _write_ids(ws)
     for (seq, st), wid in ids.items():
