@@ -49,8 +49,12 @@ class RenderObjectiveConfig(ConfigBase):
     """Side of the square crop around the hand box, as a multiple of the box's longer side."""
     crop_schedule: tuple[tuple[int, int], ...] = ((32, 24), (64, 12))
     """Coarse-to-fine levels: (crop side in pixels, Adam iterations) per level, run in order."""
-    blur_sigma: float = Field(0.5, gt=0)
-    """Soft-silhouette width, pixels^2 of the crop at its level (DIB-R exp(-d^2 / sigma) outside faces)."""
+    blur_sigma: float = Field(0.1, gt=0)
+    """Soft-silhouette width, pixels^2 of the crop at its level (DIB-R exp(-d^2 / sigma) outside faces).
+    The DIB-R halo adds about sqrt(pi sigma) / 2 pixels around the silhouette (0.63 px at 0.5,
+    0.28 px at 0.1), which the IoU losses offset by shrinking the hand: at hand crops of 32-64 px
+    that is a few per cent of its size (on the tiny simulated session 0.5 -> 0.1 took the pose
+    MPJPE from 5.3 to 3.1 mm and the calibrated shape's V2V from 3.4 to 2.0 mm)."""
     blur_eps: float = Field(1e-3, gt=0, lt=0.5)
     """Coverage below which a face is not kept at a pixel (sets the blur radius)."""
     texture_size: int = Field(32, ge=4)
@@ -153,8 +157,8 @@ class CalibrationConfig(ConfigBase):
     """The pose objective, schedule and batches used during calibration."""
     frame_stride: int = Field(2, ge=1)
     """Optimize every k-th usable frame of the calibration sequence (betas need a subset)."""
-    lr_betas: float = Field(0.05, gt=0)
-    """Adam learning rate of the betas."""
+    lr_betas: float = Field(0.1, gt=0)
+    """Adam learning rate of the betas (units of beta; with `betas_step_by_effect`, of the beta that moves the mesh most)."""
     weight_betas: float = Field(0.002, ge=0)
     """l2 regularization weight on the betas (sum of squares)."""
     betas_start: Literal["zero", "init"] = "init"
@@ -172,7 +176,8 @@ class ShapeConfig(ConfigBase):
     along the normals of the pose-stage mesh and the pressure UV map T_P;
     objective L_R + L_G + the virtual pressure render."""
 
-    render: RenderObjectiveConfig = Field(default_factory=lambda: RenderObjectiveConfig(crop_schedule=((64, 14),)))
+    render: RenderObjectiveConfig = Field(default_factory=lambda: RenderObjectiveConfig(crop_schedule=((64, 14),),
+                                                                                         blur_sigma=0.5))
     """The render objective and crops."""
     batch_size: int = Field(8, ge=1)
     """Frames refined together (they share the appearance texture)."""
