@@ -70,8 +70,8 @@ init:
   keypoint_refine: true
   fit_iterations: 60
   pca_components: 25
-  mask_and_keying: true
-  mask_keying_grow_px: 1
+  mask_depth_support: true
+  mask_support_grow_px: 2
   depth_refine: true
   depth_orientation_candidates: true
   depth_erode_px: 2
@@ -79,9 +79,11 @@ init:
   depth_iterations: 5
   depth_scale_m: 0.004
   depth_min_points: 60
-  depth_articulated: false
+  depth_articulated: true
+  depth_articulated_rounds: 4
   depth_articulated_iterations: 20
-  depth_silhouette_weight: 0.3
+  depth_silhouette_weight: 1.0
+  depth_pca_prior: 1.0e-07
   keying_min_height_m: 0.004
   keying_green_margin: 18.0
   keying_dark_red: 55.0

@@ -119,19 +119,20 @@ def keying_mask(bgr: np.ndarray, depth_mm: np.ndarray, calib: CameraCalibration,
     return support & ~green & ~dark
 
 
-def keying_masks(bgr: np.ndarray, depth_mm: np.ndarray, calib: CameraCalibration,
-                 params: KeyingParams = KeyingParams(), fine_grow_px: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """(`keying_mask` with `params.grow_px`, the same with the depth support grown by
-    `fine_grow_px` <= grow_px only): one depth projection for both. The fine one is
-    tighter at the silhouette (for cleaning a segmenter's mask), the coarse one has
-    fewer holes (for the box)."""
-    g = min(int(fine_grow_px), params.grow_px)
+def keying_and_support(bgr: np.ndarray, depth_mm: np.ndarray, calib: CameraCalibration,
+                       params: KeyingParams = KeyingParams(), support_grow_px: int = 2
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """(`keying_mask`, the depth support alone grown by `support_grow_px` <=
+    `params.grow_px` instead), from one depth projection. The support is for
+    cleaning a segmenter's mask: it removes what lies on the pad (the
+    segmenter's usual spill) but not skin the colour rules would miss."""
+    g = min(int(support_grow_px), params.grow_px)
     fine = depth_support(depth_mm, calib, KeyingParams(**{**params.__dict__, "grow_px": g}))
     k = 2 * (params.grow_px - g) + 1
     coarse = cv2.dilate(fine.astype(np.uint8), np.ones((k, k), np.uint8)) > 0 if k > 1 else fine
     b, gr, r = (bgr[..., i].astype(np.int16) for i in range(3))
     colour = ((gr - np.maximum(r, b)) <= params.green_margin) & (r >= params.dark_red)
-    return coarse & colour, fine & colour
+    return coarse & colour, fine
 
 
 def box_of_mask(mask: np.ndarray, min_area_px: int = 1) -> np.ndarray | None:
@@ -198,5 +199,5 @@ class DetectorBoxes:
         return b.astype(np.float32)
 
 
-__all__ = ["DetectorBoxes", "KeyingParams", "box_of_mask", "color_rays", "hand_box_of_keying", "keying_mask", "keying_masks",
+__all__ = ["DetectorBoxes", "KeyingParams", "box_of_mask", "color_rays", "hand_box_of_keying", "keying_and_support", "keying_mask",
            "rig_hand_box"]

@@ -22,9 +22,19 @@ fixed) are moved rigidly, rotation about the wrist joint then translation,
 with v_j the nearest front-facing vertex of p_i (ICP: correspondences
 re-found each outer iteration; scipy least_squares with a soft-l1 loss
 whose scale shrinks from `scale_start_m` to `scale_end_m`). Before the
-first iteration the translation moves the front-facing vertices' centroid
-onto the points' (the keypoint root may be centimetres off). The cost of the
-final correspondences ranks candidate orientations (`choose_orientation`).
+first iteration the translation moves the front-facing vertices' median
+onto the points' (the keypoint root may be centimetres off). The robust cost
+of the final correspondences ranks candidate orientations (the stage tries
+every used view's regressor pose). Mesh vertices and normals are passed as
+dense surface samples (`surface_samples`, `sample_surface`: vertices, edge
+midpoints, face centroids) so that point-to-sample distances are not biased
+by the 7 mm vertex spacing.
+
+`fit_mano_to_clouds` (all frames at once): articulation (a change in the
+first PCA directions), orientation and translation fitted to the clouds and
+to every used view's mask (vertices outside a mask are pulled in: what keeps
+fingers that no depth point explains where the views see them), L-BFGS-B
+with correspondences re-found per round.
 
 Units: metres, radians; world frame (pad top z = 0, the hand at z < 0).
 """
@@ -249,41 +259,78 @@ def sample_surface(x, ids, w):
 
 
 @dataclass(frozen=True)
-class Silhouette:
-    """One view's mask for the silhouette term: `dist_px` (H, W) float32
-    distance (pixels) to the mask outside it (0 inside), with the view's
-    world -> colour `R` (3, 3), `T` (3,) and colour intrinsics `intr`."""
+class ViewEvidence:
+    """One view's mask for the silhouette term of the articulated fit, cropped
+    around the hand: `dist_px` (h, w) float32 distance (pixels) to the mask
+    outside it (0 inside); `x0`, `y0` the crop's top-left colour pixel; the
+    view's world -> colour `R` (3, 3), `T` (3,) and colour intrinsics `intr`."""
 
     dist_px: np.ndarray
+    x0: int
+    y0: int
     R: np.ndarray
     T: np.ndarray
     intr: object
 
     @staticmethod
-    def from_mask(mask: np.ndarray, R, T, intr, grow_px: int = 1) -> "Silhouette":
-        m = mask.astype(np.uint8)
+    def from_mask(mask: np.ndarray, R, T, intr, grow_px: int = 1, margin_px: int = 40) -> "ViewEvidence":
+        """From a (H, W) bool mask (grown by `grow_px`; crop margin `margin_px`)."""
+        H, W = mask.shape
+        ys, xs = np.nonzero(mask)
+        if len(xs):
+            x0, x1 = max(int(xs.min()) - margin_px, 0), min(int(xs.max()) + margin_px + 1, W)
+            y0, y1 = max(int(ys.min()) - margin_px, 0), min(int(ys.max()) + margin_px + 1, H)
+        else:
+            x0, x1, y0, y1 = 0, W, 0, H
+        m = mask[y0:y1, x0:x1].astype(np.uint8)
         if grow_px > 0:
             m = cv2.dilate(m, np.ones((2 * grow_px + 1, 2 * grow_px + 1), np.uint8))
         dist = cv2.distanceTransform((1 - m).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float32)
-        return Silhouette(dist, np.asarray(R, np.float64), np.asarray(T, np.float64), intr)
+        return ViewEvidence(dist, x0, y0, np.asarray(R, np.float64), np.asarray(T, np.float64), intr)
 
 
-def _project_torch(x, R, T, intr):
-    """World points (B, N, 3) -> distorted pixels (B, N, 2) and camera z (B, N) (OpenCV model)."""
-    import torch
+class _StackedViews:
+    """A frame's ViewEvidence as batched tensors: one projection and one
+    grid_sample for all its views (maps padded by edge replication)."""
 
-    pc = x @ torch.as_tensor(R, dtype=x.dtype).T + torch.as_tensor(T, dtype=x.dtype)
-    z = pc[..., 2].clamp_min(1e-4)
-    a, b = pc[..., 0] / z, pc[..., 1] / z
-    d = np.zeros(8)
-    dd = np.asarray(intr.dist, np.float64).ravel()
-    d[:len(dd)] = dd[:8]
-    k1, k2, p1, p2, k3, k4, k5, k6 = d
-    r2 = a * a + b * b
-    rad = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-    xd = a * rad + 2 * p1 * a * b + p2 * (r2 + 2 * a * a)
-    yd = b * rad + p1 * (r2 + 2 * b * b) + 2 * p2 * a * b
-    return torch.stack([intr.fx * xd + intr.cx, intr.fy * yd + intr.cy], -1), z
+    def __init__(self, evs: list[ViewEvidence], dtype):
+        import torch
+
+        h = max(e.dist_px.shape[0] for e in evs)
+        w = max(e.dist_px.shape[1] for e in evs)
+        maps = [cv2.copyMakeBorder(e.dist_px, 0, h - e.dist_px.shape[0], 0, w - e.dist_px.shape[1],
+                                   cv2.BORDER_REPLICATE) for e in evs]
+        self.maps = torch.as_tensor(np.stack(maps)[:, None]).to(dtype)
+        self.h, self.w = h, w
+        self.R = torch.as_tensor(np.stack([e.R for e in evs])).to(dtype)
+        self.T = torch.as_tensor(np.stack([e.T for e in evs])).to(dtype)
+        f = lambda k: torch.as_tensor(np.array([getattr(e.intr, k) for e in evs], np.float64)).to(dtype)[:, None]
+        self.fx, self.fy, self.cx, self.cy = f("fx"), f("fy"), f("cx"), f("cy")
+        d = np.zeros((len(evs), 8))
+        for i, e in enumerate(evs):
+            dd = np.asarray(e.intr.dist, np.float64).ravel()[:8]
+            d[i, :len(dd)] = dd
+        self.dist = torch.as_tensor(d).to(dtype)
+        self.off = torch.as_tensor(np.array([[e.x0, e.y0] for e in evs], np.float64)).to(dtype)
+
+    def outside_m(self, x):
+        """Vertices (N, 3) world -> (V, N) distance outside each view's mask, in metres at the point's depth."""
+        import torch
+
+        pc = torch.einsum("vij,nj->vni", self.R, x) + self.T[:, None]
+        z = pc[..., 2].clamp_min(1e-4)
+        a, b = pc[..., 0] / z, pc[..., 1] / z
+        k1, k2, p1, p2, k3, k4, k5, k6 = (self.dist[:, i:i + 1] for i in range(8))
+        r2 = a * a + b * b
+        rad = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        xd = a * rad + 2 * p1 * a * b + p2 * (r2 + 2 * a * a)
+        yd = b * rad + p1 * (r2 + 2 * b * b) + 2 * p2 * a * b
+        u = self.fx * xd + self.cx - self.off[:, :1]
+        v = self.fy * yd + self.cy - self.off[:, 1:]
+        g = torch.stack([(u + 0.5) / self.w * 2 - 1, (v + 0.5) / self.h * 2 - 1], -1)[:, None]
+        dpx = torch.nn.functional.grid_sample(self.maps, g, mode="bilinear", padding_mode="border",
+                                              align_corners=False)[:, 0, 0]
+        return dpx * z / self.fx
 
 
 @dataclass(frozen=True)
@@ -298,11 +345,11 @@ class CloudFit:
     fitted: np.ndarray
 
 
-def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], silhouettes: list[list[Silhouette]],
+def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[list[ViewEvidence]],
                        init_full_pose: np.ndarray, init_transl: np.ndarray, betas: np.ndarray,
                        components: np.ndarray, n_pca: int = 25, outer: int = 4, iterations: int = 25,
-                       scale_m: float = 0.004, silhouette_weight: float = 0.3, pca_prior: float = 1e-3,
-                       orient_prior: float = 0.0, max_points: int = 3000) -> CloudFit:
+                       scale_m: float = 0.004, silhouette_weight: float = 1.0, pca_prior: float = 1e-7,
+                       scale_start_m: float | None = None, max_points: int = 3000) -> CloudFit:
     """Articulated MANO fit of all frames to their clouds and silhouettes.
 
     Unknowns per frame: global orientation (3), an articulation change in the
@@ -315,7 +362,10 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], silhouettes: list[
         + w_s mean_{views, vertices} rho(dist_px(uv) z / f)             (silhouettes)
         + pca_prior |delta_pca|^2
 
-    (rho soft-l1 at `scale_m`). Frames with no cloud keep their initialization."""
+    (rho soft-l1, its scale shrinking from `scale_start_m` to `scale_m` over
+    the outer iterations; the silhouette term keeps fingers that no depth
+    point explains inside every view's mask). Frames with no cloud keep their
+    initialization. `evidence[t]`: the used views' masks of frame t."""
     import torch
     from scipy.optimize import minimize
 
@@ -345,15 +395,17 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], silhouettes: list[
             keep = np.sort(rng.choice(len(c), max_points, replace=False))
             c = HandCloud(c.points[keep], c.centers, c.view[keep])
         clouds_b.append(c)
-    # Silhouette samplers: distance maps as (1, 1, H, W) tensors per (frame, view).
-    sils = [[(torch.as_tensor(s.dist_px)[None, None].to(dt), s) for s in silhouettes[t]] for t in idx]
+    stacked = [_StackedViews(list(evidence[t]), dt) if len(evidence[t]) else None for t in idx]
 
-    x = np.concatenate([fp0[idx, :3].ravel(), np.zeros(B * n_pca), tr0[idx].ravel()])
+    # Translation in centimetres: L-BFGS is scale sensitive, and a centimetre moves the
+    # surface about as much as a radian of orientation or a unit of PCA moves a fingertip.
+    TRANSL_UNIT = 0.01
+    x = np.concatenate([fp0[idx, :3].ravel(), np.zeros(B * n_pca), tr0[idx].ravel() / TRANSL_UNIT])
 
     def unpack(xt):
         go = xt[:3 * B].view(B, 3)
         dp = xt[3 * B:3 * B + n_pca * B].view(B, n_pca)
-        tr = xt[3 * B + n_pca * B:].view(B, 3)
+        tr = xt[3 * B + n_pca * B:].view(B, 3) * TRANSL_UNIT
         return go, dp, tr
 
     def forward(xt):
@@ -362,15 +414,18 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], silhouettes: list[
         o = layer(betas_t, pose, transl=tr)
         return o, dp
 
-    s = scale_m
-    rho = lambda r2: 2 * s * s * (torch.sqrt(1 + r2 / (s * s)) - 1)  # soft-l1 of a squared residual, m^2
+    scales = np.geomspace(scale_start_m or scale_m, scale_m, max(outer, 1))
     for it in range(outer):
+        s = float(scales[it])
+
+        def rho(r2, s=s):  # soft-l1 of a squared residual, m^2
+            return 2 * s * s * (torch.sqrt(1 + r2 / (s * s)) - 1)
         with torch.no_grad():
             o, _ = forward(torch.as_tensor(x))
             samp = sample_surface(o.vertices, sid, sw_)  # (B, S, 3)
             nrm = sample_surface(o.normals, sid, sw_)
             nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-        P, J, M = [], [], []
+        P, J = [], []
         for b, c in enumerate(clouds_b):
             j, okc = _correspond(samp[b].numpy(), nrm[b].numpy(), c)
             P.append(torch.as_tensor(c.points[okc]))
@@ -387,16 +442,8 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], silhouettes: list[
                 n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-9)
                 rn = (d * n).sum(-1)
                 loss = loss + (rho(rn ** 2) + 0.05 * rho((d ** 2).sum(-1))).mean()
-                if silhouette_weight > 0 and sils[b]:
-                    ls = 0.0
-                    for dist_t, sv in sils[b]:
-                        uv, z = _project_torch(o.vertices[b:b + 1], sv.R, sv.T, sv.intr)
-                        H, W = sv.dist_px.shape
-                        g = torch.stack([(uv[..., 0] + 0.5) / W * 2 - 1, (uv[..., 1] + 0.5) / H * 2 - 1], -1)
-                        dpx = torch.nn.functional.grid_sample(dist_t, g[:, None], mode="bilinear",
-                                                              padding_mode="border", align_corners=False)[0, 0, 0]
-                        ls = ls + rho((dpx * z[0] / sv.intr.fx) ** 2).mean()
-                    loss = loss + silhouette_weight * ls / len(sils[b])
+                if silhouette_weight > 0 and stacked[b] is not None:
+                    loss = loss + silhouette_weight * rho(stacked[b].outside_m(o.vertices[b]) ** 2).mean()
             loss = loss / B + pca_prior * (dp ** 2).sum() / B
             loss.backward()
             return float(loss.detach()), xt.grad.numpy().astype(np.float64)
@@ -417,5 +464,5 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], silhouettes: list[
     return CloudFit(out_fp, out_tr, rms, ok)
 
 
-__all__ = ["CloudFit", "HandCloud", "RigidFit", "Silhouette", "fit_mano_to_clouds", "fit_rigid_to_points",
+__all__ = ["CloudFit", "HandCloud", "RigidFit", "ViewEvidence", "fit_mano_to_clouds", "fit_rigid_to_points",
            "hand_cloud", "hand_points_world", "sample_surface", "surface_samples"]

@@ -20,7 +20,9 @@ Per timeline frame and static view (`egopressure.io.frames.SequenceFrames`):
    so the hand fills its encoder input; the mask is pasted back into the
    frame pixel for pixel. Left hands are mirrored for the segmenter as for the
    regressor (harmless for SAM, the built-in model is trained on right-hand
-   crops). With `refine_box_from_mask` the box is replaced by the mask's box
+   crops). With `mask_depth_support` (default) the mask keeps only pixels that
+   a depth measurement above the pad lands on (the segmenter spills onto the
+   pad). With `refine_box_from_mask` the box is replaced by the mask's box
    and the regressor runs once more on the tighter crop;
 5. all 21 keypoints are triangulated the same way; a view's confidence is its
    mask score times the agreement of its keypoints with the triangulated ones;
@@ -30,7 +32,17 @@ Per timeline frame and static view (`egopressure.io.frames.SequenceFrames`):
    on the triangulated root;
 6. optionally (`keypoint_refine`, default on) pose and translation are refined
    by a least-squares MANO fit to the triangulated keypoints of all views
-   (`egopressure.init.keypoint_fit`; the MediaPipe backend always does this).
+   (`egopressure.init.keypoint_fit`; the MediaPipe backend always does this);
+7. with `depth_refine` (default) the hand is fitted to the depth of the used
+   views (`egopressure.init.depth_fit`): their depth pixels inside the masks
+   form one world point cloud per frame; the hand of step 6 and each used
+   view's regressor pose are moved rigidly onto it (ICP about the wrist) and
+   the pose that explains the points best is kept (multi-view consistency of
+   the orientation); with `depth_articulated` (default) articulation (PCA),
+   orientation and translation are then fitted to the points and the masks of
+   every used view. `root` is the fitted wrist: the per-view 2D wrists of a
+   small regressor are centimetres off, the depth is not. Frames with fewer
+   than `depth_min_points` points keep steps 3-6.
 
 A view without a hand, or rejected as an outlier, is recorded (NaN box, not
 in `views_used`) and left out; a frame with fewer than 2 usable views is
@@ -111,11 +123,11 @@ class InitConfig(ConfigBase):
     fit_iterations: int = Field(60, ge=1)
     pca_components: int = Field(25, ge=1, le=45)
     """PCA components of `pose_pca` (the paper optimizes 25)."""
-    mask_and_keying: bool = True
-    """Keep only the mask pixels the rig keying also calls hand (depth above the pad, not green, not the
-    dark stocking): removes the segmenter's background and forearm spill."""
-    mask_keying_grow_px: int = Field(1, ge=0, le=3)
-    """Growth of the depth support of the keying used by `mask_and_keying`, pixels (the box keying grows 3)."""
+    mask_depth_support: bool = True
+    """Keep only the mask pixels a depth measurement above the pad lands on (the rig keying's depth
+    support): removes the segmenter's spill onto the pad."""
+    mask_support_grow_px: int = Field(2, ge=0, le=3)
+    """Growth of that depth support, colour pixels (the sensor is coarser; the box keying grows 3)."""
     depth_refine: bool = True
     """Refine root, translation and orientation by a rigid fit of the init hand to the used views'
     depth points inside their masks (`egopressure.init.depth_fit`); `root` is then the fitted wrist."""
@@ -132,12 +144,17 @@ class InitConfig(ConfigBase):
     """Final soft-l1 scale of the depth residuals, metres (the first iteration uses 5x)."""
     depth_min_points: int = Field(60, ge=10)
     """Frames with fewer depth points keep the keypoint-based root."""
-    depth_articulated: bool = False
-    """After the rigid fit, also fit articulation (PCA), orientation and translation to the depth points
-    and the masks (slower; small gain on the benchmark)."""
+    depth_articulated: bool = True
+    """After the rigid fit, also fit articulation (the first `pca_components` PCA directions), orientation
+    and translation to the depth points and the used views' masks (`fit_mano_to_clouds`)."""
+    depth_articulated_rounds: int = Field(4, ge=1)
+    """Correspondence updates of the articulated fit."""
     depth_articulated_iterations: int = Field(20, ge=1)
-    depth_silhouette_weight: float = Field(0.3, ge=0)
-    """Weight of the silhouette term of the articulated depth fit."""
+    """L-BFGS iterations per round."""
+    depth_silhouette_weight: float = Field(1.0, ge=0)
+    """Weight of the silhouette term (vertices outside a mask, metres at their depth) vs the depth points."""
+    depth_pca_prior: float = Field(1e-7, ge=0)
+    """Weight of |PCA change|^2 in the articulated fit (the data terms are mean squared metres)."""
     keying_min_height_m: float = 0.004
     keying_green_margin: float = 18.0
     keying_dark_red: float = 55.0
@@ -359,7 +376,7 @@ class Initializer:
 
         from egopressure.hand.lbs import HandLayer
         from egopressure.hand.pca import articulation_to_pca
-        from egopressure.init.boxes import box_of_mask, keying_masks
+        from egopressure.init.boxes import box_of_mask, keying_and_support
         from egopressure.init.depth_fit import hand_cloud, hand_points_world
         from egopressure.init.keypoint_fit import fit_mano_to_keypoints
         from egopressure.init.triangulation import projection_matrix, triangulate_robust
@@ -404,12 +421,13 @@ class Initializer:
                 if bgr is None:
                     continue
                 depth = frames.depth(t, tok) if (self.detector is None or cfg.depth_refine or
-                                                 cfg.mask_and_keying) else None
+                                                 cfg.mask_depth_support) else None
                 box_keyed = None
                 if depth is not None:
                     depths[v] = depth
-                    if self.detector is None or cfg.mask_and_keying:
-                        box_keyed, keyed[v] = keying_masks(bgr, depth, cam, self.keying, cfg.mask_keying_grow_px)
+                    if self.detector is None or cfg.mask_depth_support:
+                        box_keyed, keyed[v] = keying_and_support(bgr, depth, cam, self.keying,
+                                                                 cfg.mask_support_grow_px)
                 b = self.box(bgr, depth, cam, box_keyed)
                 if b is None:
                     continue
@@ -421,7 +439,7 @@ class Initializer:
                        views[v].keypoints_2d[0] for v, c in enumerate(cams) if v in views}
             for v in list(views):
                 self.segment(imgs[v], views[v], root_uv[v], side)
-                if cfg.mask_and_keying and v in keyed and views[v].mask is not None:
+                if cfg.mask_depth_support and v in keyed and views[v].mask is not None:
                     views[v].mask = views[v].mask & keyed[v]
                 if cfg.refine_box_from_mask and views[v].mask is not None and views[v].mask.any():
                     b2 = box_of_mask(views[v].mask)
@@ -554,7 +572,7 @@ class Initializer:
         the frames fitted (T,) bool. Frames without enough depth points keep their input."""
         import torch
 
-        from egopressure.init.depth_fit import Silhouette, fit_mano_to_clouds, fit_rigid_to_points, \
+        from egopressure.init.depth_fit import ViewEvidence, fit_mano_to_clouds, fit_rigid_to_points, \
             sample_surface, surface_samples
 
         cfg = self.cfg
@@ -593,12 +611,14 @@ class Initializer:
             transl[t] = transl[t] + fit.t
             fitted[t] = True
         if cfg.depth_articulated and fitted.any():
-            sils = [[Silhouette.from_mask(masks[t, v] > 0, cams[v].R, cams[v].T, cams[v].color)
-                     for v in np.nonzero(views_used[t])[0]] if fitted[t] else [] for t in range(T)]
-            cf = fit_mano_to_clouds(layer, [clouds[t] if fitted[t] else None for t in range(T)], sils,
+            evidence = [[ViewEvidence.from_mask(masks[t, v] > 0, cams[v].R, cams[v].T, cams[v].color)
+                         for v in np.nonzero(views_used[t])[0]] if fitted[t] else [] for t in range(T)]
+            cf = fit_mano_to_clouds(layer, [clouds[t] if fitted[t] else None for t in range(T)], evidence,
                                     full_pose, transl, betas, layer.model.hands_components,
-                                    n_pca=cfg.pca_components, iterations=cfg.depth_articulated_iterations,
-                                    scale_m=cfg.depth_scale_m, silhouette_weight=cfg.depth_silhouette_weight)
+                                    n_pca=cfg.pca_components, outer=cfg.depth_articulated_rounds,
+                                    iterations=cfg.depth_articulated_iterations, scale_m=cfg.depth_scale_m,
+                                    scale_start_m=3 * cfg.depth_scale_m, pca_prior=cfg.depth_pca_prior,
+                                    silhouette_weight=cfg.depth_silhouette_weight)
             full_pose = np.where(cf.fitted[:, None], cf.full_pose, full_pose)
             transl = np.where(cf.fitted[:, None], cf.transl, transl)
         if fitted.any():
