@@ -1,0 +1,124 @@
+"""Pose optimization (egopressure.fit.pose_optimization): the stage end to
+end on the tiny simulated session with the calibrated betas, caching, the
+missing-calibration error and fallback, and the translation alignment."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from fit_workspace import POSE_CFG, TIPS, fit_workspace, groundtruth_hand, hand_from_params  # noqa: E402
+
+from egopressure.fit.calibration import CalibrationMissingError  # noqa: E402
+from egopressure.fit.config import PoseConfig, RenderObjectiveConfig  # noqa: E402
+from egopressure.fit.pose_optimization import (FLAG_BETAS_FALLBACK, LOSS_NAMES, Fitter, align_translation,  # noqa: E402
+                                               run_pose)
+
+
+@pytest.fixture(scope="module")
+def ws(sim_session_dir, tmp_path_factory):
+    return fit_workspace(sim_session_dir, tmp_path_factory.mktemp("fit"))
+
+
+def test_pose_layout(ws):
+    with h5py.File(ws.pose.ref.path, "r") as f:
+        T = len(f["has_annotation"])
+        shapes = {"full_pose": (T, 48), "pose_pca": (T, 25), "transl": (T, 3), "betas": (T, 10),
+                  "vertices": (T, 778, 3), "joints": (T, 21, 3), "normals": (T, 778, 3),
+                  "losses": (T, len(LOSS_NAMES))}
+        for k, shape in shapes.items():
+            assert f[k].shape == shape, k
+        ann = f["has_annotation"][()]
+        assert ann.sum() == ws.pose.metrics["frames_annotated"] > 0
+        assert np.isfinite(f["joints"][()][ann]).all() and np.isnan(f["joints"][()][~ann]).all()
+        assert np.all(f["flags"][()][~ann] != 0) and np.all(f["flags"][()][ann] == 0)
+        with h5py.File(ws.calibration.ref.path, "r") as c:
+            assert np.allclose(f["betas"][()], c["betas"][()][None])
+        assert f.attrs["betas_source"] == f"calibration:{ws.calibration_seq.name}"
+        # full_pose / transl / betas reproduce the stored joints.
+        J, _ = hand_from_params(f["betas"][()][ann], f["full_pose"][()][ann], f["transl"][()][ann])
+        assert np.abs(J - f["joints"][()][ann]).max() < 1e-4
+
+
+def test_pose_beats_init(ws):
+    seq = ws.gesture_seq
+    J_gt, V_gt, _ = groundtruth_hand(ws.session_dir, seq.name)
+    with h5py.File(seq.init.path, "r") as f:
+        J_init, _ = hand_from_params(f["betas"][()], f["full_pose"][()], f["transl"][()])
+    with h5py.File(ws.pose.ref.path, "r") as f:
+        ann, J, V = f["has_annotation"][()], f["joints"][()], f["vertices"][()]
+    e = np.linalg.norm(J[ann] - J_gt[ann], axis=-1)
+    e0 = np.linalg.norm(J_init[ann] - J_gt[ann], axis=-1)
+    assert e.mean() < 0.6 * e0.mean(), (e.mean(), e0.mean())
+    assert e[:, TIPS].mean() < 0.7 * e0[:, TIPS].mean()
+    assert e.mean() < 0.008
+    assert np.linalg.norm(V[ann] - V_gt[ann], axis=-1).mean() < 0.008
+
+
+def test_pose_cached(ws):
+    seq = ws.gesture_seq
+    again = run_pose(seq.store, seq.ingest, seq.sync, seq.init, ws.calibration.ref, POSE_CFG, device="cpu")
+    assert again.computed is False and again.key == ws.pose.key
+
+
+def test_pose_without_calibration(ws, tmp_path):
+    seq = ws.gesture_seq
+    with pytest.raises(CalibrationMissingError, match=seq.name) as exc:
+        run_pose(seq.store, seq.ingest, seq.sync, seq.init, None, POSE_CFG.model_copy(update={"betas_fallback": "error"}),
+                 device="cpu")
+    assert "betas_fallback" in str(exc.value)
+    # The fallback to init's betas runs and flags every annotated frame (copied store: the shared one keeps its pose).
+    import shutil
+
+    from egopressure.io.store import SequenceStore
+
+    shutil.copytree(seq.store.dir, tmp_path / "store" / seq.name)
+    store = SequenceStore(tmp_path / "store", seq.name)
+    from sim_setup import _ref
+
+    quick = PoseConfig(render=RenderObjectiveConfig(crop_schedule=((16, 1),)), first_batch_iterations_factor=1.0,
+                       betas_fallback="init", weight_intersection=0.0)
+    r = run_pose(store, _ref(store, "ingest"), _ref(store, "sync"), _ref(store, "init"), None, quick, device="cpu")
+    with h5py.File(r.ref.path, "r") as f:
+        ann, flags = f["has_annotation"][()], f["flags"][()]
+        assert f.attrs["betas_source"] == "init-fallback"
+    assert ann.any() and np.all(flags[ann] & FLAG_BETAS_FALLBACK)
+
+
+def test_align_translation_recovers_a_shift(ws):
+    """From the ground-truth pose moved by 15 mm, two Gauss-Newton steps of the
+    silhouette centroids and median depths bring every frame back within 5 mm."""
+    from egopressure.fit.inputs import InitEstimate
+    from egopressure.fit.observations import ObservationSource
+    from egopressure.hand.pca import articulation_to_pca
+    from egopressure.io.frames import SequenceFrames
+    from egopressure.synth import load_groundtruth
+
+    seq = ws.gesture_seq
+    gt = load_groundtruth(ws.session_dir, seq.name)
+    cfg = PoseConfig()
+    fitter = Fitter(cfg.hand_model, "right", cfg.render, "cpu")
+    est = InitEstimate.load(seq.init)
+    with SequenceFrames(seq.ingest, seq.sync) as frames:
+        src = ObservationSource(frames, est, cfg.render, fitter.device)
+        fr = np.flatnonzero(src.usable_views().sum(1) >= 2)[:4]
+        views = src.batch(fr, 32)
+    est.close()
+    fp = gt.mano["full_pose"][fr]
+    betas = fitter.tensor(gt.mano["betas"])
+    orient = fitter.tensor(fp[:, :3])
+    pca = fitter.tensor(articulation_to_pca(fp[:, 3:], fitter.components, cfg.n_pca))
+    true = fitter.tensor(gt.mano["transl"][fr])
+    shift = fitter.tensor(np.array([[0.012, -0.006, 0.006]]))
+    moved = align_translation(fitter, betas, orient, pca, true + shift, views)
+    err0 = (shift.norm() * 1000).item()
+    err = ((moved - true).norm(dim=-1) * 1000).max().item()
+    assert err < 5.0 and err < 0.35 * err0, (err, err0)
+    assert torch.isfinite(moved).all()
