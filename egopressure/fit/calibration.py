@@ -10,6 +10,15 @@ one variable shared by every batch (carried from batch to batch), and every
 participant and hand take these betas as fixed (`run_pose(...,
 calibration=ref)`).
 
+Two details keep it from diverging. The fitted frames are a strided subset
+of a hand that turns, so L_temp counts only triplets of frames that are
+consecutive on the timeline (`PoseConfig.temporal_max_gap_frames`; with a
+stride of 2 there are none): treating the subset as consecutive made the
+skipped motion look like large accelerations, and the term fought the
+images. And each beta's Adam step is scaled by how far it moves the mesh
+(`betas_step_scale`), so betas the silhouettes hardly see stay near their
+start instead of drifting under Adam's per-coordinate normalisation.
+
 `calibration_plan` maps each sequence of a session to its calibration
 sequence, so the flow can run calibrations first and make the other
 sequences depend on them; a hand without one is a `CalibrationMissingError`

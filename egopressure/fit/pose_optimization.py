@@ -9,8 +9,9 @@ over all static views with
 
 (L_R the render objective of `egopressure.fit.objective`, L_insec the
 self-intersection loss, L_pad the pad's collision box, L_temp the temporal
-continuity of the 21 joints; the previous batch's last two frames join the
-temporal term as fixed context so that batches meet smoothly).
+continuity of the 21 joints over frames consecutive on the timeline; the
+previous batch's last two frames join the temporal term as fixed context so
+that batches meet smoothly).
 
 Per batch:
 
