@@ -83,6 +83,7 @@ init:
   depth_articulated_rounds: 4
   depth_articulated_iterations: 20
   depth_silhouette_weight: 1.0
+  depth_pad_weight: 1.0
   depth_pca_prior: 1.0e-07
   keying_min_height_m: 0.004
   keying_green_margin: 18.0

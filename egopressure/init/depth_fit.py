@@ -349,7 +349,8 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
                        init_full_pose: np.ndarray, init_transl: np.ndarray, betas: np.ndarray,
                        components: np.ndarray, n_pca: int = 25, outer: int = 4, iterations: int = 25,
                        scale_m: float = 0.004, silhouette_weight: float = 1.0, pca_prior: float = 1e-7,
-                       scale_start_m: float | None = None, max_points: int = 3000) -> CloudFit:
+                       scale_start_m: float | None = None, pad_band_m: float = 0.0, pad_weight: float = 1.0,
+                       max_points: int = 3000) -> CloudFit:
     """Articulated MANO fit of all frames to their clouds and silhouettes.
 
     Unknowns per frame: global orientation (3), an articulation change in the
@@ -360,11 +361,13 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
 
         mean_i rho(n . (p_i - s_i)) + 0.05 |p_i - s_i|^2 terms          (points)
         + w_s mean_{views, vertices} rho(dist_px(uv) z / f)             (silhouettes)
+        + pad_weight mean_vertices rho(max(z, 0))                       (the pad, z = 0)
         + pca_prior |delta_pca|^2
 
     (rho soft-l1, its scale shrinking from `scale_start_m` to `scale_m` over
     the outer iterations; the silhouette term keeps fingers that no depth
-    point explains inside every view's mask). Frames with no cloud keep their
+    point explains inside every view's mask; vertices within `pad_band_m` of
+    the pad are exempt, the masks having lost what lies that low). Frames with no cloud keep their
     initialization. `evidence[t]`: the used views' masks of frame t."""
     import torch
     from scipy.optimize import minimize
@@ -425,6 +428,8 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
             samp = sample_surface(o.vertices, sid, sw_)  # (B, S, 3)
             nrm = sample_surface(o.normals, sid, sw_)
             nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        # Masks say nothing within `pad_band_m` of the pad (cleaned by the depth support there).
+        sil_w = (o.vertices[..., 2] < -pad_band_m).to(dt)
         P, J = [], []
         for b, c in enumerate(clouds_b):
             j, okc = _correspond(samp[b].numpy(), nrm[b].numpy(), c)
@@ -443,7 +448,10 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
                 rn = (d * n).sum(-1)
                 loss = loss + (rho(rn ** 2) + 0.05 * rho((d ** 2).sum(-1))).mean()
                 if silhouette_weight > 0 and stacked[b] is not None:
-                    loss = loss + silhouette_weight * rho(stacked[b].outside_m(o.vertices[b]) ** 2).mean()
+                    out = stacked[b].outside_m(o.vertices[b]) * sil_w[b]
+                    loss = loss + silhouette_weight * rho(out ** 2).mean()
+                if pad_weight > 0:
+                    loss = loss + pad_weight * rho(torch.relu(o.vertices[b, :, 2]) ** 2).mean()
             loss = loss / B + pca_prior * (dp ** 2).sum() / B
             loss.backward()
             return float(loss.detach()), xt.grad.numpy().astype(np.float64)

@@ -153,6 +153,8 @@ class InitConfig(ConfigBase):
     """L-BFGS iterations per round."""
     depth_silhouette_weight: float = Field(1.0, ge=0)
     """Weight of the silhouette term (vertices outside a mask, metres at their depth) vs the depth points."""
+    depth_pad_weight: float = Field(1.0, ge=0)
+    """Weight of the articulated fit's penalty on vertices below the pad top (z > 0)."""
     depth_pca_prior: float = Field(1e-7, ge=0)
     """Weight of |PCA change|^2 in the articulated fit (the data terms are mean squared metres)."""
     keying_min_height_m: float = 0.004
@@ -618,7 +620,9 @@ class Initializer:
                                     n_pca=cfg.pca_components, outer=cfg.depth_articulated_rounds,
                                     iterations=cfg.depth_articulated_iterations, scale_m=cfg.depth_scale_m,
                                     scale_start_m=3 * cfg.depth_scale_m, pca_prior=cfg.depth_pca_prior,
-                                    silhouette_weight=cfg.depth_silhouette_weight)
+                                    silhouette_weight=cfg.depth_silhouette_weight,
+                                    pad_band_m=cfg.keying_min_height_m + 0.002 if cfg.mask_depth_support else 0.0,
+                                    pad_weight=cfg.depth_pad_weight)
             full_pose = np.where(cf.fitted[:, None], cf.full_pose, full_pose)
             transl = np.where(cf.fitted[:, None], cf.transl, transl)
         if fitted.any():

@@ -217,12 +217,16 @@ def test_stage_depth_root_beats_the_keypoint_triangulation(sim_sequence):
         ok = np.isfinite(root).all(1)
         assert ok.sum() >= len(root) // 2
         errs[depth] = (np.median(np.linalg.norm(root[ok] - kgt[ok, 0], axis=1)),
-                       np.median(np.linalg.norm(kp[ok][:, [4, 8, 12, 16, 20]] - kgt[ok][:, [4, 8, 12, 16, 20]], -1)))
+                       np.median(np.linalg.norm(kp[ok][:, [4, 8, 12, 16, 20]] - kgt[ok][:, [4, 8, 12, 16, 20]], axis=-1)))
         if depth:
             assert fitted >= ok.sum() - 1
-    assert errs[True][0] < 0.012, f"depth root {1000 * errs[True][0]:.1f} mm"
+    # Measured 1.3 mm root, 3.1 mm fingertips with depth; 39 / 31 mm from the keypoints alone.
+    assert errs[True][0] < 0.006, f"depth root {1000 * errs[True][0]:.1f} mm"
+    assert errs[True][1] < 0.015, f"depth fingertips {1000 * errs[True][1]:.1f} mm"
     assert errs[True][0] < 0.5 * errs[False][0], errs
     assert errs[True][1] < errs[False][1], errs
+    print("root / fingertip error, mm, without and with depth:",
+          {k: tuple(round(1000 * float(x), 1) for x in v) for k, v in errs.items()})
 
 
 def test_articulated_fit_moves_the_fingers_onto_the_depth(scene, right_hand):
