@@ -100,17 +100,11 @@ def demo(workspace: Path = typer.Argument(Path("demo-workspace"), help="Workspac
     rows = run_process_session(session, workspace, cfg)
     t2 = time.perf_counter()
     print_run_table(rows, f"demo: simulate {t1 - t0:.0f} s, process {t2 - t1:.0f} s")
-    report = _write_report(workspace)
-    console.print(f"[bold]3/3 report:[/bold] {report if report else '(no QA stage yet)'}")
+    from egopressure.qa.report import write_report
+
+    report = write_report(workspace, workspace / "reports")
+    console.print(f"[bold]3/3 report:[/bold] {report}")
     console.print(f"MLflow: {workspace / 'mlflow.db'}  (mlflow ui --backend-store-uri sqlite:///{workspace / 'mlflow.db'})")
-
-
-def _write_report(workspace: Path) -> Path | None:
-    try:
-        from egopressure.qa.report import write_report
-    except ImportError:
-        return None
-    return write_report(workspace, workspace / "reports")
 
 
 models_app = typer.Typer(no_args_is_help=True, help="The init stage's built-in models.")

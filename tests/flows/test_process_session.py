@@ -5,7 +5,7 @@ import pytest
 
 from egopressure.config import load_config
 from egopressure.io.store import Workspace
-from egopressure.stages import STAGES
+from egopressure.stages import STAGES, stages_for
 from flows.process_session import run_process_session
 
 # A harmless config change per stage, to test per-stage invalidation.
@@ -21,8 +21,8 @@ CHANGE = {
     "export": "export.png_compression=4",
 }
 CALIB, GESTURE = SEQS = ["p_001_calibration_routine_right", "p_001_index_press_high_right"]
-PER_SEQUENCE = {CALIB: [s for s in STAGES if s != "pose"], GESTURE: [s for s in STAGES if s != "calibration"]}
-"""The stages each sequence gets: β-calibration on the calibration sequence, pose on the others."""
+PER_SEQUENCE = {CALIB: stages_for(True), GESTURE: stages_for(False)}
+"""The stages each sequence gets: β-calibration on the calibration sequence, pose and what follows on the others."""
 QUICK = "quick"
 """The preset with the fitting stages' budget cut (configs/presets/quick.yaml)."""
 
@@ -50,6 +50,8 @@ def test_incremental_reruns_count_real_executions(prefect_server, sim_session, t
     ws = Workspace(ws_dir)
     base = ["runtime.n_workers=2"]
     everything = sorted((s, st) for s in SEQS for st in PER_SEQUENCE[s])
+    assert set(PER_SEQUENCE[CALIB]) == {"ingest", "sync", "tracking", "init", "calibration"}
+    assert set(PER_SEQUENCE[GESTURE]) == set(STAGES) - {"calibration"}
 
     rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base, preset=QUICK))
     assert _ran(rows) == everything
