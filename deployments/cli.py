@@ -93,6 +93,22 @@ def status(workspace: Path = typer.Argument(Path("workspace"), help="Workspace f
     print_prefect_runs(console)  # run states from the Prefect API, if a server is configured
 
 
+@app.command()
+def report(workspace: Path = typer.Argument(Path("workspace"), help="Workspace folder."),
+           out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output folder (default: WORKSPACE/reports)."),
+           sequence: list[str] = typer.Option([], "--sequence", help="Only these sequences (repeatable).")):
+    """Write the static QA report (HTML + Markdown + PNGs) of every sequence with a QA stage."""
+    from egopressure.io.store import Workspace
+    from egopressure.qa.report import write_report
+
+    ws = Workspace(workspace)
+    if not ws.store_root.is_dir():
+        console.print(f"[red]no store at {ws.store_root}[/red]")
+        raise typer.Exit(1)
+    page = write_report(ws, out or ws.reports_dir, sequence or None)
+    console.print(f"QA report: {page}")
+
+
 @app.command("config")
 def show_config(defaults: bool = typer.Option(False, "--defaults", help="Print the built-in defaults."),
                 config: Optional[Path] = ConfigOpt, set_: list[str] = SetOpt, preset: Optional[str] = PresetOpt):

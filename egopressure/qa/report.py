@@ -12,7 +12,11 @@ largest measured pressure:
   static camera frame whose hand mask is largest, with the observed mask's
   outline (yellow);
 - `<sequence>_uv_pressure.png`: the UV pressure map (kPa, colour scale in the caption);
-- `<sequence>_pad_pressure.png`: measured | rendered pad pressure (kPa, same scale).
+- `<sequence>_pad_pressure.png`: measured | rendered pad pressure (kPa, same scale);
+- `<sequence>_views.png`: the annotated mesh over every static view (columns)
+  at sampled frames (rows: first annotated, peak pressure, last annotated);
+- `<sequence>_losses.png`: per-frame curves of the hard L_M and L_D of each
+  stage (QA) and of the pose and shape stages' objective terms.
 
 `write_report(workspace, out_dir)` returns the HTML page's path (the
 Markdown page `report.md` is beside it).
@@ -118,6 +122,69 @@ def _upscale(img: np.ndarray, min_width: int = 480) -> np.ndarray:
     return cv2.resize(img, None, fx=f, fy=f, interpolation=cv2.INTER_NEAREST) if f > 1 else img
 
 
+def view_grid(frames, est, vertices: np.ndarray, faces: np.ndarray, sampled: list[int], tile_width: int = 200
+              ) -> np.ndarray:
+    """Rows = `sampled` timeline frames, columns = the static views: the mesh
+    (T, 778, 3) drawn over each view's colour frame with the init mask's
+    outline; a grey tile where the view has no frame. uint8 BGR."""
+    from egopressure.rig.camera import STATIC_TOKENS
+
+    rows = []
+    for t in sampled:
+        tiles = []
+        for v, tok in enumerate(STATIC_TOKENS):
+            if frames.has(t, tok):
+                R, T = frames.pose(t, tok)
+                img = draw_mesh_overlay(frames.color(t, tok), vertices[t], faces, R, T,
+                                        frames.calibration[tok].color, est.mask(t, v))
+                h = int(round(img.shape[0] * tile_width / img.shape[1]))
+                tile = cv2.resize(img, (tile_width, h), interpolation=cv2.INTER_AREA)
+            else:
+                tile = np.full((rows[0].shape[0] if rows else tile_width * 9 // 16, tile_width, 3), 96, np.uint8)
+            cv2.putText(tile, f"t={t} cam-{tok}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+            tiles.append(tile)
+        hmax = max(x.shape[0] for x in tiles)
+        tiles = [np.pad(x, ((0, hmax - x.shape[0]), (0, 2), (0, 0)), constant_values=255) for x in tiles]
+        rows.append(np.concatenate(tiles, 1))
+    return np.concatenate([np.pad(r, ((0, 2), (0, 0), (0, 0)), constant_values=255) for r in rows], 0)
+
+
+def loss_curves(store: SequenceStore, out_path: Path, metric_names: list[str], frame_metrics: np.ndarray) -> Path:
+    """Per-frame loss curves: the QA's hard L_M / L_D per stage (left) and
+    the pose and shape stages' objective terms (right, log scale). PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 3.4), constrained_layout=True)
+    for i, n in enumerate(metric_names):
+        if n.startswith(("L_M_", "L_D_")):
+            a.plot(frame_metrics[:, i], marker=".", label=n)
+    a.set_xlabel("timeline frame")
+    a.set_title("hard render losses by stage (QA)")
+    a.legend(fontsize=7)
+    for stage in ("pose", "shape"):
+        if not store.has(stage):
+            continue
+        with h5py.File(store.stage_path(stage), "r") as f:
+            if "losses" not in f:
+                continue
+            losses = f["losses"][()]
+            names = [str(x) for x in f["losses"].attrs.get("loss_names", [])]
+        for i, n in enumerate(names):
+            y = losses[:, i]
+            if np.isfinite(y).any() and np.nanmax(np.abs(y)) > 0:
+                b.plot(np.abs(y), label=f"{stage} {n}", lw=1)
+    b.set_yscale("log")
+    b.set_xlabel("timeline frame")
+    b.set_title("objective terms at the end of each stage")
+    b.legend(fontsize=6, ncol=2)
+    fig.savefig(out_path, dpi=90)
+    plt.close(fig)
+    return out_path
+
+
 def _sequence_images(store: SequenceStore, out_dir: Path, shape: dict, qa_rendered: np.ndarray | None) -> dict:
     """Write the images of one sequence; returns {"frame", "view", name: file} (empty if nothing annotated)."""
     from egopressure.fit.inputs import InitEstimate
@@ -149,6 +216,11 @@ def _sequence_images(store: SequenceStore, out_dir: Path, shape: dict, qa_render
             name = f"{store.sequence}_overlay.png"
             cv2.imwrite(str(out_dir / name), _upscale(img))
             out["overlay"], out["view"] = name, tok
+        sampled = sorted({int(cand[0]), t, int(cand[-1])})
+        grid = view_grid(frames, est, shape["vertices"], shape["faces"], sampled)
+        name = f"{store.sequence}_views.png"
+        cv2.imwrite(str(out_dir / name), grid)
+        out["views"], out["sampled_frames"] = name, sampled
         est.close()
     uv = release_to_uv_pressure_kpa(shape["pressure_map"][t:t + 1], shape["pressure_map_range"][t:t + 1])[0]
     vmax = float(max(np.nanmax(kpa[t]), np.nanmax(np.nan_to_num(uv)), 1.0))
@@ -192,6 +264,11 @@ def _sequence_section(store: SequenceStore, out_dir: Path) -> dict:
         images = _sequence_images(store, out_dir, shape, rendered)
     except Exception as exc:  # a report without pictures beats no report
         images = {"error": f"{type(exc).__name__}: {exc}"}
+    try:
+        if "frame" in images:
+            images["losses"] = loss_curves(store, out_dir / f"{store.sequence}_losses.png", names, fm).name
+    except Exception as exc:  # noqa: BLE001 - as above
+        images["losses_error"] = f"{type(exc).__name__}: {exc}"
     metrics = {s: store.info(s).metrics for s in ("pose", "shape", "qa") if store.has(s)}
     flagged = np.flatnonzero((flags & ~np.uint8(8)) != 0)
     return {"name": store.sequence, "table": table, "rows": losses_table_rows(table), "metrics": metrics,
@@ -203,16 +280,18 @@ def _kv(d: dict, keys: list[str] | None = None) -> list[tuple[str, str]]:
     return [(k, _fmt(float(d[k]), 4) if isinstance(d[k], (int, float)) else str(d[k])) for k in keys if k in d]
 
 
-def write_report(workspace: Workspace | str | os.PathLike, out_dir: str | os.PathLike) -> Path:
-    """Write `report.md`, `report.html` and the images into `out_dir`;
-    returns the HTML page's path."""
+def write_report(workspace: Workspace | str | os.PathLike, out_dir: str | os.PathLike,
+                 sequences: list[str] | None = None) -> Path:
+    """Write `report.md`, `report.html` and the images into `out_dir` for
+    every sequence with a QA stage (or those of `sequences`); returns the
+    HTML page's path."""
     ws = workspace if isinstance(workspace, Workspace) else Workspace(workspace)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sections = []
     for name in ws.sequences():
         store = ws.sequence(name)
-        if store.has("qa") and store.has("shape"):
+        if (sequences is None or name in sequences) and store.has("qa") and store.has("shape"):
             sections.append(_sequence_section(store, out))
     md = [f"# EgoPressure QA report\n\nWorkspace: `{ws.root}` — {len(sections)} sequence(s) with a QA stage.\n",
           "L_M = 1 − IoU of the hard-rendered silhouette and the mask; L_D = depth volumetric IoU loss; "
@@ -249,6 +328,9 @@ def write_report(workspace: Workspace | str | os.PathLike, out_dir: str | os.Pat
         elif im:
             cap = f"frame {im['frame']}" + (f", camera {im['view']}" if "view" in im else "")
             for key, what in (("overlay", f"annotated mesh over the colour frame ({cap}); yellow: the hand mask"),
+                              ("views", f"annotated mesh over every static view at frames "
+                                        f"{', '.join(map(str, im.get('sampled_frames', [])))}"),
+                              ("losses", "per-frame losses: QA hard L_M / L_D per stage; pose and shape objective terms"),
                               ("uv_pressure", f"UV pressure map, frame {im['frame']}, 0 – {im['vmax_kpa']:.1f} kPa"),
                               ("pad_pressure", f"pad pressure, measured | rendered, frame {im['frame']}, "
                                                f"0 – {im['vmax_kpa']:.1f} kPa")):
@@ -265,4 +347,4 @@ def write_report(workspace: Workspace | str | os.PathLike, out_dir: str | os.Pat
     return page
 
 
-__all__ = ["colorize_kpa", "draw_mesh_overlay", "losses_table_rows", "write_report"]
+__all__ = ["colorize_kpa", "draw_mesh_overlay", "loss_curves", "losses_table_rows", "view_grid", "write_report"]
