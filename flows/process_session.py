@@ -22,6 +22,7 @@ from egopressure.io.ingest import raw_ref
 from egopressure.io.raw import read_raw_session
 from egopressure.qa.stage import groundtruth_for
 from flows.monitoring import publish_run_views, session_tags, tag_current_flow_run
+from flows.qa_publish import publish_qa
 from flows.runtime import (RunRecord, artifact_location, make_task_runner, torch_threads, tracking_uri,
                            workspace_dirs)
 from tasks import stages as T
@@ -104,6 +105,14 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
         end_run(seq_runs[name], "FAILED" if seq_failed else "FINISHED")
         if seq_failed:
             failed.append(name)
+    qa_ok = [r for r in record.rows if r["stage"] == "qa" and not r.get("error")]
+    try:  # the QA report and MLflow artifacts; the stage outputs are published whatever happens here
+        qa_page = publish_qa(ws.root, session.session_id, [r["sequence"] for r in qa_ok],
+                             [r["sequence"] for r in qa_ok if r["status"] == "ran"], parent, seq_runs)
+        if qa_page is not None:
+            logger.info(f"QA report: {qa_page}")
+    except Exception as exc:  # noqa: BLE001
+        logger.error(f"QA report of session {session.session_id} failed: {type(exc).__name__}: {exc}")
     publish_run_views(session.session_id, record.rows, ws.reports_dir, parent)  # quality table, HTML report
     create_markdown_artifact(markdown=f"# process_session {session.session_id}\n\n{record.markdown()}",
                              key="process-session-stages", description="stages run / cached per sequence")

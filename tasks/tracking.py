@@ -108,7 +108,12 @@ class MlflowProgress(Progress):
             self.logger.info(f"{what}: {done}/{total}")
 
     def artifact(self, path: str, kind: str = "") -> None:
-        if self.client is not None and Path(path).exists():
+        """Log a file, or a folder's files, under `kind`."""
+        if self.client is None or not Path(path).exists():
+            return
+        if Path(path).is_dir():
+            self.client.log_artifacts(self.target.run_id, path, artifact_path=kind or None)
+        else:
             self.client.log_artifact(self.target.run_id, path, artifact_path=kind or None)
 
     def flush(self) -> None:

@@ -57,6 +57,7 @@ def test_incremental_reruns_count_real_executions(prefect_server, sim_session, t
     assert _ran(rows) == everything
     ids = _write_ids(ws)
     check_mlflow_records(ws_dir)
+    assert (ws_dir / "reports" / "synthetic-session-qa" / "report.html").is_file()
 
     # 1. unchanged config, separate flow run: every stage served from cache
     rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base, preset=QUICK))
@@ -120,6 +121,17 @@ def check_mlflow_records(ws) -> None:
     assert set(by_seq) == set(SEQS)
     assert by_seq[CALIB].data.metrics["calibration/frames_fitted"] > 0
     assert by_seq[GESTURE].data.metrics["pose/frames_annotated"] > 0
+    g = by_seq[GESTURE]
+    assert {"qa/L_M/overall/init", "qa/L_M/overall/shape", "qa/L_D/with_contact/pose"} <= set(g.data.metrics)
+    arts = {a.path for d in ("qa", "meshes") for a in client.list_artifacts(g.info.run_id, d)}
+    assert "qa/table.json" in arts and f"qa/{GESTURE}_views.png" in arts
+    assert any(a.startswith(f"meshes/{GESTURE}_t") and a.endswith(".ply") for a in arts)
+    report = {a.path for a in client.list_artifacts(parent.info.run_id, "qa_report")}
+    assert "qa_report/report.html" in report
+    import trimesh
+
+    ply = client.download_artifacts(g.info.run_id, next(a for a in arts if a.endswith(".ply")), str(ws / "dl"))
+    assert trimesh.load(ply, process=False).vertices.shape == (778, 3)
 
 
 def test_local_cluster_with_two_worker_processes(prefect_server, mlflow_server, sim_session_dir, tmp_path):
