@@ -80,6 +80,7 @@ init:
   depth_scale_m: 0.004
   depth_min_points: 60
   depth_articulated: true
+  depth_articulated_starts: 1
   depth_articulated_rounds: 4
   depth_articulated_iterations: 20
   depth_silhouette_weight: 1.0

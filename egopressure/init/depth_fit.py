@@ -343,6 +343,8 @@ class CloudFit:
     transl: np.ndarray
     point_rms_m: np.ndarray
     fitted: np.ndarray
+    cost: np.ndarray | None = None
+    """(T,) the final data terms (m^2, inf where not fitted): ranks fits of one frame from several starts."""
 
 
 def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[list[ViewEvidence]],
@@ -380,7 +382,7 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
     out_fp, out_tr = fp0.copy(), tr0.copy()
     rms = np.full(T, np.nan)
     if not ok.any():
-        return CloudFit(out_fp, out_tr, rms, ok)
+        return CloudFit(out_fp, out_tr, rms, ok, np.full(T, np.inf))
     idx = np.nonzero(ok)[0]
     B = len(idx)
     dt = torch.float64
@@ -418,11 +420,22 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
         return o, dp
 
     scales = np.geomspace(scale_start_m or scale_m, scale_m, max(outer, 1))
-    for it in range(outer):
-        s = float(scales[it])
+    def frame_loss(o, b, P, J, rho, sil_w):
+        """The data terms of frame b (a torch scalar, m^2)."""
+        loss = torch.zeros((), dtype=dt)
+        if len(P[b]):
+            d = P[b] - sample_surface(o.vertices[b], sid[J[b]], sw_[J[b]])
+            n = sample_surface(o.normals[b], sid[J[b]], sw_[J[b]])
+            n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+            rn = (d * n).sum(-1)
+            loss = loss + (rho(rn ** 2) + 0.05 * rho((d ** 2).sum(-1))).mean()
+        if silhouette_weight > 0 and stacked[b] is not None:
+            loss = loss + silhouette_weight * rho((stacked[b].outside_m(o.vertices[b]) * sil_w[b]) ** 2).mean()
+        if pad_weight > 0:
+            loss = loss + pad_weight * rho(torch.relu(o.vertices[b, :, 2]) ** 2).mean()
+        return loss
 
-        def rho(r2, s=s):  # soft-l1 of a squared residual, m^2
-            return 2 * s * s * (torch.sqrt(1 + r2 / (s * s)) - 1)
+    def correspond(x):
         with torch.no_grad():
             o, _ = forward(torch.as_tensor(x))
             samp = sample_surface(o.vertices, sid, sw_)  # (B, S, 3)
@@ -435,42 +448,40 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
             j, okc = _correspond(samp[b].numpy(), nrm[b].numpy(), c)
             P.append(torch.as_tensor(c.points[okc]))
             J.append(torch.as_tensor(j[okc]))
+        return o, samp.numpy(), nrm.numpy(), P, J, sil_w
+
+    def soft_l1(s):
+        return lambda r2: 2 * s * s * (torch.sqrt(1 + r2 / (s * s)) - 1)  # of a squared residual, m^2
+
+    for it in range(outer):
+        rho = soft_l1(float(scales[it]))
+        _, _, _, P, J, sil_w = correspond(x)
+
         def loss_grad(xv):
             xt = torch.tensor(xv, requires_grad=True)
             o, dp = forward(xt)
-            loss = torch.zeros((), dtype=dt)
-            for b in range(B):
-                if not len(P[b]):
-                    continue
-                d = P[b] - sample_surface(o.vertices[b], sid[J[b]], sw_[J[b]])
-                n = sample_surface(o.normals[b], sid[J[b]], sw_[J[b]])
-                n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-                rn = (d * n).sum(-1)
-                loss = loss + (rho(rn ** 2) + 0.05 * rho((d ** 2).sum(-1))).mean()
-                if silhouette_weight > 0 and stacked[b] is not None:
-                    out = stacked[b].outside_m(o.vertices[b]) * sil_w[b]
-                    loss = loss + silhouette_weight * rho(out ** 2).mean()
-                if pad_weight > 0:
-                    loss = loss + pad_weight * rho(torch.relu(o.vertices[b, :, 2]) ** 2).mean()
+            loss = sum(frame_loss(o, b, P, J, rho, sil_w) for b in range(B))
             loss = loss / B + pca_prior * (dp ** 2).sum() / B
             loss.backward()
             return float(loss.detach()), xt.grad.numpy().astype(np.float64)
         x = minimize(loss_grad, x, jac=True, method="L-BFGS-B",
                      options={"maxiter": int(iterations), "ftol": 1e-15, "gtol": 1e-12}).x
+    o, samp, nrm, P, J, sil_w = correspond(x)
+    cost = np.full(T, np.inf)
     with torch.no_grad():
-        o, dp = forward(torch.as_tensor(x))
-        go, _, tr = unpack(torch.as_tensor(x))
+        go, dp, tr = unpack(torch.as_tensor(x))
         pose = torch.cat([go, art0 + dp @ comp], 1).numpy()
-        samp = sample_surface(o.vertices, sid, sw_).numpy()
-        nrm = sample_surface(o.normals, sid, sw_).numpy()
+        rho = soft_l1(scale_m)
+        for b, t in enumerate(idx):
+            # Unmatched points (no facing surface) count as misses, as in the rigid fit.
+            cost[t] = float(frame_loss(o, b, P, J, rho, sil_w)) * len(clouds_b[b]) / max(len(P[b]), 1)
     for b, t in enumerate(idx):
         out_fp[t], out_tr[t] = pose[b], tr.numpy()[b]
         j, okc = _correspond(samp[b], nrm[b], clouds_b[b])
         d = np.linalg.norm(clouds_b[b].points[okc] - samp[b][j[okc]], axis=1)
         d = d[d < 3 * scale_m]
         rms[t] = float(np.sqrt(np.mean(d ** 2))) if len(d) else np.nan
-    return CloudFit(out_fp, out_tr, rms, ok)
-
+    return CloudFit(out_fp, out_tr, rms, ok, cost)
 
 __all__ = ["CloudFit", "HandCloud", "RigidFit", "ViewEvidence", "fit_mano_to_clouds", "fit_rigid_to_points",
            "hand_cloud", "hand_points_world", "sample_surface", "surface_samples"]

@@ -147,6 +147,10 @@ class InitConfig(ConfigBase):
     depth_articulated: bool = True
     """After the rigid fit, also fit articulation (the first `pca_components` PCA directions), orientation
     and translation to the depth points and the used views' masks (`fit_mano_to_clouds`)."""
+    depth_articulated_starts: int = Field(1, ge=1)
+    """The articulated fit starts from each frame's best this many rigid fits (candidate poses) and keeps
+    the one with the lowest final cost (fingers of a wrong candidate are a local minimum). Benchmark: 2
+    starts 26.0 -> 24.5 mm fingertips at about twice the fit's time, so 1 by default."""
     depth_articulated_rounds: int = Field(4, ge=1)
     """Correspondence updates of the articulated fit."""
     depth_articulated_iterations: int = Field(20, ge=1)
@@ -581,6 +585,7 @@ class Initializer:
         T = len(full_pose)
         full_pose, transl, root = full_pose.copy(), transl.copy(), root.copy()
         fitted = np.zeros(T, bool)
+        starts: list[list] = [[] for _ in range(T)]
         sid, sw = surface_samples(layer.model.faces)
         b1 = torch.as_tensor(np.asarray(betas, np.float64)[None])
         for t in range(T):
@@ -591,40 +596,51 @@ class Initializer:
             if cfg.depth_orientation_candidates:
                 cands += [view_pose[t, v].astype(np.float64) for v in np.nonzero(views_used[t])[0]
                           if np.all(np.isfinite(view_pose[t, v]))]
-            best = None
             with torch.no_grad():
                 outs = layer(b1.expand(len(cands), 10), torch.as_tensor(np.stack(cands)),
                              transl=torch.as_tensor(np.tile(transl[t], (len(cands), 1))))
+            fits = []
             for i, p in enumerate(cands):
                 vs = sample_surface(outs.vertices[i].numpy(), sid, sw)
                 ns = sample_surface(outs.normals[i].numpy(), sid, sw)
-                wrist = outs.keypoints[i, 0].numpy()
-                fit = fit_rigid_to_points(vs, ns, wrist, c, iterations=cfg.depth_iterations,
+                fit = fit_rigid_to_points(vs, ns, outs.keypoints[i, 0].numpy(), c, iterations=cfg.depth_iterations,
                                           scale_start_m=5 * cfg.depth_scale_m, scale_end_m=cfg.depth_scale_m)
-                if best is None or fit.cost < best[0].cost:
-                    best = (fit, p, wrist)
-            fit, p, wrist = best
-            if not np.isfinite(fit.cost):
+                if np.isfinite(fit.cost):
+                    go = (Rotation.from_matrix(fit.R) * Rotation.from_rotvec(p[:3])).as_rotvec()
+                    # MANO's global orientation turns the hand about its root joint, the pivot of the
+                    # fit: the rotated hand is the pose with the composed orientation, plus fit.t.
+                    fits.append((fit.cost, np.concatenate([go, p[3:]]), transl[t] + fit.t))
+            if not fits:
                 continue
-            go = (Rotation.from_matrix(fit.R) * Rotation.from_rotvec(p[:3])).as_rotvec()
-            full_pose[t] = np.concatenate([go, p[3:]])
-            # MANO's global orientation turns the hand about its root joint, the pivot of the fit:
-            # the rotated hand is the pose with the composed orientation, and the translation adds.
-            transl[t] = transl[t] + fit.t
+            fits.sort(key=lambda f: f[0])
+            starts[t] = fits
+            full_pose[t], transl[t] = fits[0][1], fits[0][2]
             fitted[t] = True
         if cfg.depth_articulated and fitted.any():
             evidence = [[ViewEvidence.from_mask(masks[t, v] > 0, cams[v].R, cams[v].T, cams[v].color)
                          for v in np.nonzero(views_used[t])[0]] if fitted[t] else [] for t in range(T)]
-            cf = fit_mano_to_clouds(layer, [clouds[t] if fitted[t] else None for t in range(T)], evidence,
-                                    full_pose, transl, betas, layer.model.hands_components,
-                                    n_pca=cfg.pca_components, outer=cfg.depth_articulated_rounds,
-                                    iterations=cfg.depth_articulated_iterations, scale_m=cfg.depth_scale_m,
-                                    scale_start_m=3 * cfg.depth_scale_m, pca_prior=cfg.depth_pca_prior,
-                                    silhouette_weight=cfg.depth_silhouette_weight,
-                                    pad_band_m=cfg.keying_min_height_m + 0.002 if cfg.mask_depth_support else 0.0,
-                                    pad_weight=cfg.depth_pad_weight)
-            full_pose = np.where(cf.fitted[:, None], cf.full_pose, full_pose)
-            transl = np.where(cf.fitted[:, None], cf.transl, transl)
+            best_cost = np.full(T, np.inf)
+            fp_best, tr_best = full_pose.copy(), transl.copy()
+            for k in range(cfg.depth_articulated_starts):
+                # Start k: each frame's k-th best rigid fit (frames with fewer candidates sit out).
+                use = np.array([fitted[t] and len(starts[t]) > k for t in range(T)])
+                if not use.any():
+                    break
+                fp0, tr0 = full_pose.copy(), transl.copy()
+                for t in np.nonzero(use)[0]:
+                    fp0[t], tr0[t] = starts[t][k][1], starts[t][k][2]
+                cf = fit_mano_to_clouds(layer, [clouds[t] if use[t] else None for t in range(T)], evidence,
+                                        fp0, tr0, betas, layer.model.hands_components,
+                                        n_pca=cfg.pca_components, outer=cfg.depth_articulated_rounds,
+                                        iterations=cfg.depth_articulated_iterations, scale_m=cfg.depth_scale_m,
+                                        scale_start_m=3 * cfg.depth_scale_m, pca_prior=cfg.depth_pca_prior,
+                                        silhouette_weight=cfg.depth_silhouette_weight,
+                                        pad_band_m=cfg.keying_min_height_m + 0.002 if cfg.mask_depth_support
+                                        else 0.0, pad_weight=cfg.depth_pad_weight)
+                better = cf.fitted & (cf.cost < best_cost)
+                fp_best[better], tr_best[better], best_cost[better] = cf.full_pose[better], cf.transl[better], \
+                    cf.cost[better]
+            full_pose, transl = fp_best, tr_best
         if fitted.any():
             with torch.no_grad():
                 kp = layer(b1.expand(T, 10), torch.as_tensor(full_pose),
