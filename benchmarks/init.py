@@ -18,6 +18,36 @@ the simulator's ground truth:
   1 thread) and the stage's seconds per timeline frame.
 
 Prints a table; the last line is one JSON object (units in the key names).
+`--sequences a,b` runs a subset, `--set FIELD=JSON` overrides InitConfig
+fields (e.g. `--set depth_refine=false --set mask_depth_support=false` is
+the stage before the depth refinement).
+
+Measured (built-in models, 2-core shared CPU, 4 sequences x 16 frames, 394
+view-frames; the two runs back to back, same machine):
+
+    .venv/bin/python benchmarks/init.py --session S --store A \
+        --set depth_refine=false --set mask_depth_support=false     # before
+    .venv/bin/python benchmarks/init.py --session S --store B       # after (defaults)
+
+    metric                                   before     after    target
+    mask IoU, median                          0.929     0.931    >= 0.95
+    mask IoU, 10th percentile                 0.738     0.843
+    root (wrist) error, mm median              51.7       4.0    < 10
+    initial fingertip error, mm median         61.8      27.9    <= 15
+    initial keypoint error (21), mm median     31.4       8.1
+    stage, s per frame (loaded machine)        0.90      3.06
+    stage, s per frame (quieter machine)       0.74      1.10
+
+Per sequence (after): IoU 0.901 / 0.898 / 0.967 / 0.966, root 3.7 / 5.7 /
+3.8 / 3.0 mm. The timings move by 3x with the other users' load (compare
+the per-crop model times of the same run); the depth fit (ICP over the
+orientation candidates, then the articulated fit) is most of the stage's
+time after the change. `--set depth_articulated_starts=2` on two sequences:
+fingertips 26.0 -> 24.5 mm at about twice the fit's time. What is left:
+the fingertips (a finger of the init hand fitted onto its neighbour's depth
+is a local minimum of the articulated fit; with the ground-truth
+articulation the tips would be ~9 mm) and the IoU of the light-wood pad
+sequences (p_001: the segmenter's spill that is not on the pad plane).
 """
 
 from __future__ import annotations
