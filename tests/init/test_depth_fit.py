@@ -271,3 +271,15 @@ def test_view_evidence_is_zero_inside_the_mask(scene, right_hand):
     # Moved 8 cm sideways (about half a hand length), much of the hand leaves the masks.
     far = st.outside_m(torch.as_tensor(scene["V"] + np.array([0.08, 0.0, 0.0]))).numpy()
     assert (far.max(0) > 0.005).mean() > 0.5 and far.mean() > 20 * max(inside.mean(), 1e-4)
+
+
+def test_depth_options_change_the_stage_key():
+    from egopressure.init.stage import STAGE, InitConfig
+    from egopressure.pipeline import StageRef
+
+    up = [StageRef("s", "ingest", "a" * 32, "x"), StageRef("s", "sync", "b" * 32, "y")]
+    keys = {STAGE.key(up, InitConfig(**kw)) for kw in
+            ({}, {"depth_refine": False}, {"mask_depth_support": False}, {"depth_articulated": False},
+             {"depth_silhouette_weight": 0.5})}
+    assert len(keys) == 5
+    assert "egopressure.init.depth_fit" in STAGE.code
