@@ -44,45 +44,53 @@ def _ran(rows):
     return sorted((r["sequence"], r["stage"]) for r in rows if r["status"] == "ran")
 
 
-def test_incremental_reruns_count_real_executions(prefect_server, sim_session, tmp_path):
+def test_incremental_reruns_count_real_executions(prefect_server, mlflow_server, sim_session, tmp_path):
+    """Three flow runs of the quick pipeline on the tiny session: (1) everything
+    runs, in two Dask worker processes, logging to an MLflow server; (2) the
+    same again is all cached; (3) the β-calibration's config and one raw IR
+    frame of the gesture sequence changed: exactly the calibration, what
+    depends on it, and every stage of the gesture sequence run again."""
+    import os
+
     tiny_session = sim_session
     ws_dir = tmp_path / "ws"
     ws = Workspace(ws_dir)
-    base = ["runtime.n_workers=2"]
+    base = ["runtime.n_workers=2", f"runtime.mlflow_tracking_uri={mlflow_server.url}",
+            f"runtime.mlflow_experiment=incremental-{tmp_path.name}"]
     everything = sorted((s, st) for s in SEQS for st in PER_SEQUENCE[s])
     assert set(PER_SEQUENCE[CALIB]) == {"ingest", "sync", "tracking", "init", "calibration"}
     assert set(PER_SEQUENCE[GESTURE]) == set(STAGES) - {"calibration"}
 
-    rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base, preset=QUICK))
+    rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base + ["runtime.processes=true"],
+                                                                 preset=QUICK))
     assert _ran(rows) == everything
     ids = _write_ids(ws)
-    check_mlflow_records(ws_dir)
+    pids = {ws.sequence(s).info(st).computed_by.split(":")[1] for s, st in everything}
+    assert str(os.getpid()) not in pids, "stages must run in the worker processes, not the flow's"
+    check_mlflow_records(mlflow_server.url, f"incremental-{tmp_path.name}", ws_dir)
     assert (ws_dir / "reports" / "synthetic-session-qa" / "report.html").is_file()
 
-    # 1. unchanged config, separate flow run: every stage served from cache
+    # 2. unchanged config, separate flow run (threads this time: runtime is not in any key): all cached
     rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base, preset=QUICK))
     assert _ran(rows) == [] and {r["state"] for r in rows} == {"Cached"}
     assert _write_ids(ws) == ids
 
-    # 2. the calibration's config changed: it re-runs, and the other sequence's pose that takes its betas;
-    #    nothing upstream of it
-    target = "calibration"
-    rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base + [CHANGE[target]], preset=QUICK))
-    affected = downstream(target)
+    # 3. the calibration's config changed (it re-runs, and the pose taking its betas with what follows), and
+    #    one IR count of the gesture sequence's raw data (all of its stages re-run); nothing else
+    affected = downstream("calibration")
     assert affected == {"calibration", "pose", "shape", "qa", "export"}
-    assert _ran(rows) == sorted(k for k in everything if k[1] in affected)
-    now = _write_ids(ws)
-    for (seq, st), wid in ids.items():
-        assert (now[(seq, st)] == wid) == (st not in affected)
-
-    # 3. raw content changed in the gesture sequence: all of its stages re-run, the calibration is cached
     ir = tiny_session / GESTURE / "cam-3" / "ir" / "000002.png"
     import cv2
     img = cv2.imread(str(ir), -1)
-    img[0, 0] ^= 1  # one IR count in one pixel: new content, same outcome
+    img[0, 0] ^= 1  # new content, same outcome
     cv2.imwrite(str(ir), img)
-    rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base + [CHANGE[target]], preset=QUICK))
-    assert _ran(rows) == sorted((GESTURE, st) for st in PER_SEQUENCE[GESTURE])
+    rows = run_process_session(tiny_session, ws_dir, load_config(overrides=base + [CHANGE["calibration"]],
+                                                                 preset=QUICK))
+    expected = sorted({(CALIB, "calibration")} | {(GESTURE, st) for st in PER_SEQUENCE[GESTURE]})
+    assert _ran(rows) == expected
+    now = _write_ids(ws)
+    for key, wid in ids.items():
+        assert (now[key] == wid) == (key not in expected), key
 
 
 def test_every_stage_change_invalidates_what_depends_on_it():
@@ -95,13 +103,13 @@ def test_every_stage_change_invalidates_what_depends_on_it():
         assert {k for k in base if base[k] != changed[k]} == {STAGES[stage].section}
 
 
-def check_mlflow_records(ws) -> None:
+def check_mlflow_records(uri: str, experiment: str, ws) -> None:
     """One MLflow run per flow run (params = the resolved config, the config
     file as an artifact), one nested run per sequence with its stages' metrics."""
     from mlflow.tracking import MlflowClient
 
-    client = MlflowClient(f"sqlite:///{ws / 'mlflow.db'}")
-    exp = client.get_experiment_by_name("egopressure")
+    client = MlflowClient(uri)
+    exp = client.get_experiment_by_name(experiment)
     runs = client.search_runs([exp.experiment_id])
     parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
     children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
@@ -132,23 +140,3 @@ def check_mlflow_records(ws) -> None:
 
     ply = client.download_artifacts(g.info.run_id, next(a for a in arts if a.endswith(".ply")), str(ws / "dl"))
     assert trimesh.load(ply, process=False).vertices.shape == (778, 3)
-
-
-def test_local_cluster_with_two_worker_processes(prefect_server, mlflow_server, sim_session_dir, tmp_path):
-    tiny_session = sim_session_dir
-    import os
-
-    ws = tmp_path / "ws"
-    cfg = load_config(overrides=["runtime.processes=true", "runtime.n_workers=2",
-                                 f"runtime.mlflow_tracking_uri={mlflow_server.url}"], preset=QUICK)
-    rows = run_process_session(tiny_session, ws, cfg)
-    assert {r["status"] for r in rows} == {"ran"}
-    w = Workspace(ws)
-    pids = {w.sequence(s).info("ingest").computed_by.split(":")[1] for s in w.sequences()}
-    assert str(os.getpid()) not in pids, "stages must run in the worker processes, not the flow's"
-    from mlflow.tracking import MlflowClient
-
-    client = MlflowClient(mlflow_server.url)
-    runs = client.search_runs([client.get_experiment_by_name("egopressure").experiment_id],
-                              filter_string="tags.session = 'synthetic-session'")
-    assert len(runs) >= 3 and all(r.info.status == "FINISHED" for r in runs)
