@@ -1,0 +1,279 @@
+"""Loss-term ablation of the annotation (paper, supplementary table "3D tips
+error against manual annotations", with L_D and L_M).
+
+    .venv/bin/python benchmarks/ablation.py [--session DIR] [--frames N] [--variants full,no_mask,...]
+                                            [--quick] [--device cpu|cuda] [--threads 1] [--keep DIR]
+
+On a simulated session (rig simulator preset `tiny`, `--frames` pulses per
+sequence; or `--session`), writes ingest and the sync / init stand-ins of
+tests/fit/sim_setup.py (init = ground truth with HaMeR-like noise), runs the
+β-calibration once, then per variant the pose and shape stages and the QA
+stage of every annotated sequence, each variant into its own store (the
+variants that only touch the shape stage reuse the full objective's pose):
+
+- full: the default PoseConfig / ShapeConfig;
+- no_mask, no_appearance, no_depth: render weight 0 in pose and shape;
+- no_intersection: self-intersection and pad collision weights 0 in pose and shape;
+- no_temporal: pose `weight_temporal` 0;
+- no_arap, no_normal, no_laplacian, no_offset: shape regularizer weight 0;
+- no_pressure: shape `weight_pressure` and `weight_contact` 0.
+
+Per variant it reports the 3D tips error (mm) against tips triangulated from
+simulated manual clicks (`egopressure.qa.manual`: visible nail tips of the
+static views, click noise 1.5 px and the 2 px reprojection filter, both
+scaled from the rig's 2560-px-wide colour images to the simulated ones so
+that they mean what they mean on the real rig), the same error against the
+exact ground-truth tips, the MPJPE, and the QA stage's hard L_D and L_M of
+the shape-stage mesh (overall row of "Losses by Stages"). The init row gives
+the same figures for the init stand-in. Prints a table; the last line is one
+JSON object (units in the key names).
+
+`--quick`: shorter schedules (pose crops (32, 12), (64, 6); shape (64, 8),
+10 pressure iterations; calibration at the quick pose schedule, every 2nd
+frame) so that the 11 variants x 16 frames run in ~7 minutes on 2 cores.
+
+Measured (CPU, 1 torch thread, 2 cores shared with other jobs; the tiny
+preset session, seed 0: calibration routine + index_press_high, 16 pulses
+each, 320 x 180 colour; 14 annotated frames, 24 click-triangulated tips kept;
+~7 min in all), `.venv/bin/python benchmarks/ablation.py --quick --session out/smoke/session`:
+
+    variant           tips vs clicks mm  median mm  tips vs GT mm  MPJPE mm     L_D     L_M   s
+    init                          14.91                     13.06     11.78  0.3550  0.2538
+    full                           5.34       4.19           4.76      3.35  0.1720  0.0967  31
+    no_mask                        5.25       4.40           5.24      3.80  0.1782  0.1045  37
+    no_appearance                  5.01       5.01           4.61      3.38  0.1724  0.0979  45
+    no_depth                       4.85       4.38           4.76      3.71  0.1809  0.1004  35
+    no_intersection                4.03       3.91           4.42      3.08  0.1666  0.0912  47
+    no_temporal                    4.52       4.28           4.77      3.15  0.1679  0.0937  40
+    no_arap                        5.33       4.19           4.77      3.35  0.1717  0.0964  16
+    no_normal                      5.32       4.19           4.75      3.35  0.1721  0.0966  17
+    no_laplacian                   5.34       4.21           4.75      3.35  0.1714  0.0962  14
+    no_offset                      5.34       4.20           4.76      3.35  0.1722  0.0967  11
+    no_pressure                    5.38       4.33           4.77      3.36  0.1711  0.0964  15
+
+What it shows (and where it disagrees with the paper's table: 5.68 mm full,
+7.7-8.6 mm for every ablated term):
+
+- The full objective takes init's 14.9 mm tips error (vs clicks) to 5.3 mm,
+  L_D 0.355 -> 0.172 and L_M 0.254 -> 0.097: the same size of gain as the
+  paper's (its full: 5.68 mm, L_D 0.125, L_M 0.049).
+- Dropping the mask or the depth term is the only ablation that hurts
+  consistently: MPJPE 3.35 -> 3.80 / 3.71 mm and both hard losses up (L_M
+  0.097 -> 0.104 / 0.100, L_D 0.172 -> 0.178 / 0.181); without the mask the
+  tips vs ground truth go 4.76 -> 5.24 mm.
+- Dropping the intersection or the temporal term *improves* every figure
+  here (intersection: tips vs GT 4.42 mm, MPJPE 3.08 mm). The simulated
+  index press has no finger-finger contact and smooth motion, and the quick
+  schedule is short: the extra terms only slow the render terms down. The
+  paper's +2.3 mm for L_insec is not reproduced on this data.
+- The shape-stage terms (ARAP, normal, Laplacian, offset, pressure/contact)
+  change nothing beyond 0.05 mm: the shape stage displaces vertices by
+  0.13 mm on average (max 2.4 mm) and moves the tip keypoints by 0.15 mm, so
+  the tips error cannot see its regularizers (the paper reports 2.6-2.9 mm
+  for each). With ~8 shape iterations (`--quick`) that is partly the
+  schedule; the full schedule has not been run here.
+- 24 triangulated tips from one 16-frame sequence: differences below ~0.5 mm
+  in the clicks column are noise (the clicks' own triangulation error, and
+  a different subset of tips than the ground-truth column, which uses all 5
+  tips of the 14 annotated frames). More sequences and frames, and the
+  default schedules, are needed before reading the small differences.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests" / "fit"))
+
+TIPS = [4, 8, 12, 16, 20]
+RIG_COLOR_WIDTH = 2560
+"""Width of the real rig's static colour images: click noise and the 2 px filter are defined there."""
+
+POSE_VARIANTS = ("full", "no_mask", "no_appearance", "no_depth", "no_intersection", "no_temporal")
+SHAPE_VARIANTS = ("no_arap", "no_normal", "no_laplacian", "no_offset", "no_pressure")
+VARIANTS = POSE_VARIANTS + SHAPE_VARIANTS
+
+
+def _quick_configs(quick: bool):
+    from egopressure.fit.config import CalibrationConfig, PoseConfig, RenderObjectiveConfig, ShapeConfig
+
+    if not quick:
+        return PoseConfig(), ShapeConfig(), CalibrationConfig()
+    pose = PoseConfig(render=RenderObjectiveConfig(crop_schedule=((32, 12), (64, 6))))
+    shape = ShapeConfig(render=RenderObjectiveConfig(crop_schedule=((64, 8),), blur_sigma=0.5), pressure_iterations=10)
+    return pose, shape, CalibrationConfig(pose=pose)
+
+
+def variant_configs(name: str, pose, shape):
+    """(PoseConfig, ShapeConfig) of a variant from the base configs."""
+    def upd(cfg, **kw):
+        return cfg.model_copy(update=kw, deep=True)
+
+    def render_off(cfg, field):
+        return upd(cfg, render=upd(cfg.render, **{field: 0.0}))
+
+    if name == "full":
+        return pose, shape
+    if name in ("no_mask", "no_appearance", "no_depth"):
+        field = {"no_mask": "weight_mask", "no_appearance": "weight_appearance", "no_depth": "weight_depth"}[name]
+        return render_off(pose, field), render_off(shape, field)
+    if name == "no_intersection":
+        return upd(pose, weight_intersection=0.0, weight_pad_collision=0.0), upd(shape, weight_intersection=0.0)
+    if name == "no_temporal":
+        return upd(pose, weight_temporal=0.0), shape
+    field = {"no_arap": ("weight_arap",), "no_normal": ("weight_normal",), "no_laplacian": ("weight_laplacian",),
+             "no_offset": ("weight_offset",), "no_pressure": ("weight_pressure", "weight_contact")}.get(name)
+    if field is None:
+        raise SystemExit(f"unknown variant {name!r}; known: {', '.join(VARIANTS)}")
+    return pose, upd(shape, **{f: 0.0 for f in field})
+
+
+def simulated_session(path: Path, frames: int) -> Path:
+    from egopressure.synth import sim_preset, simulate_session
+
+    if (path / "COMPLETE").is_file():
+        return path
+    # the calibration routine needs its 16 pulses
+    return simulate_session(path, sim_preset("tiny", frames_per_sequence=frames, calibration_frames=max(16, frames)))
+
+
+def _tips_vs_truth(session: Path, seq: str, keypoints: np.ndarray, has: np.ndarray) -> tuple[float, float]:
+    """(tips error mm, MPJPE mm) of keypoints (T, 21, 3) vs the ground truth, frames `has`."""
+    from egopressure.synth import load_groundtruth
+
+    gk = load_groundtruth(session, seq).mesh["keypoints"].astype(np.float64)
+    e = np.linalg.norm(keypoints[has] - gk[has], axis=-1) * 1000.0
+    return float(e[:, TIPS].mean()), float(e.mean())
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--session", type=Path, help="a simulated session (default: simulate the tiny preset)")
+    ap.add_argument("--frames", type=int, default=16, help="pulses per simulated gesture sequence (>= 12; ignored with --session)")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated; 'full' is always run")
+    ap.add_argument("--quick", action="store_true", help="shorter optimization schedules")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--keep", type=Path, help="work folder to keep (stores, clicks); default: a temporary one")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the simulated clicks")
+    args = ap.parse_args(argv)
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from sim_setup import prepare_session
+
+    from egopressure.fit.calibration import run_calibration
+    from egopressure.fit.pose_optimization import run_pose
+    from egopressure.fit.shape_refinement import run_shape
+    from egopressure.io.store import SequenceStore
+    from egopressure.qa.config import QaConfig
+    from egopressure.qa.manual import (MAX_REPROJECTION_PX, _init_keypoints, evaluate_against_clicks,
+                                       pool_evaluations, simulate_clicks)
+    from egopressure.qa.stage import groundtruth_for, run_qa
+
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    variants = ["full"] + [v for v in variants if v != "full"]
+    for v in variants:
+        variant_configs(v, *_quick_configs(False)[:2])  # validates the names
+    work = args.keep or Path(tempfile.mkdtemp(prefix="ablation-"))
+    work.mkdir(parents=True, exist_ok=True)
+    session = args.session or simulated_session(work / "session", args.frames)
+    pose_cfg, shape_cfg, cal_cfg = _quick_configs(args.quick)
+    t0 = time.perf_counter()
+    seqs = prepare_session(session, work / "store")
+    cal = next(s for s in seqs.values() if s.is_calibration)
+    ann = [s for s in seqs.values() if not s.is_calibration]
+    rc = run_calibration(cal.store, cal.ingest, cal.sync, cal.init, cal_cfg, device=args.device)
+    t_cal = time.perf_counter() - t0
+    print(f"calibration: {t_cal:.0f} s (setup included), {len(ann)} annotated sequence(s)", flush=True)
+
+    from egopressure.io.raw import read_raw_session
+
+    width = read_raw_session(session).calibration["1"].color.width
+    scale = width / RIG_COLOR_WIDTH
+    noise_px, max_px = 1.5 * scale, MAX_REPROJECTION_PX * scale
+    clicks = {s.name: simulate_clicks(session, s.name, noise_px=noise_px, seed=args.seed, sync=s.sync) for s in ann}
+
+    rows: dict[str, dict] = {}
+    pose_refs: dict[str, dict] = {}
+    for v in variants:
+        pc, sc = variant_configs(v, pose_cfg, shape_cfg)
+        w0 = time.perf_counter()
+        evals, tips_gt, mpjpe, lm, ld, lm0, ld0 = [], [], [], [], [], [], []
+        for s in ann:
+            root = work / "variants" / v
+            store = SequenceStore(root, s.name)
+            if v in POSE_VARIANTS:
+                pose = run_pose(store, s.ingest, s.sync, s.init, rc.ref, pc, device=args.device).ref
+                pose_refs.setdefault(v, {})[s.name] = pose
+            else:
+                pose = pose_refs["full"][s.name]
+            shape = run_shape(store, s.ingest, s.sync, s.init, pose, sc, device=args.device).ref
+            qa = run_qa(store, s.ingest, s.sync, s.init, pose, shape, QaConfig(),
+                        groundtruth=groundtruth_for(session_dir=session, sequence=s.name), device=args.device)
+            table = qa.summary["table"]
+            lm.append(table["L_M"]["overall"]["shape"])
+            ld.append(table["L_D"]["overall"]["shape"])
+            lm0.append(table["L_M"]["overall"]["init"])
+            ld0.append(table["L_D"]["overall"]["init"])
+            with h5py.File(shape.path, "r") as f:
+                kp, has = f["joint_position"][()].astype(np.float64), f["has_annotation"][()].astype(bool)
+            tg, mp = _tips_vs_truth(session, s.name, kp, has)
+            tips_gt.append(tg)
+            mpjpe.append(mp)
+            evals.append(evaluate_against_clicks({"ingest": s.ingest, "sync": s.sync, "init": s.init, "shape": shape},
+                                                 clicks[s.name], max_reprojection_px=max_px))
+        pooled = pool_evaluations(evals)
+        rows[v] = {"tips_vs_clicks_mm": pooled["annotation"]["mean_mm"],
+                   "tips_vs_clicks_median_mm": pooled["annotation"]["median_mm"],
+                   "tips_vs_gt_mm": float(np.mean(tips_gt)), "mpjpe_mm": float(np.mean(mpjpe)),
+                   "L_D": float(np.mean(ld)), "L_M": float(np.mean(lm)), "seconds": time.perf_counter() - w0,
+                   "tips_kept": pooled["tips_kept"], "init_tips_vs_clicks_mm": pooled["init"]["mean_mm"],
+                   "init_L_D": float(np.mean(ld0)), "init_L_M": float(np.mean(lm0))}
+        r = rows[v]
+        print(f"  {v:<16} tips {r['tips_vs_clicks_mm']:.2f} mm (vs GT {r['tips_vs_gt_mm']:.2f})  "
+              f"L_D {r['L_D']:.4f}  L_M {r['L_M']:.4f}  {r['seconds']:.0f} s", flush=True)
+
+    # init row: the init stand-in against the same clicks and truth
+    init_tips_gt, init_mpjpe = [], []
+    for s in ann:
+        ik = _init_keypoints(s.init.path, "synthetic")
+        tg, mp = _tips_vs_truth(session, s.name, ik, np.isfinite(ik).all((1, 2)))
+        init_tips_gt.append(tg)
+        init_mpjpe.append(mp)
+    full = rows["full"]
+    print()
+    print(f"simulated clicks: noise {noise_px:.3f} px, filter {max_px:.3f} px ({width}-px-wide images = "
+          f"1.5 / 2 px at {RIG_COLOR_WIDTH} px); tips kept: {full['tips_kept']}")
+    head = ["variant", "tips vs clicks mm", "median mm", "tips vs GT mm", "MPJPE mm", "L_D", "L_M", "s"]
+    print("  ".join(f"{h:>17}" if i else f"{h:<16}" for i, h in enumerate(head)))
+    print(f"{'init':<16}  {full['init_tips_vs_clicks_mm']:>17.2f}  {'':>17}  {np.mean(init_tips_gt):>17.2f}  "
+          f"{np.mean(init_mpjpe):>17.2f}  {full['init_L_D']:>17.4f}  {full['init_L_M']:>17.4f}  {'':>17}")
+    for v, r in rows.items():
+        print(f"{v:<16}  {r['tips_vs_clicks_mm']:>17.2f}  {r['tips_vs_clicks_median_mm']:>17.2f}  "
+              f"{r['tips_vs_gt_mm']:>17.2f}  {r['mpjpe_mm']:>17.2f}  {r['L_D']:>17.4f}  {r['L_M']:>17.4f}  "
+              f"{r['seconds']:>17.0f}")
+    out = {"frames_per_sequence": args.frames if args.session is None else None, "quick": bool(args.quick),
+           "device": args.device, "click_noise_px": noise_px, "reprojection_filter_px": max_px,
+           "calibration_s": t_cal, "tips_kept": full["tips_kept"],
+           "init": {"tips_vs_clicks_mm": full["init_tips_vs_clicks_mm"], "tips_vs_gt_mm": float(np.mean(init_tips_gt)),
+                    "mpjpe_mm": float(np.mean(init_mpjpe)), "L_D": full["init_L_D"], "L_M": full["init_L_M"]},
+           "variants": {v: {k: r[k] for k in ("tips_vs_clicks_mm", "tips_vs_clicks_median_mm", "tips_vs_gt_mm",
+                                              "mpjpe_mm", "L_D", "L_M")} | {"wall_s": r["seconds"]}
+                        for v, r in rows.items()}}
+    print(json.dumps(out, sort_keys=True))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
