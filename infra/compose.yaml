@@ -31,6 +31,7 @@ x-app: &app
 x-client-env: &client-env
   PREFECT_API_URL: http://prefect-server:4200/api
   PREFECT_SERVER_ANALYTICS_ENABLED: "false"
+  PREFECT_CLIENT_MAX_RETRIES: "7"  # running flows outlive a server restart of a few minutes
   MLFLOW_TRACKING_URI: http://mlflow:5000
   EGOPRESSURE_CONFIG: /data/config/lab.yaml
   EGOPRESSURE_CODE_DIR: /app

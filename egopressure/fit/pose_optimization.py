@@ -509,7 +509,8 @@ def _pose_stage(out, store, ingest, sync, init, calibration, cfg: PoseConfig, pr
         if ann.any():
             out.metrics[k] = float(np.nanmean(res.losses[ann, i]))
     out.summary["betas_source"] = source_name
-    out.summary["timing_s"] = {k: round(v, 3) for k, v in fitter.timer.seconds.items()}
+    # wall-clock figures are metrics (never part of what a stage's content is compared on)
+    out.metrics.update({f"seconds_{k}": float(v) for k, v in fitter.timer.seconds.items()})
     for k, v in out.metrics.items():
         progress.metric(f"pose/{k}", v)
 

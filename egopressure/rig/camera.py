@@ -147,10 +147,10 @@ def transform_points(R: np.ndarray, T: np.ndarray, points: np.ndarray) -> np.nda
 
 def project_points(points_world: np.ndarray, R: np.ndarray, T: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """Project world points (N, 3) metres into pixels (N, 2) with distortion."""
-    pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+    pts = np.ascontiguousarray(np.asarray(points_world, dtype=np.float64).reshape(-1, 3))  # OpenCV needs C order
     if len(pts) == 0:
         return np.zeros((0, 2))
-    rvec, _ = cv2.Rodrigues(np.asarray(R, dtype=np.float64))
+    rvec, _ = cv2.Rodrigues(np.ascontiguousarray(R, dtype=np.float64))
     uv, _ = cv2.projectPoints(pts, rvec, np.asarray(T, dtype=np.float64).reshape(3, 1), intr.K, intr.dist)
     return uv.reshape(-1, 2)
 

@@ -252,7 +252,10 @@ def _start_all(root: Path, cache: Path) -> dict:
     servers answer."""
     prefect_port, mlflow_port = free_port(), free_port()
     client_env = {**SERVER_ENV, **prefect_env(root / "prefect", prefect_port),
-                  "MLFLOW_TRACKING_URI": f"http://127.0.0.1:{mlflow_port}"}
+                  "MLFLOW_TRACKING_URI": f"http://127.0.0.1:{mlflow_port}",
+                  # a flow run outlives a server restart of up to ~4 min (backoff 2, 4, ... 128 s), as in
+                  # docs/operations.md's lab settings
+                  "PREFECT_CLIENT_MAX_RETRIES": "7"}
     out: dict[str, object] = {"env": client_env}
 
     def dask():
@@ -401,6 +404,7 @@ def fingerprint_store(workspace: Path) -> dict:
 
     skip = {"write_id", "created_utc", "computed_by", "metrics_json"}
     ws = Workspace(workspace)
+    root = str(Path(workspace).resolve())
     out = {}
     for seq in ws.sequences():
         store = ws.sequence(seq)
@@ -411,7 +415,9 @@ def fingerprint_store(workspace: Path) -> dict:
                     h.update(name.encode())
                     for k in sorted(obj.attrs):
                         if k not in skip:
-                            h.update(k.encode() + repr(np.asarray(obj.attrs[k]).tolist()).encode())
+                            # the workspace's own path (the export's release root) is not content
+                            text = repr(np.asarray(obj.attrs[k]).tolist()).replace(root, "<workspace>")
+                            h.update(k.encode() + text.encode())
                     if isinstance(obj, h5py.Dataset):
                         data = obj[()]
                         if obj.dtype.kind == "O":

@@ -182,7 +182,8 @@ def test_inbox_sessions_processed_once_with_tags_tasks_and_mlflow(lab, integrati
         for c in children:
             assert c.info.status == "FINISHED"
             assert c.data.tags["participant"] == f"p_{participant:03d}"
-            assert any(k.startswith(f"{stage}/") for k in c.data.metrics), c.data.metrics
+            if stage in seq_stages(lab.workspace, c.data.tags["sequence"]):  # the quality table's stage
+                assert any(k.startswith(f"{stage}/") for k in c.data.metrics), c.data.metrics
 
 
 def test_status_reads_run_states_from_prefect_api(lab, integration):

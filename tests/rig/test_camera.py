@@ -64,3 +64,13 @@ def test_token_keys():
     assert token_to_key("d") == "0" and key_to_token("0") == "d" and key_to_token("7") == "7"
     with pytest.raises(ValueError, match="unknown camera token"):
         token_to_key("9")
+
+
+def test_project_points_accepts_strided_arrays():
+    from egopressure.rig.camera import project_points
+
+    intr = Intrinsics(500.0, 500.0, 320.0, 180.0, 640, 360)
+    strided = np.zeros((2, 6))
+    strided[:, ::2] = [[0.0, 0.0, 1.0], [0.1, -0.05, 2.0]]  # a non-contiguous view, as slicing gives
+    uv = project_points(strided[:, ::2], np.eye(3)[:, ::-1][:, ::-1], np.zeros(3), intr)
+    assert np.allclose(uv, [[320, 180], [345, 167.5]])
