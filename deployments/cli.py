@@ -109,6 +109,39 @@ def report(workspace: Path = typer.Argument(Path("workspace"), help="Workspace f
     console.print(f"QA report: {page}")
 
 
+@app.command("evaluate-clicks")
+def evaluate_clicks(clicks: Path = typer.Argument(..., help="Manual fingertip clicks (CSV or JSON, docs/manual-annotations.md)."),
+                    workspace: Path = typer.Option(Path("workspace"), "--workspace", "-w", help="Workspace folder."),
+                    max_px: float = typer.Option(2.0, "--max-reprojection-px",
+                                                 help="Drop triangulated tips whose reprojection error exceeds this.")):
+    """3D fingertip error of the annotation (and of init) against tips
+    triangulated from manual clicks, per sequence of the click file."""
+    import json
+
+    from egopressure.io.store import Workspace
+    from egopressure.qa.manual import evaluate_against_clicks, pool_evaluations, read_clicks
+
+    ws = Workspace(workspace)
+    all_clicks = read_clicks(clicks)
+    names = sorted(set(all_clicks.sequence.tolist()))
+    results = []
+    t = Table(title=f"fingertips vs manual clicks ({clicks.name})")
+    for col in ("sequence", "tips kept", "dropped", "annotation mean mm", "init mean mm"):
+        t.add_column(col)
+    for name in names:
+        if name not in ws.sequences():
+            console.print(f"[red]{clicks}: sequence {name!r} is not in {ws.store_root}[/red]")
+            raise typer.Exit(1)
+        r = evaluate_against_clicks(ws.sequence(name), all_clicks, max_reprojection_px=max_px)
+        results.append(r)
+        t.add_row(name, str(r["tips_kept"]), str(r["tips_dropped_single_view"] + r["tips_dropped_reprojection"]),
+                  f"{r['annotation']['mean_mm']:.2f}" if r["annotation"]["n"] else "-",
+                  f"{r['init']['mean_mm']:.2f}" if r["init"]["n"] else "-")
+    console.print(t)
+    pooled = pool_evaluations(results)
+    console.print(json.dumps({k: v for k, v in pooled.items() if k != "per_tip"}, default=float))
+
+
 @app.command("config")
 def show_config(defaults: bool = typer.Option(False, "--defaults", help="Print the built-in defaults."),
                 config: Optional[Path] = ConfigOpt, set_: list[str] = SetOpt, preset: Optional[str] = PresetOpt):
