@@ -99,8 +99,13 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
                 res = fut.result()
                 record.add(name, stage_name, fut.state.name, res.computed, res.key, res.metrics, summary=res.summary)
             except Exception as exc:  # record and keep going: other sequences are independent
-                record.add(name, stage_name, fut.state.name if fut.state else "Failed", None, error=str(exc))
-                logger.error(f"{name}: stage {stage_name} failed: {exc}")
+                state = fut.state.name if fut.state else "Failed"
+                if fut.state is not None and not fut.state.is_final():
+                    error = "not run: a stage it depends on failed"  # Prefect leaves it Pending / NotReady
+                else:
+                    error = str(exc)
+                record.add(name, stage_name, state, None, error=error)
+                logger.error(f"{name}: stage {stage_name}: {error}")
                 seq_failed = True
         end_run(seq_runs[name], "FAILED" if seq_failed else "FINISHED")
         if seq_failed:
