@@ -103,7 +103,7 @@ calibration:
         - 24
       - - 64
         - 12
-      blur_sigma: 0.5
+      blur_sigma: 0.1
       blur_eps: 0.001
       texture_size: 32
       depth_culling: true
@@ -138,9 +138,9 @@ calibration:
     first_batch_iterations_factor: 2.0
     warm_start: true
     align_translation: true
-    lr_orient: 0.02
-    lr_pose: 0.06
-    lr_transl: 0.002
+    lr_orient: 0.005
+    lr_pose: 0.015
+    lr_transl: 0.0005
     lr_texture: 0.05
     lr_decay: 0.5
     intersection:
@@ -157,16 +157,18 @@ calibration:
       pad_tolerance_mm: 4.0
     weight_intersection: 0.002
     weight_pad_collision: 0.01
-    weight_temporal: 0.005
+    weight_temporal: 0.001
+    temporal_max_gap_frames: 1
     weight_pose_prior: 0.0
     intersection_every: 6
     n_pca: 25
     betas_fallback: error
   frame_stride: 2
-  lr_betas: 0.05
+  lr_betas: 0.1
   weight_betas: 0.002
   betas_start: init
   max_abs_beta: 3.0
+  betas_step_by_effect: true
 pose:
   hand_model: synthetic
   render:
@@ -179,7 +181,7 @@ pose:
       - 24
     - - 64
       - 12
-    blur_sigma: 0.5
+    blur_sigma: 0.1
     blur_eps: 0.001
     texture_size: 32
     depth_culling: true
@@ -214,9 +216,9 @@ pose:
   first_batch_iterations_factor: 2.0
   warm_start: true
   align_translation: true
-  lr_orient: 0.02
-  lr_pose: 0.06
-  lr_transl: 0.002
+  lr_orient: 0.005
+  lr_pose: 0.015
+  lr_transl: 0.0005
   lr_texture: 0.05
   lr_decay: 0.5
   intersection:
@@ -233,7 +235,8 @@ pose:
     pad_tolerance_mm: 4.0
   weight_intersection: 0.002
   weight_pad_collision: 0.01
-  weight_temporal: 0.005
+  weight_temporal: 0.001
+  temporal_max_gap_frames: 1
   weight_pose_prior: 0.0
   intersection_every: 6
   n_pca: 25
@@ -310,7 +313,46 @@ shape:
   pad_supersample: 2
   pressure_bake_init: true
   bake_tolerance_m: 0.003
+  contact_reach_m: 0.01
   visibility_tol_m: 0.004
+qa:
+  crop_size: 64
+  crop_margin: 1.3
+  depth_culling: true
+  obstacle_boxes:
+  - - - -0.125
+      - -0.08475
+      - 0.0
+    - - 0.125
+      - 0.08475
+      - 0.0065
+  - - - -0.175
+      - -0.115
+      - 0.0065
+    - - 0.175
+      - 0.102
+      - 0.0125
+  - - - -0.05
+      - -0.05
+      - 0.0125
+    - - 0.05
+      - 0.05
+      - 0.0375
+  - - - -0.022
+      - -0.022
+      - 0.0375
+    - - 0.022
+      - 0.022
+      - 0.28
+  min_mask_pixels: 40
+  hand_model: null
+  contact_threshold_kpa: 1.0
+  pad_supersample: 2
+  max_mask_loss: 0.4
+  max_depth_loss: 0.5
+  min_pressure_contact_iou: 0.3
+  max_mpjpe_mm: 20.0
+  groundtruth_max_dt_us: 16000
 export:
   release_dir: release
   row_group_frames: 8
