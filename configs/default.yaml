@@ -165,7 +165,7 @@ calibration:
     betas_fallback: error
   frame_stride: 2
   lr_betas: 0.1
-  weight_betas: 0.002
+  weight_betas: 0.2
   betas_start: init
   max_abs_beta: 3.0
   betas_step_by_effect: true

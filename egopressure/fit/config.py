@@ -159,8 +159,11 @@ class CalibrationConfig(ConfigBase):
     """Optimize every k-th usable frame of the calibration sequence (betas need a subset)."""
     lr_betas: float = Field(0.1, gt=0)
     """Adam learning rate of the betas (units of beta; with `betas_step_by_effect`, of the beta that moves the mesh most)."""
-    weight_betas: float = Field(0.002, ge=0)
-    """l2 regularization weight on the betas (sum of squares)."""
+    weight_betas: float = Field(0.2, ge=0)
+    """l2 regularization weight on the betas (sum of squares). Measured (canonical-pose V2V of the
+    calibrated shape vs the simulator's truth): 0.002 -> 1.97 mm on the tiny session (noisy init betas)
+    but 8.57 mm on the demo session (the betas absorbed pose errors of the turning hand; pose MPJPE
+    6.04 mm after it); 0.2 -> 1.18 mm and 1.20 mm (pose MPJPE 3.33 mm)."""
     betas_start: Literal["zero", "init"] = "init"
     """Start from zero betas or from init's (median over frames)."""
     max_abs_beta: float = Field(3.0, gt=0)
