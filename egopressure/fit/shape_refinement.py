@@ -383,7 +383,8 @@ def _shape_stage(out, ingest, sync, init, pose_ref, cfg: ShapeConfig, progress: 
         for k, v in m.items():
             if np.isfinite(v).any():
                 out.metrics[f"pressure_{k}"] = float(np.nanmean(v))
-    out.summary["timing_s"] = {k: round(v, 3) for k, v in fitter.timer.seconds.items()}
+    # wall-clock figures are metrics (never part of what a stage's content is compared on)
+    out.metrics.update({f"seconds_{k}": float(v) for k, v in fitter.timer.seconds.items()})
     for k, v in out.metrics.items():
         progress.metric(f"shape/{k}", v)
 

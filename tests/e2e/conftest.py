@@ -402,7 +402,9 @@ def fingerprint_store(workspace: Path) -> dict:
 
     from egopressure.io.store import Workspace
 
-    skip = {"write_id", "created_utc", "computed_by", "metrics_json"}
+    # manifest_json: the export's digests of release files, which carry the session's own id and paths
+    # (the release's content is checked by tests/io/test_release.py)
+    skip = {"write_id", "created_utc", "computed_by", "metrics_json", "manifest_json"}
     ws = Workspace(workspace)
     root = str(Path(workspace).resolve())
     out = {}

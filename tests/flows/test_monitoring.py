@@ -38,9 +38,9 @@ def test_session_tags_survive_broken_metadata(tmp_path):
 
 
 def test_quality_table_uses_the_qa_stage_else_the_last_stage():
-    stages = list(STAGES)
+    assert table_stage(_rows(list(STAGES))) == QUALITY_STAGE
+    stages = list(STAGES)[:list(STAGES).index(QUALITY_STAGE)]  # a run that has not got to QA
     assert table_stage(_rows(stages)) == stages[-1]
-    assert table_stage(_rows([*stages, QUALITY_STAGE, "export"])) == QUALITY_STAGE
     stage, names, per_seq = quality_table(_rows(stages))
     last = len(stages) - 1
     assert stage == stages[-1] and names == [f"m{last}", "share"]
@@ -49,10 +49,10 @@ def test_quality_table_uses_the_qa_stage_else_the_last_stage():
 
 def test_quality_markdown_lists_every_sequence_with_its_status():
     stages = list(STAGES)
-    md = quality_markdown("sess-1", _rows(stages, failed={("s2", stages[-1])}))
+    md = quality_markdown("sess-1", _rows(stages, failed={("s2", QUALITY_STAGE)}))
     lines = md.splitlines()
     assert lines[0] == "# Quality: session sess-1"
-    assert f"`{stages[-1]}`" in md
+    assert f"`{QUALITY_STAGE}`" in md
     row1 = next(ln for ln in lines if ln.startswith("| s1 |"))
     row2 = next(ln for ln in lines if ln.startswith("| s2 |"))
     assert "| ran |" in row1 and "0.5" in row1
