@@ -167,9 +167,14 @@ class SequenceStore:
         self._remove_stale_tmp(stage)
         tmp = self.dir / f"{stage}.h5{_TMP_MARK}{uuid.uuid4().hex[:12]}"
         try:
-            f = h5py.File(tmp, "w", libver="latest")
+            # No raw-data chunk cache: datasets are written whole, and with a cache a full disk surfaces
+            # in h5py's deallocation (a segfault) instead of in the write call (docs/operations.md).
+            f = h5py.File(tmp, "w", libver="latest", rdcc_nbytes=0)
         except OSError as exc:
-            raise StoreError(f"sequence {self.sequence!r}: cannot create stage file {tmp}: {exc}") from exc
+            with contextlib.suppress(OSError):
+                tmp.unlink()  # a failed create can leave the empty file behind
+            raise StoreError(f"sequence {self.sequence!r}: cannot create stage file {tmp}: {exc}; "
+                             f"nothing was published") from exc
         ok = False
         try:
             w = StageWriter(f)

@@ -123,7 +123,9 @@ def test_prefect_server_restart_while_watching_loses_and_repeats_nothing(lab):
 
     lab.session("s211", 211)
     deadline = time.monotonic() + 240
-    while not lab.session_runs("lab-211"):  # the watcher picked it up: now pull the server away
+    # the watcher picked it up and its flow-run process is running: now pull the server away (a process that
+    # starts while the server is down crashes in Prefect's engine; docs/operations.md, "Known issues")
+    while not [r for r in lab.session_runs("lab-211") if r.state.name == "Running"]:
         assert time.monotonic() < deadline, f"lab-211 never started:\n{lab.runner.tail(40)}"
         time.sleep(0.5)
     lab.prefect.stop()
