@@ -28,7 +28,7 @@ DEFAULT_OBSTACLE_BOXES: tuple[tuple[tuple[float, float, float], tuple[float, flo
 
 FIT_CODE = ("egopressure.fit.calibration", "egopressure.fit.config", "egopressure.fit.inputs",
             "egopressure.fit.intersection", "egopressure.fit.losses", "egopressure.fit.objective",
-            "egopressure.fit.observations", "egopressure.fit.pose_optimization", "egopressure.fit.raster",
+            "egopressure.fit.observations", "egopressure.fit.pose_optimization",
             "egopressure.hand", "egopressure.render", "egopressure.io.frames", "egopressure.rig.registration")
 """Library modules whose source is the fitting stages' code version."""
 

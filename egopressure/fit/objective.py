@@ -28,7 +28,7 @@ from torch import Tensor
 from egopressure.fit.config import RenderObjectiveConfig
 from egopressure.fit.losses import appearance_loss, depth_volumetric_iou_loss, mask_iou_loss
 from egopressure.fit.observations import FrameViews
-from egopressure.fit.raster import FaceBoxRasterizer
+from egopressure.render.facebox import FaceBoxRasterizer
 from egopressure.hand.model import HandModel
 from egopressure.render.obstacles import cull_fragments
 from egopressure.render.rasterize import RasterSettings

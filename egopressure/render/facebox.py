@@ -1,4 +1,5 @@
-"""A face-box candidate search for the renderer, tuned for the fitting stages.
+"""A face-box candidate search for the rasterizer, tuned for the fitting stages
+(hand-centred crops, where the hand's faces cover a few pixels each).
 
 `egopressure.render.MeshRasterizer` bins faces into screen tiles and tests
 every pixel of a tile against every face binned there; its cost follows
