@@ -100,10 +100,9 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
                 record.add(name, stage_name, fut.state.name, res.computed, res.key, res.metrics, summary=res.summary)
             except Exception as exc:  # record and keep going: other sequences are independent
                 state = fut.state.name if fut.state else "Failed"
-                if fut.state is not None and not fut.state.is_final():
-                    error = "not run: a stage it depends on failed"  # Prefect leaves it Pending / NotReady
-                else:
-                    error = str(exc)
+                error = str(exc)
+                if fut.state is not None and not fut.state.is_final():  # Pending / NotReady: it never ran
+                    error = f"not run (state {state}; a stage it depends on failed, or the API was unreachable): {exc}"
                 record.add(name, stage_name, state, None, error=error)
                 logger.error(f"{name}: stage {stage_name}: {error}")
                 seq_failed = True
