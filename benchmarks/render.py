@@ -18,6 +18,20 @@ batch 8 runs once: it takes minutes).
     .venv/bin/python benchmarks/render.py --skip-brute-batch8
 
 The last line is one JSON object of the figures.
+
+Measured 2026-12-14 (CPU, 2 threads, the 2-core machine otherwise idle;
+`--skip-brute-batch8`), hand coverage 15-27 % per view:
+
+    rasterizer   batch     fwd s  fwd+bwd s  peak MiB
+    tiled            1     0.179      0.373       852
+    tiled            8     1.762      3.168      1616
+    brute            1    22.387     21.684       845
+
+58x (fwd+bwd) and 125x (fwd) faster than the brute force; batch 8 peaks at
+1.6 GB (target < 2 GB); batch 1 fwd+bwd is 0.37 s against the 0.3 s target.
+The fitting stages use `egopressure.render.facebox.FaceBoxRasterizer` on
+hand-centred crops instead (see `benchmarks/annotate.py` for their times).
+No GPU was lent, so `--device cuda` is unmeasured.
 """
 
 from __future__ import annotations
