@@ -21,6 +21,12 @@ overhead < 2 s. The machine may be shared: medians and ratios, and the load
 average is printed beside them.
 
 Prints a table, then as the last line one JSON object of the figures.
+
+Measured 2026-12-14, `--sequences 4 --repeats 1` (two participants, each a
+calibration routine + an index press; every stage at the quick preset), load
+average 2.2 on 2 cores: direct 64.7 s, 1 worker 69.1 s, 2 workers 33.2 s:
+speed-up 2.08x, orchestration overhead 1.11 s per sequence. A single repeat:
+the ratio above 2 is noise (the 1-worker run also waits on each calibration).
 """
 
 from __future__ import annotations
@@ -40,6 +46,11 @@ sys.path.insert(0, str(REPO))
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+
+
+PRESET = "quick"
+"""Every stage at the quick preset's optimisation budget (configs/presets/quick.yaml): the
+orchestration is what is measured."""
 
 
 def build_session(root: Path, n_sequences: int) -> Path:
@@ -71,22 +82,38 @@ def build_session(root: Path, n_sequences: int) -> Path:
 
 
 def run_direct(session_dir: Path, store_root: Path) -> float:
-    """Every stage of every sequence as plain functions, serially."""
+    """Every stage of every sequence as plain functions, serially, in the
+    flow's order (calibration sequences first, their betas to the others)."""
     from egopressure.config import load_config
+    from egopressure.fit.calibration import calibration_plan
     from egopressure.io.ingest import raw_ref
     from egopressure.io.raw import read_raw_session
     from egopressure.io.store import SequenceStore
-    from egopressure.stages import STAGES
+    from egopressure.qa.stage import groundtruth_for
+    from egopressure.stages import STAGES, stages_for
 
-    cfg = load_config(overrides=["ingest.workers=1"])
+    cfg = load_config(overrides=["ingest.workers=1"], preset=PRESET)
     t0 = time.perf_counter()
     session = read_raw_session(session_dir)
-    for name in session.sequences:
+    plan = calibration_plan({n: s.meta for n, s in session.sequences.items()})
+    done: dict[str, dict] = {}
+    for name in sorted(session.sequences, key=lambda n: plan[n] != n):
         store = SequenceStore(store_root, name)
         results: dict = {}
-        for st, entry in STAGES.items():
-            up = {u: (raw_ref(session, name) if u == "raw" else results[u].ref) for u in entry.upstream}
+        for st in stages_for(plan[name] == name):
+            entry = STAGES[st]
+            up = {}
+            for u in entry.upstream:
+                if u == "raw":
+                    up[u] = raw_ref(session, name)
+                elif u == "calibration":
+                    up[u] = done[plan[name]]["calibration"].ref if plan[name] else None
+                elif u == "groundtruth":
+                    up[u] = groundtruth_for(raw=raw_ref(session, name))
+                else:
+                    up[u] = results[u].ref
             results[st] = entry.load()(store, **up, cfg=cfg.section(entry.section))
+        done[name] = results
     return time.perf_counter() - t0
 
 
@@ -95,7 +122,7 @@ def run_flow(session_dir: Path, workspace: Path, address: str, mlflow_uri: str) 
     from flows.process_session import run_process_session
 
     cfg = load_config(overrides=[f"runtime.dask_address={address}", f"runtime.mlflow_tracking_uri={mlflow_uri}",
-                                 "runtime.torch_threads=1", "ingest.workers=1"])
+                                 "runtime.torch_threads=1", "ingest.workers=1"], preset=PRESET)
     t0 = time.perf_counter()
     rows = run_process_session(session_dir, workspace, cfg)
     dt = time.perf_counter() - t0
