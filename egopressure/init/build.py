@@ -136,7 +136,8 @@ def training_sample(view: TrainingView, rng: np.random.Generator, crop_scale: fl
     }
 
 
-def _batch(views, idx, rng, crop_scale, augment=True) -> dict[str, torch.Tensor]:
+def training_batch(views, idx, rng, crop_scale, augment=True) -> dict[str, torch.Tensor]:
+    """The training samples of `views[i]` for i in `idx`, stacked into tensors."""
     items = [training_sample(views[i], rng, crop_scale, augment) for i in idx]
     return {k: torch.as_tensor(np.stack([it[k] for it in items])) for k in items[0]}
 
@@ -162,6 +163,18 @@ def init_losses(out: dict, b: dict) -> dict[str, torch.Tensor]:
     }
 
 
+def training_step(net: InitNet, opt, sched, b: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One optimizer step of `net` on batch `b`; returns the total loss and its `init_losses` terms."""
+    out = net(b["x"], b["coords"], b["labels"])
+    losses = init_losses(out, b)
+    loss = sum(losses.values())
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    sched.step()
+    return loss, losses
+
+
 def train_init_net(views: list[TrainingView], settings: TrainSettings, seed: int,
                    progress: Progress = NULL_PROGRESS) -> tuple[InitNet, dict[str, float]]:
     """Train InitNet on `views` (the last `val_fraction` held out); returns the
@@ -177,14 +190,8 @@ def train_init_net(views: list[TrainingView], settings: TrainSettings, seed: int
     net.train()
     t0 = time.perf_counter()
     for step in range(settings.steps):
-        b = _batch(train, rng.integers(0, len(train), settings.batch), rng, settings.crop_scale)
-        out = net(b["x"], b["coords"], b["labels"])
-        losses = init_losses(out, b)
-        loss = sum(losses.values())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
+        b = training_batch(train, rng.integers(0, len(train), settings.batch), rng, settings.crop_scale)
+        loss, losses = training_step(net, opt, sched, b)
         if step % 25 == 0 or step == settings.steps - 1:
             progress.metric("train/loss", float(loss.detach()), step)
             progress.message(f"init models: step {step}/{settings.steps} loss {float(loss.detach()):.4f} "
@@ -202,7 +209,7 @@ def evaluate_views(net: InitNet, views: list[TrainingView], crop_scale: float, s
     rng = np.random.default_rng([seed, 0xE7A])
     ious, kp_err, rot_err = [], [], []
     for a in range(0, len(views), 32):
-        b = _batch(views, range(a, min(a + 32, len(views))), rng, crop_scale, augment=False)
+        b = training_batch(views, range(a, min(a + 32, len(views))), rng, crop_scale, augment=False)
         out = net(b["x"], b["coords"], b["labels"])
         pm, gm = out["mask_logits"] > 0, b["mask"] > 0.5
         ious += ((pm & gm).sum((1, 2, 3)).float() / (pm | gm).sum((1, 2, 3)).clamp(min=1).float()).tolist()
@@ -303,4 +310,4 @@ def build_models(out_dir: str | Path = BUILTIN_MODEL_DIR, seed: int = 0, spec: T
 
 
 __all__ = ["BUILTIN_MODEL_DIR", "MODEL_FILES", "TrainSettings", "build_models", "init_losses", "onnx_parity",
-           "train_init_net", "training_sample", "write_manifest"]
+           "train_init_net", "training_batch", "training_sample", "training_step", "write_manifest"]

@@ -368,7 +368,7 @@ def finetune_pose_regressor(net, views, settings: RegressorSettings | None = Non
                             progress: Progress = NULL_PROGRESS):
     """A fine-tuned copy of `net` on `views` (the init build's crops,
     augmentation and losses; AdamW with a cosine schedule)."""
-    from egopressure.init.build import init_losses, training_sample
+    from egopressure.init.build import training_batch, training_step
 
     s = settings or RegressorSettings()
     torch.manual_seed(s.seed)
@@ -377,15 +377,8 @@ def finetune_pose_regressor(net, views, settings: RegressorSettings | None = Non
     opt = torch.optim.AdamW(tuned.parameters(), lr=s.finetune_lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, s.finetune_steps))
     for step in range(s.finetune_steps):
-        items = [training_sample(views[i], rng, s.crop_scale) for i in rng.integers(0, len(views), s.batch)]
-        b = {k: torch.as_tensor(np.stack([it[k] for it in items])) for k in items[0]}
-        out = tuned(b["x"], b["coords"], b["labels"])
-        losses = init_losses(out, b)
-        loss = sum(losses.values())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
+        b = training_batch(views, rng.integers(0, len(views), s.batch), rng, s.crop_scale)
+        loss, _ = training_step(tuned, opt, sched, b)
         progress.metric("finetune/loss", float(loss.detach()), step + 1)
         progress.advance("finetune steps", step + 1, s.finetune_steps)
     return tuned.eval()
