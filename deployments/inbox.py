@@ -172,6 +172,9 @@ class LedgerEntry:
     deployment: str = ""
     started_utc: str = ""
     tags: list[str] = field(default_factory=list)
+    recoveries: int = 0
+    """How often the watcher put this run back to Scheduled after the
+    orchestration lost it (`deployments.watcher.recover_lost_runs`)."""
 
     @property
     def key(self) -> str:

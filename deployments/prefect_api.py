@@ -54,6 +54,15 @@ def read_flow_run(flow_run_id: UUID | str):
         return c.read_flow_run(UUID(str(flow_run_id)))
 
 
+def reschedule_flow_run(flow_run_id: UUID | str, message: str) -> None:
+    """Put a finished flow run back to Scheduled (what the UI's "Retry" does):
+    the deployment's runner or worker picks the same run up again."""
+    from prefect.states import Scheduled
+
+    with client() as c:
+        c.set_flow_run_state(UUID(str(flow_run_id)), Scheduled(message=message), force=True)
+
+
 @dataclass(frozen=True)
 class TaskState:
     name: str

@@ -14,6 +14,13 @@ and a file lock, so two watcher runs on one workspace never scan at once (no
 deployment concurrency limit: its slot lease lives in the server's memory and
 a server restart would leave the slot taken for good).
 
+Recovery: a run the orchestration lost (CRASHED, or FAILED with the
+`flows.failures.ORCHESTRATION_LOST` error: its stages could not reach the API
+while the Prefect server restarted) is put back to Scheduled, the *same* flow
+run, at most `max_recoveries` times (counted in its ledger entry). Its
+published stages are cached, so nothing runs twice; a run that failed on its
+data is left as it is.
+
 This module imports Prefect and the inbox scanner only (no Dask, MLflow or
 stage code): the watcher runs on a short interval and every run is a fresh
 subprocess.
@@ -33,6 +40,7 @@ from prefect.cache_policies import NO_CACHE
 from deployments import prefect_api as api
 from deployments.inbox import Candidate, Ledger, LedgerEntry, content_key, find_sessions
 from deployments.names import CONFIG_ENV, PROCESS_DEPLOYMENT
+from flows.failures import lost_by_orchestration
 from flows.monitoring import session_id_of, session_tags
 
 
@@ -90,14 +98,57 @@ def start_session(candidate: Candidate, workspace: str, config: dict | None, dep
     return {**row, "action": action, "flow_run": fr.name}
 
 
+def _logger():
+    from prefect.exceptions import MissingContextError
+
+    try:
+        return get_run_logger()
+    except MissingContextError:  # called outside a flow run (the CLI, a test)
+        import logging
+
+        return logging.getLogger("egopressure.watcher")
+
+
+def recover_lost_runs(workspace: str, max_recoveries: int = 2) -> list[dict]:
+    """Put every ledgered run the orchestration lost back to Scheduled (see the
+    module docstring). Returns one row per run put back."""
+    from dataclasses import replace
+
+    logger = _logger()
+    ledger = Ledger(workspace)
+    rows = []
+    for entry in ledger.latest_per_session().values():
+        if entry.recoveries >= max_recoveries:
+            continue
+        try:
+            fr = api.read_flow_run(entry.flow_run_id)
+        except Exception as exc:  # noqa: BLE001  (a run deleted from the API: nothing to put back)
+            logger.warning(f"session {entry.session_id}: flow run {entry.flow_run_id} unreadable: {exc}")
+            continue
+        state = fr.state
+        if state is None or not lost_by_orchestration(state.type.value, state.message):
+            continue
+        n = entry.recoveries + 1
+        api.reschedule_flow_run(fr.id, f"put back by the inbox watcher ({n}/{max_recoveries}) after "
+                                       f"{state.name}: {(state.message or '')[:200]}")
+        ledger.record(replace(entry, recoveries=n))
+        logger.warning(f"session {entry.session_id}: flow run {fr.name} was {state.name} (lost by the "
+                       f"orchestration); put back to Scheduled ({n}/{max_recoveries})")
+        rows.append({"session": entry.session_id, "folder": Path(entry.session_dir).name,
+                     "content": entry.content_key[:12], "action": f"resubmitted after {state.name}",
+                     "flow_run": fr.name})
+    return rows
+
+
 @flow(name="inbox-watcher", log_prints=True)
 def inbox_watcher(inbox: str, workspace: str, config: dict[str, Any] | None = None, settle_seconds: float = 10.0,
-                  deployment: str = PROCESS_DEPLOYMENT) -> list[dict]:
+                  deployment: str = PROCESS_DEPLOYMENT, max_recoveries: int = 2) -> list[dict]:
     """Start one `process-session` run per new, complete and stable session
     folder in `inbox` (see `deployments.inbox`); never the same session
     content twice. `config` (default: the service config) is passed to every
-    run. Returns one row per
-    session folder looked at (started / waiting / already started)."""
+    run. Runs the orchestration lost are put back first (`recover_lost_runs`).
+    Returns one row per session folder looked at (started / waiting / already
+    started) and per run put back."""
     logger = get_run_logger()
     ledger = Ledger(workspace)
     rows: list[dict] = []
@@ -107,6 +158,10 @@ def inbox_watcher(inbox: str, workspace: str, config: dict[str, Any] | None = No
         if not mine:
             logger.info("another watcher is scanning this workspace's inbox; nothing to do")
             return []
+        try:
+            rows += recover_lost_runs(workspace, max_recoveries)
+        except Exception as exc:  # noqa: BLE001  (the scan for new sessions goes on)
+            logger.error(f"could not check the started runs for lost ones: {type(exc).__name__}: {exc}")
         candidates = find_sessions(inbox, settle_seconds, skip=ledger.is_started)
         for c in candidates:
             if not c.ready:

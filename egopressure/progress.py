@@ -26,6 +26,9 @@ class Progress:
     def artifact(self, path: str, kind: str = "") -> None:
         """A file worth keeping with the run (image, mesh, checkpoint)."""
 
+    def flush(self) -> None:
+        """Send whatever metrics are buffered now (before a checkpoint is written)."""
+
     def child(self, prefix: str) -> "Progress":
         """A view that prefixes metric names with `prefix/`."""
         return _Prefixed(self, prefix)
@@ -51,6 +54,9 @@ class _Prefixed(Progress):
 
     def artifact(self, path: str, kind: str = "") -> None:
         self.parent.artifact(path, kind)
+
+    def flush(self) -> None:
+        self.parent.flush()
 
 
 @dataclass

@@ -21,6 +21,7 @@ from egopressure.fit.calibration import calibration_plan
 from egopressure.io.ingest import raw_ref
 from egopressure.io.raw import read_raw_session
 from egopressure.qa.stage import groundtruth_for
+from flows.failures import ORCHESTRATION_LOST, is_orchestration_error
 from flows.monitoring import publish_run_views, session_tags, tag_current_flow_run
 from flows.qa_publish import publish_qa
 from flows.runtime import (RunRecord, artifact_location, make_task_runner, torch_threads, tracking_uri,
@@ -92,6 +93,7 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
         chains[name] = f
 
     failed = []
+    stage_errors = 0  # failures of a stage itself, not of the orchestration around it
     for name, futures in chains.items():
         seq_failed = False
         for stage_name, fut in futures.items():
@@ -101,8 +103,11 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
             except Exception as exc:  # record and keep going: other sequences are independent
                 state = fut.state.name if fut.state else "Failed"
                 error = str(exc)
-                if fut.state is not None and not fut.state.is_final():  # Pending / NotReady: it never ran
+                never_ran = fut.state is not None and not fut.state.is_final()  # Pending / NotReady
+                if never_ran:
                     error = f"not run (state {state}; a stage it depends on failed, or the API was unreachable): {exc}"
+                if not (never_ran or is_orchestration_error(exc)):
+                    stage_errors += 1
                 record.add(name, stage_name, state, None, error=error)
                 logger.error(f"{name}: stage {stage_name}: {error}")
                 seq_failed = True
@@ -123,7 +128,8 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
     end_run(parent, "FAILED" if failed else "FINISHED")
     if failed:
         errors = "; ".join(f"{r['sequence']}/{r['stage']}: {r['error']}" for r in record.rows if r["error"])
-        raise RuntimeError(f"{len(failed)} sequence(s) failed: {errors}")
+        lost = "" if stage_errors else f"{ORCHESTRATION_LOST} (no stage failed on its own; run it again): "
+        raise RuntimeError(f"{lost}{len(failed)} sequence(s) failed: {errors}")
     return record.rows
 
 

@@ -10,10 +10,11 @@ pose predictions), the experiment config and the code version of
 library). Training writes into `<workspace>/training/<key>/` and logs into
 one MLflow run tagged `train_key=<key>`:
 
-- metrics are buffered and sent when a checkpoint is written (and at the
-  end), so the run's history holds exactly the steps its latest checkpoint
-  covers; a killed training, started again, resumes from that checkpoint in
-  the *same* run and its history continues at the next step;
+- metrics are buffered and sent just before a checkpoint is written (and at
+  the end), so the run's history holds at least the steps its latest
+  checkpoint covers; a killed training, started again, resumes from that
+  checkpoint in the *same* run, drops the recomputed steps the history
+  already holds, and continues it at the next step: every step once;
 - every checkpoint is logged as an artifact under `checkpoints/`; when the
   local folder is gone, the latest one is downloaded from the run first;
 - at the end: the test metrics (`test/<name>` at the last step), the table
@@ -92,18 +93,30 @@ class TrainCachePolicy(CachePolicy):
 
 
 class CheckpointedMlflowProgress(MlflowProgress):
-    """`MlflowProgress` that sends buffered metrics only when a checkpoint is
-    written (and on `flush()`), then logs the checkpoint as an artifact."""
+    """`MlflowProgress` that sends buffered metrics only when asked (`flush()`:
+    the trainer calls it just before it writes a checkpoint, and at the end),
+    and logs checkpoints as artifacts under `checkpoints/`.
 
-    def __init__(self, target: MlflowTarget | None, prefect_logger: Any = None):
+    With `resumed=True` (a run continued after a kill) a metric whose step the
+    run's history already holds is dropped: the steps between the last
+    checkpoint and the kill were sent once, and the resumed training, which
+    recomputes them, must not send them twice."""
+
+    def __init__(self, target: MlflowTarget | None, prefect_logger: Any = None, resumed: bool = False):
         super().__init__(target, prefect_logger, flush_every=10**9)
+        self._resumed = resumed
+        self._logged_through: dict[str, int] = {}
 
     def artifact(self, path: str, kind: str = "") -> None:
-        if kind == "checkpoint":
-            self.flush()
-            super().artifact(path, "checkpoints")
-        else:
-            super().artifact(path, kind)
+        super().artifact(path, "checkpoints" if kind == "checkpoint" else kind)
+
+    def flush(self) -> None:
+        if self._resumed and self.client is not None and self._buffer:
+            for key in {m.key for m in self._buffer} - self._logged_through.keys():
+                steps = [m.step for m in self.client.get_metric_history(self.target.run_id, key)]
+                self._logged_through[key] = max(steps, default=-1)
+            self._buffer = [m for m in self._buffer if m.step > self._logged_through[m.key]]
+        super().flush()
 
 
 def find_run(uri: str, experiment: str, tag: str, value: str):
@@ -213,7 +226,7 @@ def train_model(workspace: str, sequences: list[str] | None, experiment: dict, t
                             tags={"train_key": key, "model": cfg.model.name, "flow": "train"},
                             artifact_location=art)
         MlflowProgress(target).params(cfg.model_dump(mode="json"))
-    progress = CheckpointedMlflowProgress(target, logger)
+    progress = CheckpointedMlflowProgress(target, logger, resumed=run is not None)
     seqs = load_sequences(workspace, sequences, cfg.data.keypoints == "predicted" or cfg.data.mesh == "predicted")
     try:
         result = run_training(cfg, seqs, work, progress, resume=True)

@@ -49,3 +49,37 @@ def sim_session(sim_session_dir, tmp_path):
     if gt.is_dir():
         shutil.copytree(gt, tmp_path / (dst.name + ".groundtruth"))
     return dst
+
+
+# -- real services, started once per test session, stopped by pid (tests/services.py) ------------
+
+
+@pytest.fixture(scope="session")
+def prefect_server(tmp_path_factory):
+    """A real `prefect server` on 127.0.0.1 that the flows and Dask workers of the tests report to."""
+    from prefect.settings import PREFECT_API_URL, PREFECT_HOME, temporary_settings
+    from services import start_prefect_server
+
+    home = tmp_path_factory.mktemp("prefect-home")
+    svc = start_prefect_server(home)
+    saved = {k: os.environ.get(k) for k in svc.env}
+    os.environ.update(svc.env)  # Dask worker processes inherit it
+    try:
+        with temporary_settings({PREFECT_API_URL: svc.env["PREFECT_API_URL"], PREFECT_HOME: str(home)}):
+            yield svc
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        svc.stop()
+
+
+@pytest.fixture(scope="session")
+def mlflow_server(tmp_path_factory):
+    from services import start_mlflow_server
+
+    svc = start_mlflow_server(tmp_path_factory.mktemp("mlflow"))
+    yield svc
+    svc.stop()

@@ -303,6 +303,7 @@ def fit(model: nn.Module, train_loader: Iterable, val_loader: Iterable | None, l
         nonlocal last_ckpt, saved_step
         if ckpt_dir is None:
             return
+        progress.flush()  # the history reaches this step before the checkpoint that claims it exists
         path = save_checkpoint(step_checkpoint_path(ckpt_dir, step), model, optimizer, step, at_epoch,
                                {**extra_base, "step_in_epoch": in_epoch, "val_metrics": val_metrics})
         if cfg.keep_checkpoints is not None:

@@ -2,8 +2,9 @@
 
 - a Dask worker killed in the middle of a sequence: Dask reschedules the
   task, the run completes, and its outputs equal an undisturbed run's;
-- the Prefect server restarted while the watcher is running: no session lost,
-  none started twice;
+- the Prefect server restarted while the watcher is running: no session lost
+  (the run in flight, lost by the orchestration, is put back by the watcher
+  and completes), none started twice;
 - a corrupt session in the inbox: its run fails naming the file, the other
   session completes, nothing already published is touched;
 - a full disk (a 1 MiB tmpfs mounted on the store) and an unwritable store (a
@@ -121,14 +122,32 @@ def test_worker_killed_mid_sequence_retries_and_matches_undisturbed_run(lab, int
 # -- Prefect server restarted ----------------------------------------------------------
 
 
+def _settled(lab, session_id: str, timeout: float = 480.0):
+    """The session's runs and its ledger entry once its run is finished and
+    will not be put back by the watcher (completed, failed on its data, or
+    out of recoveries)."""
+    from deployments.inbox import Ledger
+    from flows.failures import lost_by_orchestration
+
+    deadline = time.monotonic() + timeout
+    while True:
+        runs = lab.wait_session_runs(session_id, timeout=max(deadline - time.monotonic(), 1.0))
+        (entry,) = [e for e in Ledger(lab.workspace).entries() if e.session_id == session_id]
+        st = runs[0].state
+        if (len(runs) > 1 or st.name == "Completed" or not lost_by_orchestration(st.type.value, st.message)
+                or entry.recoveries >= 2 or time.monotonic() > deadline):
+            return runs, entry
+        time.sleep(2.0)
+
+
 def test_prefect_server_restart_while_watching_loses_and_repeats_nothing(lab):
     from deployments import prefect_api as api
     from deployments.inbox import Ledger
 
     lab.session("s211", 211)
     deadline = time.monotonic() + 240
-    # the watcher picked it up and its flow-run process is running: now pull the server away (a process that
-    # starts while the server is down crashes in Prefect's engine; docs/operations.md, "Known issues")
+    # the watcher picked it up and its flow-run process is running: now pull the server away (its next task
+    # runs fail on the API; the watcher puts the run back once the server is up: docs/operations.md)
     while not [r for r in lab.session_runs("lab-211") if r.state.name == "Running"]:
         assert time.monotonic() < deadline, f"lab-211 never started:\n{lab.runner.tail(40)}"
         time.sleep(0.5)
@@ -138,15 +157,13 @@ def test_prefect_server_restart_while_watching_loses_and_repeats_nothing(lab):
     lab.restart_prefect()
     assert lab.runner.alive(), f"the deployments runner died with the server:\n{lab.runner.tail(40)}"
 
-    in_flight_lost = None
     for sid in ("lab-211", "lab-212"):
-        runs = lab.wait_session_runs(sid, timeout=300)
+        runs, entry = _settled(lab, sid)
         assert len(runs) == 1, f"{sid} started {len(runs)} times"
-        assert [e.flow_run_id for e in Ledger(lab.workspace).entries() if e.session_id == sid] == [str(runs[0].id)]
-        if sid == "lab-211" and runs[0].state.name != "Completed":  # the run in flight: a known issue
-            in_flight_lost = f"{runs[0].state.name}: {runs[0].state.message}"[:300]
-            continue
-        assert runs[0].state.name == "Completed", f"{sid}: {runs[0].state.name} {runs[0].state.message}"
+        assert entry.flow_run_id == str(runs[0].id)
+        # the one in flight may have been lost by the orchestration: the watcher put the same run back
+        assert runs[0].state.name == "Completed", (f"{sid}: {runs[0].state.name} {runs[0].state.message} "
+                                                   f"(put back {entry.recoveries} times)")
     # a scan after both finished starts neither again
     done = max(r.end_time for sid in ("lab-211", "lab-212") for r in lab.session_runs(sid))
     deadline = time.monotonic() + 120
@@ -155,9 +172,6 @@ def test_prefect_server_restart_while_watching_loses_and_repeats_nothing(lab):
         assert time.monotonic() < deadline, f"the watcher stopped after the restart:\n{lab.runner.tail(40)}"
         time.sleep(1)
     assert all(len(lab.session_runs(sid)) == 1 for sid in ("lab-211", "lab-212"))
-    if in_flight_lost:
-        pytest.xfail(f"the session in flight during the restart was not processed ({in_flight_lost}); "
-                     "docs/operations.md, Known issues: recover it with `egopressure rerun`")
 
 
 # -- a corrupt session -------------------------------------------------------------------

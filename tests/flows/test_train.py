@@ -170,11 +170,42 @@ def test_killed_training_resumes_in_the_same_mlflow_run(prefect_server, workspac
     rid = runs[0].info.run_id
     c = _client(workspace)
     before = [m.step for m in c.get_metric_history(rid, "train/loss")]
-    assert before and before == list(range(1, before[-1] + 1)) and before[-1] % 3 == 0 and before[-1] < 16
+    # the history reaches the newest checkpoint (metrics are sent just before it is written)
+    newest = max(int(p.stem.split("-")[1]) for p in ckpts.glob("step-*.pt"))
+    assert before == list(range(1, before[-1] + 1)) and newest <= before[-1] < 16
 
     out = train(model, dataset, config)  # started again
     assert out["run_id"] == rid and out["resumed_from"] is not None
-    assert out["resumed_from"].endswith(f"step-{before[-1]:09d}.pt")
+    assert out["resumed_from"].endswith(f"step-{newest:09d}.pt")
     after = [m.step for m in c.get_metric_history(rid, "train/loss")]
     assert after == list(range(1, 17))  # continues at the next step, every step once
     assert c.get_run(rid).info.status == "FINISHED"
+
+
+def test_resumed_progress_sends_each_step_once(tmp_path):
+    """Killed between sending steps 1..6 and writing the step-6 checkpoint:
+    the resumed training recomputes 4..6 from the step-3 checkpoint; the
+    history keeps one value per step, the first sent."""
+    from tasks.learn import CheckpointedMlflowProgress
+    from tasks.tracking import create_run
+
+    target = create_run(f"sqlite:///{tmp_path / 'mlflow.db'}", "resume", "r",
+                        artifact_location=(tmp_path / "art").as_uri())
+    first = CheckpointedMlflowProgress(target)
+    for step in range(1, 7):
+        first.metric("train/loss", 1.0 / step, step)
+    first.metric("val/iou", 0.5, 3)
+    first.flush()
+
+    resumed = CheckpointedMlflowProgress(target, resumed=True)
+    for step in range(4, 10):
+        resumed.metric("train/loss", 100.0 + step, step)
+    resumed.metric("val/iou", 0.9, 3)  # recomputed: dropped
+    resumed.metric("val/iou", 0.7, 9)
+    resumed.flush()
+
+    c = _client(tmp_path)
+    loss = sorted((m.step, m.value) for m in c.get_metric_history(target.run_id, "train/loss"))
+    assert [s for s, _ in loss] == list(range(1, 10))
+    assert dict(loss)[6] == pytest.approx(1 / 6) and dict(loss)[7] == 107.0
+    assert sorted((m.step, m.value) for m in c.get_metric_history(target.run_id, "val/iou")) == [(3, 0.5), (9, 0.7)]
