@@ -36,6 +36,15 @@ def is_orchestration_error(exc: BaseException | None) -> bool:
     return False
 
 
+def failed_on_its_own(state, exc: BaseException | None) -> bool:
+    """True if a stage task whose result raised `exc` failed by itself: it
+    ran (its Prefect `state` is final), did not crash (Prefect's word for an
+    infrastructure failure) and `exc` is no orchestration error."""
+    if state is not None and (not state.is_final() or state.is_crashed()):
+        return False
+    return not is_orchestration_error(exc)
+
+
 def lost_by_orchestration(state_type: str, message: str | None) -> bool:
     """True for a finished flow run the orchestration lost: CRASHED, or FAILED
     with an `ORCHESTRATION_LOST` error."""

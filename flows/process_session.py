@@ -21,7 +21,7 @@ from egopressure.fit.calibration import calibration_plan
 from egopressure.io.ingest import raw_ref
 from egopressure.io.raw import read_raw_session
 from egopressure.qa.stage import groundtruth_for
-from flows.failures import ORCHESTRATION_LOST, is_orchestration_error
+from flows.failures import ORCHESTRATION_LOST, failed_on_its_own
 from flows.monitoring import publish_run_views, session_tags, tag_current_flow_run
 from flows.qa_publish import publish_qa
 from flows.runtime import (RunRecord, artifact_location, make_task_runner, torch_threads, tracking_uri,
@@ -103,11 +103,9 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
             except Exception as exc:  # record and keep going: other sequences are independent
                 state = fut.state.name if fut.state else "Failed"
                 error = str(exc)
-                never_ran = fut.state is not None and not fut.state.is_final()  # Pending / NotReady
-                if never_ran:
+                if fut.state is not None and not fut.state.is_final():  # Pending / NotReady: it never ran
                     error = f"not run (state {state}; a stage it depends on failed, or the API was unreachable): {exc}"
-                if not (never_ran or is_orchestration_error(exc)):
-                    stage_errors += 1
+                stage_errors += failed_on_its_own(fut.state, exc)
                 record.add(name, stage_name, state, None, error=error)
                 logger.error(f"{name}: stage {stage_name}: {error}")
                 seq_failed = True

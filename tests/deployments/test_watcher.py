@@ -5,7 +5,7 @@ import httpx
 import pytest
 
 from deployments.inbox import Ledger, LedgerEntry
-from flows.failures import ORCHESTRATION_LOST, is_orchestration_error, lost_by_orchestration
+from flows.failures import ORCHESTRATION_LOST, failed_on_its_own, is_orchestration_error, lost_by_orchestration
 
 
 def _raised_from(cause: BaseException) -> BaseException:
@@ -25,6 +25,13 @@ def test_orchestration_errors_are_told_from_the_data_errors():
     assert is_orchestration_error(ConcurrencySlotAcquisitionError("Unable to acquire concurrency slots on ['tag:x']"))
     assert not is_orchestration_error(_raised_from(ValueError("cam-3/color/000002.jpg: truncated JPEG")))
     assert not is_orchestration_error(None)
+    from prefect.states import Crashed, Failed, Pending
+
+    data = _raised_from(ValueError("truncated"))
+    assert failed_on_its_own(Failed(), data) and failed_on_its_own(None, data)
+    assert not failed_on_its_own(Pending(name="NotReady"), data)  # never ran: its upstream decides
+    assert not failed_on_its_own(Crashed(), data)
+    assert not failed_on_its_own(Failed(), _raised_from(httpx.ReadTimeout("timed out")))
     assert lost_by_orchestration("CRASHED", None)
     assert lost_by_orchestration("FAILED", f"{ORCHESTRATION_LOST} (...): 1 sequence(s) failed: ...")
     assert not lost_by_orchestration("FAILED", "1 sequence(s) failed: p_1/ingest: truncated")
