@@ -25,7 +25,11 @@
    mesh).
 
 Models use the CPU presets (`egopressure.learn.experiment.CPU_PRESETS`),
-hand-centred crops of --crop pixels, Adam lr 1e-3 (the paper's schedule drops to
+hand-centred crops of --crop pixels, cross-entropy with the force classes
+above "no pressure" weighted by --contact-weight (10; contact is ~0.5 % of a
+64-pixel crop, and with the paper's plain cross-entropy, 1, every model of
+these short runs predicts no contact at all: measured, 100 and 600 steps),
+Adam lr 1e-3 (the paper's schedule drops to
 1e-4 at 100k steps, far beyond these runs), batch 8, participant split
 15/6 of 21 scaled to the participants simulated. Metrics: contact IoU,
 volumetric IoU and temporal accuracy in %, MAE in kPa (the paper's Table 1
@@ -51,13 +55,17 @@ def _parse() -> argparse.Namespace:
     ap.add_argument("--work", default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "egopressure-pressure-tables"),
                     help="cache folder (simulation, pose regressor, training runs)")
     ap.add_argument("--workspace", default=None, help="use this workspace's annotated sequences instead of simulating")
-    ap.add_argument("--participants", type=int, default=4)
+    ap.add_argument("--participants", type=int, default=6,
+                    help="simulated participants (pad overlays cycle over 4: with 6, the 2 test participants' "
+                         "overlays are among the training ones)")
     ap.add_argument("--gestures", default="index_press_high,press_palm_low")
     ap.add_argument("--frames", type=int, default=32, help="trigger pulses per simulated sequence")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--crop", type=int, default=64, help="crop side, pixels (multiple of 16)")
     ap.add_argument("--steps", type=int, default=150, help="optimizer steps per model")
     ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--contact-weight", type=float, default=10.0,
+                    help="cross-entropy weight of the force classes above 'no pressure' (1 = the paper's plain CE)")
     ap.add_argument("--eval-samples", type=int, default=400, help="test samples per evaluation (evenly spaced)")
     ap.add_argument("--pose-regressor", default=None, help="HaMeR-format ONNX or saved regressor (else pretrain one)")
     ap.add_argument("--pose-views", type=int, default=1200, help="generic views to pretrain the regressor on")
@@ -134,7 +142,7 @@ def main() -> None:
         split = SplitConfig(train_cameras=tuple(cameras), eval_cameras=tuple(eval_cameras))
         return ExperimentConfig(model=ModelSpec.cpu(name), data=data, split=split, train=train,
                                 eval=ev.model_copy(update={"uv_metrics": uv}), batch_size=args.batch,
-                                loss={"w1": 0.2, "w2": 0.05, **loss})
+                                loss={"w1": 0.2, "w2": 0.05, "contact_class_weight": args.contact_weight, **loss})
 
     results: dict[str, dict] = {}
     data_cache: dict[str, object] = {}
@@ -196,7 +204,8 @@ def main() -> None:
     print()
     print(f"Annotated sequences: {len(seqs)} ({', '.join(any_r.get('annotation_sources', []))}); participants: train "
           f"{any_r.get('train_participants')} val {any_r.get('val_participants')} test {any_r.get('test_participants')}")
-    print(f"Models: CPU presets, {args.crop} px hand crops, {args.steps} steps of batch {args.batch}; predicted pose: "
+    print(f"Models: CPU presets, {args.crop} px hand crops, {args.steps} steps of batch {args.batch}, contact "
+          f"class weight {args.contact_weight:g}; predicted pose: "
           f"{pose_src}")
     pct = lambda v: "  n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{100 * v:6.2f}"  # noqa
     if rows1:

@@ -29,6 +29,7 @@ pressure is its image prediction baked onto the UV map through the same mesh.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -48,8 +49,8 @@ from egopressure.learn.datasets import AnnotatedSequence, BenchmarkData, Dataset
 from egopressure.learn.force_classes import class_to_pressure, logits_to_pressure
 from egopressure.learn.hand_render import HandPressureRenderer, hand_uv_layout, pressure_former_render_fn
 from egopressure.learn.metrics import DEFAULT_CONTACT_THRESHOLD_KPA, PressureMetrics, UVPressureMetrics
-from egopressure.learn.models import PressureFormerLoss, build_model, latest_checkpoint, load_checkpoint, \
-    pressure_vision_loss
+from egopressure.learn.models import PressureFormerLoss, build_model, contact_class_weights, latest_checkpoint, \
+    load_checkpoint, pressure_vision_loss
 from egopressure.learn.train import FitResult, TrainConfig, evaluate, fit
 from egopressure.progress import NULL_PROGRESS, Progress
 
@@ -96,6 +97,11 @@ class LossConfig(ConfigBase):
     """False: the paper's "PressureFormer w/o L_c"."""
     use_pressure_loss: bool = True
     """L_p through the differentiable renderer."""
+    contact_class_weight: float = Field(1.0, gt=0)
+    """Cross-entropy weight of the force classes above "no pressure", for
+    every model (1: the paper's plain cross-entropy). Contact covers ~0.5 % of
+    a 64-pixel hand crop: with plain cross-entropy the CPU benchmarks' short
+    runs (hundreds of steps) predict no contact at all; they use 10."""
 
 
 class EvalConfig(ConfigBase):
@@ -164,13 +170,16 @@ def _renderer(cfg: ExperimentConfig) -> HandPressureRenderer:
 
 def make_loss_fn(cfg: ExperimentConfig, renderer: HandPressureRenderer | None = None):
     """(model, batch) -> (loss, parts) for `fit`."""
-    if cfg.model.name != "pressure_former":
-        return pressure_vision_loss
     lc = cfg.loss
+    weights = contact_class_weights(lc.contact_class_weight)
+    if cfg.model.name != "pressure_former":
+        return pressure_vision_loss if weights is None else functools.partial(pressure_vision_loss,
+                                                                               class_weights=weights)
     render_fn = None
     if lc.use_pressure_loss:
         render_fn = pressure_former_render_fn(renderer or _renderer(cfg))
-    return PressureFormerLoss(w1=lc.w1, w2=lc.w2, use_coarse_uv_loss=lc.use_coarse_uv_loss, render_fn=render_fn)
+    return PressureFormerLoss(w1=lc.w1, w2=lc.w2, use_coarse_uv_loss=lc.use_coarse_uv_loss, render_fn=render_fn,
+                              class_weights=weights)
 
 
 def needs_renderer(cfg: ExperimentConfig) -> bool:

@@ -83,8 +83,21 @@ def force_class_cross_entropy(logits: Tensor, gt_pressure_kpa: Tensor, valid=Non
     return _masked_mean(per_pixel, _valid_mask(valid, target, "valid"), logits)
 
 
+def contact_class_weights(contact_weight: float, n_classes: int = 9) -> Tensor | None:
+    """(n_classes,) cross-entropy class weights: 1 for "no pressure" (class 0),
+    `contact_weight` for every force class above it; None when it is 1 (the
+    paper's plain cross-entropy)."""
+    if contact_weight <= 0:
+        raise ValueError(f"contact_weight must be > 0, got {contact_weight}")
+    if contact_weight == 1.0:
+        return None
+    w = torch.full((n_classes,), float(contact_weight))
+    w[0] = 1.0
+    return w
+
+
 def force_class_nll_from_probabilities(probabilities: Tensor, gt_pressure_kpa: Tensor, valid=None,
-                                       eps: float = 1e-6) -> Tensor:
+                                       eps: float = 1e-6, class_weights: Tensor | None = None) -> Tensor:
     """Cross-entropy from class probabilities (e.g. a rendered softmax map):
     mean of -log(max(p[target], eps)).
 
@@ -96,18 +109,22 @@ def force_class_nll_from_probabilities(probabilities: Tensor, gt_pressure_kpa: T
     target = _targets(probabilities, gt_pressure_kpa, "probabilities")
     p = probabilities.gather(1, target[:, None])[:, 0]
     per_pixel = -torch.log(p.clamp(min=eps))
+    if class_weights is not None:  # as F.cross_entropy(weight=..., reduction="none")
+        per_pixel = per_pixel * class_weights.to(per_pixel)[target]
     return _masked_mean(per_pixel, _valid_mask(valid, target, "valid"), probabilities)
 
 
-def coarse_uv_pressure_loss(uv_logits: Tensor, uv_gt_pressure_kpa: Tensor, valid_texels=None) -> Tensor:
+def coarse_uv_pressure_loss(uv_logits: Tensor, uv_gt_pressure_kpa: Tensor, valid_texels=None,
+                            class_weights: Tensor | None = None) -> Tensor:
     """L_c: cross-entropy between the predicted UV force-class map U_pred
     (B, 9, S, S) and the ground-truth UV pressure U_gt (B, S, S) kPa, over the
     valid texels ((S, S) or (B, S, S) bool) of the UV layout."""
-    return force_class_cross_entropy(uv_logits, uv_gt_pressure_kpa, valid_texels)
+    return force_class_cross_entropy(uv_logits, uv_gt_pressure_kpa, valid_texels, class_weights)
 
 
 def pressure_loss(image_prediction: Tensor, gt_pressure_kpa: Tensor, valid=None,
-                  prediction: Literal["logits", "probabilities"] = "probabilities") -> Tensor:
+                  prediction: Literal["logits", "probabilities"] = "probabilities",
+                  class_weights: Tensor | None = None) -> Tensor:
     """L_p: cross-entropy between P_pred, the predicted force classes rendered
     back onto the image plane, and the ground-truth image pressure P_gt.
 
@@ -121,9 +138,9 @@ def pressure_loss(image_prediction: Tensor, gt_pressure_kpa: Tensor, valid=None,
         prediction: what `image_prediction` holds.
     """
     if prediction == "probabilities":
-        return force_class_nll_from_probabilities(image_prediction, gt_pressure_kpa, valid)
+        return force_class_nll_from_probabilities(image_prediction, gt_pressure_kpa, valid, class_weights=class_weights)
     if prediction == "logits":
-        return force_class_cross_entropy(image_prediction, gt_pressure_kpa, valid)
+        return force_class_cross_entropy(image_prediction, gt_pressure_kpa, valid, class_weights)
     raise ValueError(f"pressure_loss: prediction must be 'logits' or 'probabilities', got {prediction!r}")
 
 

@@ -242,17 +242,21 @@ class PressureFormerLoss:
     use_coarse_uv_loss: bool = True
     render_fn: RenderFn | None = None
     render_prediction: Literal["logits", "probabilities"] = "probabilities"
+    class_weights: Tensor | None = None
+    """(9,) cross-entropy class weights of L_c and L_p (None: plain, the paper's)."""
 
     def __call__(self, model: nn.Module, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         out = model(batch["image"], batch["vertices"])
         parts: dict[str, Tensor] = {}
         l_c = l_p = None
         if self.use_coarse_uv_loss:
-            l_c = coarse_uv_pressure_loss(out.uv_logits, batch["uv_pressure"], _unwrap(model).valid_texels)
+            l_c = coarse_uv_pressure_loss(out.uv_logits, batch["uv_pressure"], _unwrap(model).valid_texels,
+                                          self.class_weights)
             parts["coarse_uv_pressure_loss"] = l_c
         if self.render_fn is not None:
             p_pred = self.render_fn(out, batch)
-            l_p = pressure_loss(p_pred, batch["pressure"], batch.get("valid"), prediction=self.render_prediction)
+            l_p = pressure_loss(p_pred, batch["pressure"], batch.get("valid"), prediction=self.render_prediction,
+                                class_weights=self.class_weights)
             parts["pressure_loss"] = l_p
         return pressure_former_loss(l_c, l_p, self.w1, self.w2), parts
 

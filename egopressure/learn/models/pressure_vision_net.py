@@ -96,15 +96,16 @@ class PressureVisionNet(nn.Module):
         return self.fpn(x)[..., :h, :w]
 
 
-def pressure_vision_loss(model: nn.Module, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+def pressure_vision_loss(model: nn.Module, batch: Mapping[str, Tensor],
+                         class_weights: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
     """Training loss of PressureVisionNet for `fit`: cross-entropy on the force
-    classes.
+    classes (optionally class-weighted, see `contact_class_weights`).
 
     batch: "image" (B, 3|4, H, W), "pressure" (B, H, W) kPa, optional "valid"
     (B, H, W) bool.
     """
     logits = model(batch["image"])
-    loss = force_class_cross_entropy(logits, batch["pressure"], batch.get("valid"))
+    loss = force_class_cross_entropy(logits, batch["pressure"], batch.get("valid"), class_weights)
     return loss, {"force_class_ce": loss}
 
 

@@ -7,6 +7,7 @@ from egopressure.learn.models.losses import (
     PRESSURE_FORMER_W2_PRESSURE,
     coarse_uv_pressure_loss,
     composite_no_pressure_background,
+    contact_class_weights,
     force_class_cross_entropy,
     pressure_former_loss,
     pressure_loss,
@@ -48,6 +49,45 @@ def test_pressure_loss_from_probabilities_equals_logits_path():
     a = pressure_loss(torch.softmax(logits, 1), gt, prediction="probabilities")
     b = pressure_loss(logits, gt, prediction="logits")
     assert a.item() == pytest.approx(b.item(), rel=1e-5)
+
+
+def test_contact_class_weights_scale_the_contact_pixels_only():
+    assert contact_class_weights(1.0) is None
+    w = contact_class_weights(10.0)
+    assert w.tolist() == [1.0] + [10.0] * 8
+    with pytest.raises(ValueError, match="contact_weight"):
+        contact_class_weights(0.0)
+    # one pixel without pressure, one at 30 kPa: by hand, the mean of (ce_0, 10 * ce_1) over both pixels
+    logits = torch.zeros(1, 9, 1, 2)
+    gt = torch.tensor([[[0.0, 30.0]]])
+    ce = torch.log(torch.tensor(9.0)).item()  # uniform logits
+    assert force_class_cross_entropy(logits, gt).item() == pytest.approx(ce, rel=1e-6)
+    assert force_class_cross_entropy(logits, gt, class_weights=w).item() == pytest.approx((ce + 10 * ce) / 2, rel=1e-6)
+    probs = torch.softmax(logits, 1)
+    assert pressure_loss(probs, gt, class_weights=w).item() == pytest.approx((ce + 10 * ce) / 2, rel=1e-5)
+    assert pressure_loss(logits, gt, prediction="logits", class_weights=w).item() == pytest.approx(11 * ce / 2, rel=1e-5)
+
+
+def test_experiment_loss_uses_the_contact_weight():
+    from egopressure.learn.experiment import ExperimentConfig, make_loss_fn
+    from egopressure.learn.models import build_model
+
+    torch.manual_seed(0)
+    plain = ExperimentConfig.model_validate({"model": {"name": "pressure_vision_net", "preset": "mobile"}})
+    heavy = plain.model_copy(update={"loss": plain.loss.model_copy(update={"contact_class_weight": 10.0})})
+    assert plain.key("d") != heavy.key("d")
+    model = build_model("pressure_vision_net", "mobile").eval()
+    gt = torch.zeros(2, 32, 32)
+    gt[:, 10:14, 10:14] = 25.0
+    batch = {"image": torch.rand(2, 3, 32, 32), "pressure": gt}
+    with torch.no_grad():
+        l1, _ = make_loss_fn(plain)(model, batch)
+        l10, _ = make_loss_fn(heavy)(model, batch)
+        logits = model(batch["image"])
+    per = torch.nn.functional.cross_entropy(logits, pressure_to_class(gt), reduction="none")
+    contact = gt > 0
+    assert l1.item() == pytest.approx(per.mean().item(), rel=1e-5)
+    assert l10.item() == pytest.approx((per + 9 * per * contact).mean().item(), rel=1e-5)
 
 
 def test_composite_background_is_class_zero_outside_the_mesh():
