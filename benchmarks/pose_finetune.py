@@ -15,6 +15,26 @@ net trained further on crops of the annotated dataset's training participants
 data is the simulated dataset of `benchmarks/pressure_tables.py` (same --work
 cache), or --workspace. MPJPE is wrist-aligned; PA-MPJPE after a similarity
 (Procrustes) alignment. The last line is one JSON object.
+
+Measured 2026-12-14 (CPU, 1 thread, the 2-core machine shared with another
+benchmark; 6 participants x 2 hands x 2 gestures x 24 frames, simulator
+ground truth as the annotation):
+
+    .venv/bin/python benchmarks/pose_finetune.py --participants 6 --frames 24 \
+        --pose-views 400 --pose-steps 300 --finetune-steps 300
+
+    held-out p_005, p_006         views  MPJPE mm  PA-MPJPE mm
+    pretrained (all cameras)        893     49.04        14.85
+    fine-tuned (all cameras)        893     15.50         4.29
+    pretrained (ego)                112     24.99         9.62
+    fine-tuned (ego)                112     11.90         6.09
+    pretrained (exo)                781     52.48        15.60
+    fine-tuned (exo)                781     16.01         4.03
+
+Fine-tuning on the annotated dataset cuts MPJPE 3.2x and PA-MPJPE 3.5x, the
+direction of the paper's table (HaMeR fine-tuned on EgoPressure); the
+absolute errors are those of a small regressor pretrained for 300 steps, not
+HaMeR's. 350 s of fine-tuning.
 """
 
 from __future__ import annotations
