@@ -21,11 +21,14 @@ Algorithm (per frame b and view n, all of them batched together):
    the tiles that no pixel of the face's reach can touch (a linear function
    peaks at a corner of the tile); the (tile, face) pairs are sorted by tile
    into candidate lists. Tiles are grouped by candidate count into chunks of
-   at most `max_pairs_per_chunk` (pixel, candidate) pairs, which bounds
-   memory and the padding of the candidate lists.
+   at most `max_pairs_per_chunk` (and `_FINE_CHUNK_PAIRS`) (pixel,
+   candidate) pairs, which bounds memory and the padding of the candidate
+   lists.
 3. Fine pass (no autograd): per chunk, the four functions are evaluated for
    every (pixel, candidate) pair as separable sums (row term + column term,
-   one add per pair) and `topk` picks the K slots (`pick_slots`): first the
+   one add per pair), candidate-major, and K rounds of plane-wise minima pick
+   the K slots (`pick_slots`; far cheaper than `topk` along short rows, and
+   equal keys keep the candidates' face order): first the
    faces that cover the pixel centre, nearest in depth first (the z-buffer);
    then, in soft mode, the faces within the blur radius, nearest to the pixel
    in the image first (those that cover it most). The blur test is
@@ -35,9 +38,13 @@ Algorithm (per frame b and view n, all of them batched together):
 4. Evaluation (autograd): only the selected (pixel, face) pairs are evaluated
    again from the differentiable vertex positions: barycentrics,
    perspective-correct depth, and the signed squared distance to the face
-   boundary (`_PairEvaluation`, which evaluates them once more in chunks in
-   the backward pass instead of keeping ~40 intermediate tensors per pair).
-   Forward and backward cost O(covered pixels x K), not O(pixels x faces).
+   boundary (`_PairEvaluation`: cache-sized chunks of pairs, field-major
+   face records gathered per chunk and written straight into the dense
+   fields; its hand-written backward keeps only each pair's nearest edge,
+   recomputes the barycentric terms chunk by chunk, and skips the outputs
+   that get no gradient, e.g. the barycentrics under silhouette and depth
+   shading). Forward and backward cost O(covered pixels x K), not
+   O(pixels x faces).
 
 Host syncs: the coarse pass reads a few sizes (pair count, chunk bounds) back
 from the device; nothing else leaves it.
@@ -296,31 +303,14 @@ def pick_slots(val: Tensor, offset: Tensor, cand: Tensor, k: int, radius: float)
     covering ones.
 
     val: (4, ..., M) the three edge distances and the plane key of every
-    (pixel, candidate) pair (overwritten); offset, cand: (..., M)
+    (pixel, candidate) pair; offset, cand: (..., M)
     broadcastable per-candidate offsets and ids. Returns face ids (..., k)
-    (-1 = empty) and inside flags (..., k).
+    (-1 = empty) and inside flags (..., k). Of equal keys the earlier
+    candidate comes first (the candidates are in face order on every path).
     """
-    min_edge = torch.minimum(val[0], val[1])
-    torch.minimum(min_edge, val[2], out=min_edge)
-    if radius > 0:
-        key = offset - min_edge
-        torch.where(min_edge >= 0, val[3], key, out=key)
-    else:
-        key = val[3].masked_fill_(min_edge < 0, math.inf)
-    m = key.shape[-1]
-    if k == 1:
-        _, ki = key.min(dim=-1, keepdim=True)
-    else:
-        _, ki = key.topk(min(k, m), dim=-1, largest=False, sorted=True)
-    edge = torch.gather(min_edge, -1, ki)
-    hit = edge >= -radius  # padding candidates and faces beyond the radius fail
-    face = torch.where(hit, torch.gather(cand.expand_as(key), -1, ki), -1)
-    inside = edge >= 0
-    if ki.shape[-1] < k:
-        pad = k - ki.shape[-1]
-        face = torch.nn.functional.pad(face, (0, pad), value=-1)
-        inside = torch.nn.functional.pad(inside, (0, pad), value=False)
-    return face, inside
+    shape = val.shape[1:]
+    return _pick_slots_leading(val.movedim(-1, 1).contiguous(), offset.expand(shape).movedim(-1, 0),
+                               cand.expand(shape).movedim(-1, 0), k, radius)
 
 
 def select_tiled(setup: FaceSetup, settings: RasterSettings) -> Selection:
@@ -373,36 +363,83 @@ def select_tiled(setup: FaceSetup, settings: RasterSettings) -> Selection:
     cnt, o = torch.sort(counts[tiles], descending=True)
     tiles = tiles[o]
 
-    # Fine pass, chunk by chunk of tiles with similar candidate counts.
+    # Fine pass, chunk by chunk of tiles with similar candidate counts. The
+    # candidate axis leads, so that the per-pixel selection reduces across
+    # whole (pixel-vectorised) planes.
     arange_t = torch.arange(t, device=device)
     pad_face = setup.coef.shape[0] - 1
-    for s, e in _chunks(cnt.tolist(), t * t, settings.max_pairs_per_chunk):
+    max_pairs = min(settings.max_pairs_per_chunk, _FINE_CHUNK_PAIRS)
+    for s, e in _chunks(cnt.tolist(), t * t, max_pairs):
         tl = tiles[s:e]
         m = int(cnt[s])
-        ar = torch.arange(m, device=device)
-        idx = starts[tl][:, None] + ar
-        is_pad = ar[None, :] >= cnt[s:e][:, None]
-        cand = torch.where(is_pad, pad_face, face_sorted[idx.clamp(max=total - 1)])  # (C, M)
-        cf = setup.coef[cand].permute(2, 3, 0, 1)  # (4, 3, C, M)
+        ar = torch.arange(m, device=device)[:, None]
+        idx = starts[tl][None, :] + ar
+        is_pad = ar >= cnt[s:e][None, :]
+        cand = torch.where(is_pad, pad_face, face_sorted[idx.clamp(max=total - 1)])  # (M, C)
+        cf = setup.coef[cand].permute(2, 3, 0, 1)  # (4, 3, M, C)
         img, trem = tl // tiles_per_image, tl % tiles_per_image
         py = (trem // n_tx)[:, None] * t + arange_t  # (C, T) pixel rows
         px = (trem % n_tx)[:, None] * t + arange_t  # (C, T) pixel columns
         xs, ys = (px + 0.5).to(cf.dtype), (py + 0.5).to(cf.dtype)
-        ax = cf[:, 0, :, None, :] * xs[None, :, :, None] + cf[:, 2, :, None, :]  # (4, C, Tx, M)
-        by = cf[:, 1, :, None, :] * ys[None, :, :, None]  # (4, C, Ty, M)
+        ax = cf[:, 0, :, :, None] * xs + cf[:, 2, :, :, None]  # (4, M, C, Tx)
+        by = cf[:, 1, :, :, None] * ys  # (4, M, C, Ty)
         # Pixels outside a candidate's box fail its first edge test.
-        box = setup.bbox[cand]  # (C, M, 4)
-        ax[0] = _outside_box(ax[0], px[:, :, None], box[:, None, :, 0], box[:, None, :, 1])
-        by[0] = _outside_box(by[0], py[:, :, None], box[:, None, :, 2], box[:, None, :, 3])
-        val = ax[:, :, None, :, :] + by[:, :, :, None, :]  # (4, C, Ty, Tx, M)
-        offset = setup.key_offset[cand][:, None, None, :]
-        face, inside = pick_slots(val, offset, (cand % f_count)[:, None, None, :], k, r)  # (C, Ty, Tx, K)
+        box = setup.bbox[cand]  # (M, C, 4)
+        ax[0] = _outside_box(ax[0], px, box[..., 0, None], box[..., 1, None])
+        by[0] = _outside_box(by[0], py, box[..., 2, None], box[..., 3, None])
+        val = ax[:, :, :, None, :] + by[:, :, :, :, None]  # (4, M, C, Ty, Tx)
+        offset = setup.key_offset[cand][:, :, None, None]
+        face, inside = _pick_slots_leading(val, offset, (cand % f_count)[:, :, None, None], k, r)  # (C, Ty, Tx, K)
         # Pixels of edge tiles beyond the image go to the spare last row.
         pix = (img[:, None] * h + py)[:, :, None] * w + px[:, None, :]  # (C, Ty, Tx)
         pix = torch.where((py < h)[:, :, None] & (px < w)[:, None, :], pix, n_pixels).reshape(-1)
         out.face[pix] = face.reshape(-1, k)
         out.inside[pix] = inside.reshape(-1, k)
     return empty
+
+
+def _pick_slots_leading(val: Tensor, offset: Tensor, cand: Tensor, k: int, radius: float) -> tuple[Tensor, Tensor]:
+    """`pick_slots` with the candidate axis first: val (4, M, ...), offset
+    and cand broadcastable to (M, ...); returns (..., k) face ids and inside
+    flags. The k nearest keys are taken one at a time by plane-wise minima
+    (of equal keys the earlier candidate)."""
+    m = val.shape[1]
+    min_edge = torch.minimum(val[0], val[1])
+    torch.minimum(min_edge, val[2], out=min_edge)
+    if radius > 0:
+        key = offset - min_edge
+        torch.where(min_edge >= 0, val[3], key, out=key)
+    else:
+        key = val[3].masked_fill_(min_edge < 0, math.inf)
+    cand = cand.expand(key.shape)
+    order = torch.arange(m, dtype=key.dtype, device=key.device).reshape(m, *[1] * (key.ndim - 1))
+    big = float(2 * m + 2)
+    buf = torch.empty_like(key)
+    faces, insides = [], []
+    for slot in range(min(k, m)):
+        best = key.amin(0, keepdim=True)
+        # Index of the first candidate with the best key: the others get + big.
+        torch.ne(key, best, out=buf)
+        i = torch.add(order, buf, alpha=big, out=buf).amin(0, keepdim=True).clamp_(max=m - 1).long()  # (1, ...)
+        edge = min_edge.gather(0, i)
+        hit = edge >= -radius  # padding candidates and faces beyond the radius fail
+        faces.append(torch.where(hit, cand.gather(0, i), -1))
+        insides.append(edge >= 0)
+        if slot + 1 < min(k, m):
+            key.scatter_(0, i, math.inf)
+            min_edge.scatter_(0, i, -math.inf)  # a taken candidate never passes again
+    face = torch.cat(faces, 0).movedim(0, -1)
+    inside = torch.cat(insides, 0).movedim(0, -1)
+    if face.shape[-1] < k:
+        pad = k - face.shape[-1]
+        face = torch.nn.functional.pad(face, (0, pad), value=-1)
+        inside = torch.nn.functional.pad(inside, (0, pad), value=False)
+    return face, inside
+
+
+_FINE_CHUNK_PAIRS = 1 << 18
+"""Upper bound of the (pixel, candidate) pairs of one fine-pass chunk (below
+`RasterSettings.max_pairs_per_chunk`): their planes stay in cache."""
 
 
 def _outside_box(val: Tensor, pix: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
@@ -427,113 +464,199 @@ def _chunks(counts_desc: list[int], pixels_per_tile: int, max_pairs: int, ratio:
 
 # -- differentiable evaluation -----------------------------------------------
 
+_REC_ROWS = 16
+"""Differentiable rows of `_face_records`: start x (3), start y (3),
+direction x (3), direction y (3), 1 / area2 (1), vertex depth term (3)."""
 
-def _face_records(setup: FaceSetup) -> Tensor:
-    """Differentiable per-face constants of the pixel evaluation, (7, I * F, 3),
-    per edge i (vertex i -> i + 1): start x, y; direction x, y; 1 / length^2;
-    1 / (twice the signed area) (the same for the three); and the depth of
-    vertex i (pinhole: 1 / depth)."""
+
+def _face_records(setup: FaceSetup) -> tuple[Tensor, Tensor]:
+    """Per-face constants of the pixel evaluation, field-major: (16, I * F)
+    differentiable and (3, I * F) detached.
+
+    Edge slot j runs from vertex j + 1 to vertex j + 2 (its cross product with
+    the pixel gives the screen barycentric of vertex j, so no slot is rolled
+    per pair). Differentiable rows: 0-2 start x, 3-5 start y, 6-8 direction
+    x, 9-11 direction y, 12 1 / (twice the signed area), 13-15 the depth of
+    vertex j (pinhole: 1 / depth). Detached rows: 1 / length^2 per slot (the
+    squared distance to a segment is min_t |d - t e|^2, so its gradient at
+    the optimal t is that at fixed t: 1 / |e|^2 gets none)."""
     fx, fy = setup.face_xy.unbind(-1)  # (I, F, 3)
-    ex, ey = fx.roll(-1, dims=-1) - fx, fy.roll(-1, dims=-1) - fy
+    ex0, ey0 = fx.roll(-1, dims=-1) - fx, fy.roll(-1, dims=-1) - fy  # edge i: vertex i -> i + 1
     valid = setup.valid[..., None]
-    area2 = _cross(ex[..., :1], ey[..., :1], -ex[..., 2:], -ey[..., 2:])  # (I, F, 1)
-    inv_area2 = (1.0 / torch.where(valid, area2, torch.ones_like(area2))).expand_as(ex)
-    inv_len2 = 1.0 / torch.where(valid, ex * ex + ey * ey, torch.ones_like(ex))
+    area2 = _cross(ex0[..., :1], ey0[..., :1], -ex0[..., 2:], -ey0[..., 2:])  # (I, F, 1)
+    inv_area2 = 1.0 / torch.where(valid, area2, torch.ones_like(area2))
+    sx, sy = fx.roll(-1, dims=-1), fy.roll(-1, dims=-1)
+    ex, ey = ex0.roll(-1, dims=-1), ey0.roll(-1, dims=-1)
     z = setup.face_z
     if setup.is_perspective:
         z = 1.0 / torch.where(valid, z, torch.ones_like(z))
-    # Field-major so that each field of the gathered pairs is contiguous.
-    return torch.stack([fx, fy, ex, ey, inv_len2, inv_area2, z]).reshape(7, -1, 3)
+    n = fx.shape[0] * fx.shape[1]
+    rec = torch.cat([sx, sy, ex, ey, inv_area2, z], dim=-1).reshape(n, _REC_ROWS).t().contiguous()
+    with torch.no_grad():
+        inv_len2 = 1.0 / torch.where(valid, ex * ex + ey * ey, torch.ones_like(ex))
+        inv_len2 = inv_len2.reshape(n, 3).t().contiguous()
+    return rec, inv_len2
 
 
-def _evaluate_pairs(rec: Tensor, x: Tensor, y: Tensor, inside: Tensor, perspective: bool
-                    ) -> tuple[Tensor, Tensor, Tensor]:
-    """Depth (Q,), barycentrics (Q, 3) and signed squared distance (Q,) of
-    (pixel, face) pairs from the faces' records (7, Q, 3) (`_face_records`)
-    and the pixel centres x, y (Q, 1)."""
-    vx, vy, ex, ey, inv_len2, inv_area2, zv = rec.unbind(0)  # (Q, 3) each
-    dx, dy = x - vx, y - vy  # the pixel relative to each edge's start (well conditioned)
-    # Screen-space barycentric of vertex i + 2 from edge i, rolled to vertex order.
-    w_screen = ((ex * dy - ey * dx) * inv_area2).roll(2, dims=-1)
+def _pair_geometry(rec: Tensor, x: Tensor, y: Tensor):
+    """dx, dy (pixel relative to each edge slot's start), the edge directions
+    and the cross products c (all (3, C)) of gathered records (>= 12, C)."""
+    sx, sy, ex, ey = rec[0:3], rec[3:6], rec[6:9], rec[9:12]
+    dx, dy = x - sx, y - sy  # well conditioned: relative to the face's own vertices
+    return dx, dy, ex, ey, ex * dy - ey * dx
+
+
+def _evaluate_chunk(rec: Tensor, inv_len2: Tensor, x: Tensor, y: Tensor, inside: Tensor, perspective: bool):
+    """Depth (C,), barycentrics (3, C), signed squared distance (C,) of
+    (pixel, face) pairs from their gathered records (16, C) and inverse edge
+    lengths (3, C) (`_face_records`) and pixel centres x, y (C,); also the
+    nearest edge slot (C,) and, there, the segment parameter and the offset
+    from the nearest boundary point to the pixel (C,) each (for backward)."""
+    dx, dy, ex, ey, c = _pair_geometry(rec, x, y)
+    inv_area2, zv = rec[12], rec[13:16]
+    w_screen = c * inv_area2
     # Squared distance to the boundary: nearest point on each edge segment.
-    t = ((dx * ex + dy * ey) * inv_len2).clamp(0.0, 1.0)
-    d2 = ((dx - t * ex).square() + (dy - t * ey).square()).amin(dim=-1)
+    t = ((dx * ex + dy * ey) * inv_len2).clamp_(0.0, 1.0)
+    qx, qy = dx - t * ex, dy - t * ey
+    d2 = qx * qx + qy * qy
+    d2_01 = torch.minimum(d2[0], d2[1])
+    nearest = (d2[1] < d2[0]).long().masked_fill_(d2[2] < d2_01, 2)  # the first of equal ones, as argmin
+    d2 = torch.minimum(d2_01, d2[2])
     dists = torch.where(inside, -d2, d2)
+    near = nearest[None]
+    t_n, qx_n, qy_n = t.gather(0, near)[0], qx.gather(0, near)[0], qy.gather(0, near)[0]
     # Outside the face (soft mode) interpolate at the clamped point.
     clipped = w_screen.clamp_min(0.0)
-    clipped = clipped / clipped.sum(-1, keepdim=True).clamp_min(1e-12)
-    w_screen = torch.where(inside[:, None], w_screen, clipped)
+    clipped = clipped / clipped.sum(0).clamp_min(1e-12)
+    w_screen = torch.where(inside, w_screen, clipped)
     if perspective:
         u = w_screen * zv  # zv holds 1 / depth
-        inv_z = u.sum(-1)
-        return 1.0 / inv_z, u / inv_z[:, None], dists
-    return (w_screen * zv).sum(-1), w_screen, dists
+        inv_z = u.sum(0)
+        z, bary = 1.0 / inv_z, u / inv_z
+    else:
+        z, bary = (w_screen * zv).sum(0), w_screen
+    return z, bary, dists, (nearest, t_n, qx_n, qy_n)
 
 
-def _evaluate_pairs_backward(rec: Tensor, x: Tensor, y: Tensor, inside: Tensor, perspective: bool,
-                             grad_z: Tensor, grad_bary: Tensor, grad_dists: Tensor) -> Tensor:
-    """Gradient (7, Q, 3) w.r.t. the records of `_evaluate_pairs`, by hand
-    (it recomputes the forward intermediates; no autograd graph).
-
-    The squared distance to an edge segment is min_t |d - t e|^2, so its
-    gradient at the optimal (or clamped) t is that of |d - t e|^2 at fixed t
-    (the derivative in t vanishes there): 1 / |e|^2 gets none."""
-    vx, vy, ex, ey, inv_len2, inv_area2, zv = rec.unbind(0)
-    dx, dy = x - vx, y - vy
-    c = ex * dy - ey * dx
-    ws = (c * inv_area2).roll(2, dims=-1)
-    ins = inside[:, None]
+def _backward_chunk(rec: Tensor, x: Tensor, y: Tensor, inside: Tensor, perspective: bool,
+                    grad_z: Tensor | None, grad_bary: Tensor | None) -> Tensor:
+    """Gradient (16, C) w.r.t. the gathered records (16, C) of the depth and
+    barycentrics of `_evaluate_chunk`, by hand (it recomputes the forward
+    intermediates; no autograd graph). grad_z (C,), grad_bary (3, C) or None
+    (zero)."""
+    dx, dy, ex, ey, c = _pair_geometry(rec, x, y)
+    inv_area2, zv = rec[12], rec[13:16]
+    ws = c * inv_area2
     cw = ws.clamp_min(0.0)
-    cw_sum = cw.sum(-1, keepdim=True).clamp_min(1e-12)
-    wc = torch.where(ins, ws, cw / cw_sum)
+    cw_sum = cw.sum(0).clamp_min(1e-12)
+    wc = torch.where(inside, ws, cw / cw_sum)
     if perspective:
         u = wc * zv
-        inv_u = 1.0 / u.sum(-1, keepdim=True)
-        g_u = (grad_bary - (grad_z[:, None] + (grad_bary * u).sum(-1, keepdim=True)) * inv_u) * inv_u
+        inv_u = 1.0 / u.sum(0)
+        if grad_bary is None:
+            g_u = (-grad_z * inv_u * inv_u).expand_as(u)
+        else:
+            gz = 0.0 if grad_z is None else grad_z
+            g_u = (grad_bary - (gz + (grad_bary * u).sum(0)) * inv_u) * inv_u
         g_wc, g_zv = g_u * zv, g_u * wc
     else:
-        g_wc, g_zv = grad_bary + grad_z[:, None] * zv, grad_z[:, None] * wc
-    g_clip = (g_wc - (g_wc * wc).sum(-1, keepdim=True)) / cw_sum * (ws > 0)
-    g_ca = torch.where(ins, g_wc, g_clip).roll(-2, dims=-1)  # gradient of c * inv_area2
-    g_c, g_area = g_ca * inv_area2, g_ca * c
-    # Signed squared distance: only the nearest edge carries it.
-    t = ((dx * ex + dy * ey) * inv_len2).clamp(0.0, 1.0)
-    qx, qy = dx - t * ex, dy - t * ey
-    nearest = (qx.square() + qy.square()).argmin(dim=-1, keepdim=True)
-    g_d2 = torch.zeros_like(qx).scatter_(-1, nearest, torch.where(inside, -grad_dists, grad_dists)[:, None])
-    g_qx, g_qy = 2 * qx * g_d2, 2 * qy * g_d2
-    g_dx = g_qx - g_c * ey
-    g_dy = g_qy + g_c * ex
-    g_ex = g_c * dy - t * g_qx
-    g_ey = -g_c * dx - t * g_qy
-    return torch.stack([-g_dx, -g_dy, g_ex, g_ey, torch.zeros_like(g_dx), g_area, g_zv])
+        if grad_z is None:
+            g_wc, g_zv = grad_bary, torch.zeros_like(wc)
+        else:
+            g_wc, g_zv = grad_z * zv, grad_z * wc
+            if grad_bary is not None:
+                g_wc = g_wc + grad_bary
+    g_clip = (g_wc - (g_wc * wc).sum(0)) / cw_sum * (ws > 0)
+    g_ws = torch.where(inside, g_wc, g_clip)  # gradient of c * inv_area2
+    g_c = g_ws * inv_area2
+    g_area = (g_ws * c).sum(0, keepdim=True)
+    # c = ex dy - ey dx with dx = x - sx, dy = y - sy.
+    return torch.cat([g_c * ey, -g_c * ex, g_c * dy, -g_c * dx, g_area, g_zv])
+
+
+def _add_distance_grad(g: Tensor, nearest: Tensor, t: Tensor, qx: Tensor, qy: Tensor, inside: Tensor,
+                       grad_dists: Tensor) -> None:
+    """Add the gradient of the signed squared distance (only the nearest
+    edge slot carries it) to rows 0-11 of `g` (>= 12, C), in place."""
+    g_d2 = 2.0 * torch.where(inside, -grad_dists, grad_dists)
+    g_qx, g_qy = qx * g_d2, qy * g_d2  # q = d - t e, d = pixel - start
+    near = nearest[None]
+    g[0:3].scatter_add_(0, near, -g_qx[None])
+    g[3:6].scatter_add_(0, near, -g_qy[None])
+    g[6:9].scatter_add_(0, near, (-t * g_qx)[None])
+    g[9:12].scatter_add_(0, near, (-t * g_qy)[None])
 
 
 class _PairEvaluation(torch.autograd.Function):
-    """`_evaluate_pairs` for the selected pairs with a hand-written backward
-    (`_evaluate_pairs_backward`), evaluated `chunk` pairs at a time: no
-    autograd graph of ~40 tensors per pair is kept."""
+    """Evaluate the selected (pixel, face) pairs `chunk` at a time, straight
+    into the dense (I * H * W * K) zbuf, barycentrics and dists (-1 at empty
+    slots), with a hand-written backward: it keeps no autograd graph of ~40
+    tensors per pair, only the nearest edge of each pair, and skips the
+    outputs that get no gradient."""
 
     @staticmethod
-    def forward(ctx, records, fq, x, y, inside, perspective, chunk):
-        ctx.save_for_backward(records, fq, x, y, inside)
-        ctx.perspective, ctx.chunk = perspective, chunk
-        return _evaluate_pairs(records.index_select(1, fq), x, y, inside, perspective)
+    def forward(ctx, records, inv_len2, q, fq, x, y, inside, geometry):
+        ctx.set_materialize_grads(False)
+        zbuf, bary, dists, saved = _evaluate_dense(records, inv_len2, q, fq, x, y, inside, geometry, keep=True)
+        ctx.save_for_backward(records, q, fq, x, y, inside, *saved)
+        ctx.geometry = geometry
+        return zbuf, bary, dists
 
     @staticmethod
-    def backward(ctx, grad_z, grad_bary, grad_dists):
-        records, fq, x, y, inside = ctx.saved_tensors
+    def backward(ctx, grad_zbuf, grad_bary, grad_dists):
+        records, q, fq, x, y, inside, nearest, t_n, qx_n, qy_n = ctx.saved_tensors
+        total, perspective, chunk = ctx.geometry
         grad_records = torch.zeros_like(records)
-        for s in range(0, fq.numel(), ctx.chunk):
-            sl = slice(s, s + ctx.chunk)
-            g = _evaluate_pairs_backward(records.index_select(1, fq[sl]), x[sl], y[sl], inside[sl],
-                                         ctx.perspective, grad_z[sl], grad_bary[sl], grad_dists[sl])
-            grad_records.index_add_(1, fq[sl], g)
-        return grad_records, None, None, None, None, None, None
+        depth_part = grad_zbuf is not None or grad_bary is not None
+        if not depth_part and grad_dists is None:
+            return (grad_records,) + (None,) * 7
+        for s in range(0, q.numel(), chunk):
+            sl = slice(s, s + chunk)
+            qc, fc, ins = q[sl], fq[sl], inside[sl]
+            if depth_part:
+                gz = None if grad_zbuf is None else grad_zbuf.index_select(0, qc)
+                gb = None if grad_bary is None else grad_bary.index_select(0, qc).t().contiguous()
+                g = _backward_chunk(records.index_select(1, fc), x[sl], y[sl], ins, perspective, gz, gb)
+            else:
+                g = records.new_zeros((12, qc.numel()))
+            if grad_dists is not None:
+                _add_distance_grad(g, nearest[sl].long(), t_n[sl], qx_n[sl], qy_n[sl], ins,
+                                   grad_dists.index_select(0, qc))
+            grad_records[: g.shape[0]].index_add_(1, fc, g)
+        return (grad_records,) + (None,) * 7
 
 
-_RECOMPUTE_CHUNK = 1 << 18
-"""Pairs evaluated at once by the backward pass of `_PairEvaluation`."""
+def _evaluate_dense(records: Tensor, inv_len2: Tensor, q: Tensor, fq: Tensor, x: Tensor, y: Tensor,
+                    inside: Tensor, geometry, keep: bool = False):
+    """Dense zbuf (total,), barycentrics (total, 3) and dists (total,) of the
+    pairs (slots q, setup faces fq, pixel centres x, y), -1 elsewhere; with
+    `keep` also the per-pair nearest-edge data for the backward pass."""
+    total, perspective, chunk = geometry
+    records = records.detach()
+    zbuf = records.new_full((total,), -1.0)
+    bary = records.new_full((total, 3), -1.0)
+    dists = records.new_full((total,), -1.0)
+    n = q.numel()
+    if keep:
+        saved = (torch.empty(n, dtype=torch.uint8, device=q.device), records.new_empty(n),
+                 records.new_empty(n), records.new_empty(n))
+    for s in range(0, n, chunk):
+        sl = slice(s, s + chunk)
+        qc, fc = q[sl], fq[sl]
+        z, b, d, near = _evaluate_chunk(records.index_select(1, fc), inv_len2.index_select(1, fc), x[sl], y[sl],
+                                        inside[sl], perspective)
+        zbuf.index_copy_(0, qc, z)
+        bary.index_copy_(0, qc, b.t())
+        dists.index_copy_(0, qc, d)
+        if keep:
+            for out, val in zip(saved, near):
+                out[sl] = val
+    return (zbuf, bary, dists, saved) if keep else (zbuf, bary, dists)
+
+
+_EVAL_CHUNK = 1 << 17
+"""Pairs evaluated at once (forward and backward): small enough for the
+intermediates to stay in cache."""
 
 
 def evaluate_fragments(setup: FaceSetup, selection: Selection, blur_sigma: float) -> Fragments:
@@ -542,38 +665,31 @@ def evaluate_fragments(setup: FaceSetup, selection: Selection, blur_sigma: float
     b, n = setup.batch, setup.views
     h, w = setup.image_size
     k = selection.face.shape[-1]
-    f_count = setup.num_faces
     flat = selection.face.reshape(-1)
-    q = (flat >= 0).nonzero().squeeze(1)  # (Q,) into I * H * W * K
-    pixel = q // k
-    fq = (pixel // (h * w)) * f_count + flat[q]  # into the I * F setup faces
+    # (image, row, column, slot) of the filled slots, in slot order.
+    img, row, col, slot = (selection.face.reshape(b * n, h, w, k) >= 0).nonzero().unbind(1)
+    q = ((img * h + row) * w + col) * k + slot  # (Q,) into I * H * W * K
+    fq = img * setup.num_faces + flat.index_select(0, q)  # into the I * F setup faces
     dtype = setup.face_xy.dtype
-    x = ((pixel % w).to(dtype) + 0.5)[:, None]
-    y = (((pixel // w) % h).to(dtype) + 0.5)[:, None]
-    inside = selection.inside.reshape(-1)[q]
-    records = _face_records(setup)
-    if records.requires_grad:
-        z, bary, dists = _PairEvaluation.apply(records, fq, x, y, inside, setup.is_perspective, _RECOMPUTE_CHUNK)
+    x, y = col.to(dtype) + 0.5, row.to(dtype) + 0.5
+    inside = selection.inside.reshape(-1).index_select(0, q)
+    records, inv_len2 = _face_records(setup)
+    geometry = (b * n * h * w * k, setup.is_perspective, _EVAL_CHUNK)
+    if records.requires_grad and torch.is_grad_enabled():
+        zbuf, bary, dists = _PairEvaluation.apply(records, inv_len2, q, fq, x, y, inside, geometry)
     else:
-        z, bary, dists = _evaluate_pairs(records.index_select(1, fq), x, y, inside, setup.is_perspective)
+        zbuf, bary, dists = _evaluate_dense(records, inv_len2, q, fq, x, y, inside, geometry)
 
-    total = b * n * h * w * k
     shape = (b, n, h, w, k)
     return Fragments(
         pix_to_face=selection.face.reshape(shape),
-        zbuf=_scatter(total, q, z).reshape(shape),
-        bary_coords=_scatter(total, q, bary).reshape(*shape, 3),
-        dists=_scatter(total, q, dists).reshape(shape),
+        zbuf=zbuf.reshape(shape),
+        bary_coords=bary.reshape(*shape, 3),
+        dists=dists.reshape(shape),
         inside=selection.inside.reshape(shape),
         blur_sigma=float(blur_sigma),
         is_perspective=setup.is_perspective,
     )
-
-
-def _scatter(total: int, index: Tensor, values: Tensor) -> Tensor:
-    """Dense (total, *values.shape[1:]) filled with -1, `values` at `index`."""
-    base = torch.full((total, *values.shape[1:]), -1.0, dtype=values.dtype, device=values.device)
-    return base.index_put_((index,), values)
 
 
 # -- the module ---------------------------------------------------------------

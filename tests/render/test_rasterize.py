@@ -332,31 +332,106 @@ def test_cuda_matches_cpu(hand_trimesh):
     assert torch.allclose(hard_gpu.zbuf.cpu(), hard_cpu.zbuf, atol=1e-5)
 
 
+def _reference_pairs(face_xy, face_z, valid, fq, x, y, inside, perspective):
+    """The pair evaluation written plainly (autograd through every step):
+    depth (Q,), barycentrics (Q, 3), signed squared distance (Q,)."""
+    fx, fy = face_xy[..., 0].reshape(-1, 3)[fq], face_xy[..., 1].reshape(-1, 3)[fq]  # (Q, 3)
+    z = face_z.reshape(-1, 3)[fq]
+    ok = valid.reshape(-1)[fq][:, None]
+    ex, ey = fx.roll(-1, -1) - fx, fy.roll(-1, -1) - fy
+    area2 = torch.where(ok, ex[:, :1] * -ey[:, 2:] - ey[:, :1] * -ex[:, 2:], 1.0)
+    x, y = x[:, None], y[:, None]
+    dx, dy = x - fx, y - fy
+    w = ((ex * dy - ey * dx) / area2).roll(2, -1)  # barycentric of vertex i + 2 from edge i
+    t = ((dx * ex + dy * ey) / (ex**2 + ey**2)).clamp(0.0, 1.0)
+    d2 = ((dx - t * ex) ** 2 + (dy - t * ey) ** 2).amin(-1)
+    clipped = w.clamp_min(0.0)
+    w = torch.where(inside[:, None], w, clipped / clipped.sum(-1, keepdim=True).clamp_min(1e-12))
+    if perspective:
+        u = w / z
+        return 1 / u.sum(-1), u / u.sum(-1, keepdim=True), torch.where(inside, -d2, d2)
+    return (w * z).sum(-1), w, torch.where(inside, -d2, d2)
+
+
+@pytest.mark.parametrize("settings", [RasterSettings(faces_per_pixel=4, blur_sigma=0.5),
+                                      RasterSettings(faces_per_pixel=2, blur_sigma=2.0, max_pairs_per_chunk=5000),
+                                      HARD])
+@pytest.mark.parametrize("outputs", ["all", "dists", "zbuf", "bary"])
+def test_fragments_and_gradients_match_plain_autograd(hand_trimesh, settings, outputs, monkeypatch):
+    """The pair evaluation is chunked and its backward written by hand (only
+    the nearest edge of each pair is kept; outputs without a gradient are
+    skipped): fragments and vertex gradients equal plain autograd through
+    the textbook formulas, for every subset of differentiated outputs."""
+    from egopressure.render import rasterize
+
+    monkeypatch.setattr(rasterize, "_EVAL_CHUNK", 499)  # several chunks, one of them partial
+    verts, faces = mesh_tensors(hand_trimesh)
+    cams = seven_views((40, 40))
+    verts = verts.clone().requires_grad_()
+    setup = rasterize.setup_faces(verts, faces, cams, settings)
+    with torch.no_grad():
+        sel = rasterize.select_tiled(setup, settings)
+    frags = rasterize.evaluate_fragments(setup, sel, settings.blur_sigma)
+    k = settings.faces_per_pixel
+    flat = sel.face.reshape(-1)
+    q = (flat >= 0).nonzero().squeeze(1)
+    pixel = q // k
+    fq = (pixel // (40 * 40)) * faces.shape[0] + flat[q]
+    x, y = (pixel % 40).double() + 0.5, ((pixel // 40) % 40).double() + 0.5
+    inside = sel.inside.reshape(-1)[q]
+    z, bary, dists = _reference_pairs(setup.face_xy, setup.face_z, setup.valid, fq, x, y, inside, True)
+    assert q.numel() > 2 * 499
+    assert torch.allclose(frags.zbuf.reshape(-1)[q], z, atol=1e-12)
+    assert torch.allclose(frags.bary_coords.reshape(-1, 3)[q], bary, atol=1e-12)
+    assert torch.allclose(frags.dists.reshape(-1)[q], dists, atol=1e-10)
+    empty = flat < 0
+    assert (frags.zbuf.reshape(-1)[empty] == -1).all() and (frags.dists.reshape(-1)[empty] == -1).all()
+    assert (frags.bary_coords.reshape(-1, 3)[empty] == -1).all()
+
+    g = torch.Generator().manual_seed(1)
+    wz, wd = torch.randn(q.shape, generator=g, dtype=z.dtype), torch.randn(q.shape, generator=g, dtype=z.dtype)
+    wb = torch.randn(bary.shape, generator=g, dtype=z.dtype)
+    use = {"all": (1, 1, 1), "dists": (0, 0, 1), "zbuf": (1, 0, 0), "bary": (0, 1, 0)}[outputs]
+    terms = [(frags.zbuf.reshape(-1)[q] * wz).sum(), (frags.bary_coords.reshape(-1, 3)[q] * wb).sum(),
+             (frags.dists.reshape(-1)[q] * wd).sum()]
+    ref_terms = [(z * wz).sum(), (bary * wb).sum(), (dists * wd).sum()]
+    got = torch.autograd.grad(sum(t for t, u in zip(terms, use) if u), verts, retain_graph=True)[0]
+    expect = torch.autograd.grad(sum(t for t, u in zip(ref_terms, use) if u), verts)[0]
+    assert got.abs().max() > 0
+    assert torch.allclose(got, expect, atol=1e-9 * expect.abs().max())
+
+
 @pytest.mark.parametrize("perspective", [True, False])
 def test_hand_written_pair_backward_matches_autograd(perspective):
     """The rasterizer's backward is written by hand: it must equal autograd
-    through the forward formulas, w.r.t. the vertices (inside and outside
-    pixels, clipped barycentrics, segment ends)."""
-    from egopressure.render.rasterize import _evaluate_pairs, _evaluate_pairs_backward
+    through the forward formulas (`_evaluate_chunk`), w.r.t. the vertices
+    (inside and outside pixels, clipped barycentrics, segment ends), also
+    for the pad camera's linear depth."""
+    from egopressure.render.rasterize import _evaluate_chunk, _PairEvaluation
 
     g = torch.Generator().manual_seed(0)
-    q = 3000
-    verts = (torch.rand(q, 3, 2, generator=g, dtype=torch.float64) * 10).requires_grad_()
-    depth = (torch.rand(q, 3, generator=g, dtype=torch.float64) + 0.5).requires_grad_()
+    n_faces, q = 400, 3000
+    verts = (torch.rand(n_faces, 3, 2, generator=g, dtype=torch.float64) * 10).requires_grad_()
+    depth = (torch.rand(n_faces, 3, generator=g, dtype=torch.float64) + 0.5).requires_grad_()
     fx, fy = verts[..., 0], verts[..., 1]
-    ex, ey = fx.roll(-1, -1) - fx, fy.roll(-1, -1) - fy
-    area2 = ex[:, :1] * -ey[:, 2:] - ey[:, :1] * -ex[:, 2:]
-    rec = torch.stack([fx, fy, ex, ey, 1 / (ex**2 + ey**2), (1 / area2).expand_as(ex),
-                       1 / depth if perspective else depth])
-    x, y = (torch.rand(2, q, 1, generator=g, dtype=torch.float64) * 12 - 1).unbind(0)
+    ex0, ey0 = fx.roll(-1, -1) - fx, fy.roll(-1, -1) - fy
+    area2 = ex0[:, :1] * -ey0[:, 2:] - ey0[:, :1] * -ex0[:, 2:]
+    ex, ey = ex0.roll(-1, -1), ey0.roll(-1, -1)
+    rec = torch.cat([fx.roll(-1, -1), fy.roll(-1, -1), ex, ey, 1 / area2, 1 / depth if perspective else depth],
+                    -1).t().contiguous()
+    inv_len2 = (1 / (ex**2 + ey**2)).detach().t().contiguous()
+    fq = torch.randint(0, n_faces, (q,), generator=g)
+    x, y = (torch.rand(2, q, generator=g, dtype=torch.float64) * 12 - 1).unbind(0)
     with torch.no_grad():
-        inside = (((ex * (y - fy) - ey * (x - fx)) / area2) >= 0).all(-1)
+        r = rec[:, fq]
+        inside = (((r[6:9] * (y - r[3:6]) - r[9:12] * (x - r[0:3])) * r[12]) >= 0).all(0)
+    slots = torch.randperm(2 * q, generator=g)[:q]
     grads = (torch.randn(q, generator=g, dtype=torch.float64), torch.randn(q, 3, generator=g, dtype=torch.float64),
              torch.randn(q, generator=g, dtype=torch.float64))
-    expect = torch.autograd.grad(_evaluate_pairs(rec, x, y, inside, perspective), (verts, depth), grads,
-                                 retain_graph=True)
-    by_hand = _evaluate_pairs_backward(rec.detach(), x, y, inside, perspective, *grads)
-    got = torch.autograd.grad(rec, (verts, depth), by_hand)
+    z, bary, dists, _ = _evaluate_chunk(rec[:, fq], inv_len2[:, fq], x, y, inside, perspective)
+    expect = torch.autograd.grad((z, bary.t(), dists), (verts, depth), grads, retain_graph=True)
+    dense = _PairEvaluation.apply(rec, inv_len2, slots, fq, x, y, inside, (2 * q, perspective, 700))
+    got = torch.autograd.grad([d[slots] for d in dense], (verts, depth), grads)
     assert 0.02 < inside.double().mean() < 0.5
     for a, b in zip(got, expect):
         assert torch.allclose(a, b, atol=1e-9)
