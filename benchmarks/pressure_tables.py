@@ -34,6 +34,48 @@ Adam lr 1e-3 (the paper's schedule drops to
 15/6 of 21 scaled to the participants simulated. Metrics: contact IoU,
 volumetric IoU and temporal accuracy in %, MAE in kPa (the paper's Table 1
 prints MAE in Pa). The last line is one JSON object of every figure.
+
+Measured 2026-12-14 (CPU, 1 thread, shared 2-core machine; 36 min):
+
+    .venv/bin/python benchmarks/pressure_tables.py --participants 6 --frames 24 \
+        --pose-views 400 --pose-steps 300 --steps 500 --eval-samples 200
+
+24 sequences (simulator ground truth), train p_001-p_003, val p_004, test
+p_005/p_006; 500 steps of batch 8, 64-px crops, contact class weight 10.
+
+    Train  Eval     Modality          Cont. IoU  Vol. IoU  MAE kPa  Temp. Acc.
+    Ego    Ego      RGB                   19.65     10.30    0.089       51.79
+    Ego    Ego      RGB & pred pose       23.51     10.41    0.099       64.29
+    Ego    Ego      RGB & GT pose         27.76     13.23    0.081       66.07
+    Exo    2,3,4,5  RGB                   23.51     11.29    0.034       55.00
+    Exo    1,6,7    RGB                    0.00      0.00    0.041       43.00
+    Exo    2,3,4,5  RGB & pred pose       17.21      9.89    0.035       54.00
+    Exo    1,6,7    RGB & pred pose        0.00      0.00    0.041       42.50
+    Exo    2,3,4,5  RGB & GT pose         19.78     11.32    0.034       53.50
+    Exo    1,6,7    RGB & GT pose          1.94      0.69    0.042       44.00
+
+    all cameras               Im. Cont.  Im. Vol.  Im. MAE  UV Cont.  UV Vol.  Temp.
+    PressureVisionNet             23.32     13.63    0.055      0.31     0.08  50.00
+    PVN (w. pred pose)            22.22     13.12    0.051      0.55     0.10  50.00
+    PressureFormer                 0.11      0.15    0.113     31.29    22.64  57.00
+    PressureFormer w/o L_c         0.00      0.00    0.037      0.00     0.00  45.00
+
+What it shows. On the ego camera, the 2.5D pose channel helps as in the
+paper: contact IoU 19.7 (RGB) -> 23.5 (predicted pose) -> 27.8 (GT pose),
+temporal accuracy 52 -> 64 -> 66. On the exo cameras the pose channel does
+not help at this scale (23.5 / 17.2 / 19.8). Novel views (1, 6, 7) fail
+completely (<= 2 %): four training views and 500 steps do not generalise,
+a harsher drop than the paper's. In UV space PressureFormer is far ahead of
+the image models baked onto the hand (31.3 % against <= 0.6 % contact IoU),
+the paper's point. But its pressure rendered back to the image is near
+zero, and so are the image models' UV figures. Both go through the
+*predicted* mesh: the regressor here (300 pretraining steps, 15-49 mm
+MPJPE, see `benchmarks/pose_finetune.py`) places it centimetres off, so the
+transfer between image and UV misses the contact. Without L_c,
+PressureFormer learns nothing in 500 steps: L_p alone, through the
+renderer, is too weak a signal here. The paper's models train ~100k steps
+on real data with HaMeR meshes; these numbers show the pipeline end to end,
+not the paper's absolute figures.
 """
 
 from __future__ import annotations
