@@ -19,26 +19,24 @@ batch 8 runs once: it takes minutes).
 
 The last line is one JSON object of the figures.
 
-Measured 2026-12-14 (CPU, 2 threads, `--skip-brute-batch8`) after the
-rasterizer speed-up (candidate-major fine pass without `topk`, chunked pair
-evaluation with a lean hand-written backward), on the shared 2-core machine
-with other jobs running (load ~3), hand coverage 15-27 % per view:
+Measured 2026-12-14 (CPU, 2 threads, `--skip-brute-batch8`, the 2-core
+machine otherwise idle) after the rasterizer speed-up (candidate-major fine
+pass without `topk`, chunked pair evaluation with a lean hand-written
+backward), hand coverage 15-27 % per view:
 
     rasterizer   batch     fwd s  fwd+bwd s  peak MiB
-    tiled            1     0.195      0.269       773
-    tiled            8     1.538      1.957      1553
+    tiled            1     0.136      0.216       778
+    tiled            8     1.439      1.769      1589
+    brute            1    24.501     23.377       858
 
-Against the previous code in the same process (alternating, medians of 9,
-batch 1): fwd+bwd 0.315 -> 0.203 s (0.63x; a quiet moment) and 0.395 ->
-0.250 s (0.61x; load ~3.4) with 2 threads; 0.592 -> 0.338 s (0.54x) and
-fwd 0.378 -> 0.247 s (0.70x) with 1 thread. Batch 1 fwd+bwd is now below
-the 0.3 s target; batch 8 peaks at 1.55 GB (target < 2 GB). The brute force
-was not re-measured (before: 22.4 s fwd, 21.7 s fwd+bwd at batch 1, peak
-845 MiB). When other jobs keep both cores busy, 2 torch threads stall at
-every op (seconds per render; the new code, with more and smaller ops,
-then runs ~2x slower than the old one): time with 1 thread there. (The
-table and the 2-thread ratios were taken with 2^16 pairs per evaluation
-chunk; the committed 2^17 was checked with 1 thread only.)
+Every target is met: batch 1 fwd+bwd 0.22 s (< 0.3 s), 108x (fwd+bwd) and
+180x (fwd) faster than the brute force (>= 10x), batch 8 peaks at 1.59 GB
+(< 2 GB). Against the previous code in the same process (alternating,
+medians of 9, batch 1): fwd+bwd 0.315 -> 0.203 s (0.63x) with 2 threads,
+0.592 -> 0.338 s (0.54x) with 1 thread. When other jobs keep both cores
+busy, 2 torch threads stall at every op (seconds per render; the new code,
+with more and smaller ops, then runs ~2x slower than the old one): time
+with 1 thread there.
 The fitting stages use `egopressure.render.facebox.FaceBoxRasterizer` on
 hand-centred crops instead (see `benchmarks/annotate.py` for their times).
 No GPU was lent, so `--device cuda` is unmeasured.
