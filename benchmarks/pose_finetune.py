@@ -54,7 +54,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "egopressure-pressure-tables"))
     ap.add_argument("--workspace", default=None)
-    ap.add_argument("--participants", type=int, default=4)
+    ap.add_argument("--participants", type=int, default=6, help="as benchmarks/pressure_tables.py (same cache)")
     ap.add_argument("--gestures", default="index_press_high,press_palm_low")
     ap.add_argument("--frames", type=int, default=32)
     ap.add_argument("--seed", type=int, default=0)
@@ -84,12 +84,9 @@ def main() -> None:
     if args.workspace:
         ws = Workspace(args.workspace)
     else:
-        from egopressure.learn.gt_store import simulate_annotated_workspace
-        from egopressure.synth.config import sim_preset
+        from egopressure.learn.gt_store import benchmark_sim_config, simulate_annotated_workspace
 
-        sim = sim_preset("tiny", participants=args.participants, hands=("right", "left"),
-                         gestures=tuple(args.gestures.split(",")), frames_per_sequence=args.frames,
-                         calibration=False, repetitions=1, seed=args.seed, workers=2)
+        sim = benchmark_sim_config(args.participants, tuple(args.gestures.split(",")), args.frames, args.seed)
         ws, _ = simulate_annotated_workspace(work, sim, log)
     seqs = annotated_sequences(ws)
     import h5py

@@ -147,12 +147,9 @@ def main() -> None:
     if args.workspace:
         ws = Workspace(args.workspace)
     else:
-        from egopressure.learn.gt_store import simulate_annotated_workspace
-        from egopressure.synth.config import sim_preset
+        from egopressure.learn.gt_store import benchmark_sim_config, simulate_annotated_workspace
 
-        sim = sim_preset("tiny", participants=args.participants, hands=("right", "left"),
-                         gestures=tuple(args.gestures.split(",")), frames_per_sequence=args.frames,
-                         calibration=False, repetitions=1, seed=args.seed, workers=2)
+        sim = benchmark_sim_config(args.participants, tuple(args.gestures.split(",")), args.frames, args.seed)
         ws, _ = simulate_annotated_workspace(work, sim, log)
     seqs = annotated_sequences(ws)
     timings["data_s"] = time.perf_counter() - t0

@@ -225,5 +225,15 @@ def simulate_annotated_workspace(workdir: str | os.PathLike, sim_cfg, progress: 
     return ws, session
 
 
-__all__ = ["GT_ANNOTATION_SOURCE", "GT_SHAPE_STAGE", "build_groundtruth_workspace", "groundtruth_annotation",
+def benchmark_sim_config(participants: int, gestures: tuple[str, ...], frames: int, seed: int = 0, workers: int = 2):
+    """The simulated dataset of the learning benchmarks: `participants` x both
+    hands x `gestures`, `frames` trigger pulses each, no calibration sequence
+    (the simulator's "tiny" rig preset)."""
+    from egopressure.synth.config import sim_preset
+
+    return sim_preset("tiny", participants=participants, hands=("right", "left"), gestures=tuple(gestures),
+                      frames_per_sequence=frames, calibration=False, repetitions=1, seed=seed, workers=workers)
+
+
+__all__ = ["GT_ANNOTATION_SOURCE", "GT_SHAPE_STAGE", "benchmark_sim_config", "build_groundtruth_workspace", "groundtruth_annotation",
            "groundtruth_ref", "publish_groundtruth_annotation", "simulate_annotated_workspace", "visible_vertices"]
