@@ -68,7 +68,7 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    from egopressure.io.store import Workspace
+    from egopressure.learn.gt_store import benchmark_workspace
     from egopressure.learn.datasets import annotated_sequences, participant_split
     from egopressure.learn.pose import RegressorSettings, annotated_pose_views, evaluate_pose_regressor, \
         finetune_pose_regressor, load_regressor, pretrain_pose_regressor
@@ -81,13 +81,8 @@ def main() -> None:
     log = Log()
     t_all = time.perf_counter()
     work = Path(args.work)
-    if args.workspace:
-        ws = Workspace(args.workspace)
-    else:
-        from egopressure.learn.gt_store import benchmark_sim_config, simulate_annotated_workspace
-
-        sim = benchmark_sim_config(args.participants, tuple(args.gestures.split(",")), args.frames, args.seed)
-        ws, _ = simulate_annotated_workspace(work, sim, log)
+    ws = benchmark_workspace(work, args.workspace, args.participants, tuple(args.gestures.split(",")), args.frames,
+                             args.seed, log)
     seqs = annotated_sequences(ws)
     import h5py
 

@@ -122,12 +122,12 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    from egopressure.io.store import Workspace
+    from egopressure.learn.gt_store import benchmark_workspace
     from egopressure.learn.datasets import DatasetConfig, SplitConfig, annotated_sequences, build_datasets
     from egopressure.learn.experiment import EvalConfig, ExperimentConfig, ModelSpec, evaluate_experiment, \
         load_experiment_checkpoint, run_training
     from egopressure.learn.models.keypoint_map import KeypointDepthMapConfig
-    from egopressure.learn.pose import InitNetPosePredictor, RegressorSettings, predictor_from, \
+    from egopressure.learn.pose import RegressorSettings, predictor_from, \
         pretrain_pose_regressor, run_pose_prediction
     from egopressure.learn.train import TrainConfig
     from egopressure.progress import Progress
@@ -144,13 +144,8 @@ def main() -> None:
 
     # 1. data
     t0 = time.perf_counter()
-    if args.workspace:
-        ws = Workspace(args.workspace)
-    else:
-        from egopressure.learn.gt_store import benchmark_sim_config, simulate_annotated_workspace
-
-        sim = benchmark_sim_config(args.participants, tuple(args.gestures.split(",")), args.frames, args.seed)
-        ws, _ = simulate_annotated_workspace(work, sim, log)
+    ws = benchmark_workspace(work, args.workspace, args.participants, tuple(args.gestures.split(",")), args.frames,
+                             args.seed, log)
     seqs = annotated_sequences(ws)
     timings["data_s"] = time.perf_counter() - t0
     print(f"data: {len(seqs)} annotated sequences in {ws.root} ({timings['data_s']:.0f} s)", flush=True)

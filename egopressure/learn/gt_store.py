@@ -235,5 +235,17 @@ def benchmark_sim_config(participants: int, gestures: tuple[str, ...], frames: i
                       frames_per_sequence=frames, calibration=False, repetitions=1, seed=seed, workers=workers)
 
 
-__all__ = ["GT_ANNOTATION_SOURCE", "GT_SHAPE_STAGE", "benchmark_sim_config", "build_groundtruth_workspace", "groundtruth_annotation",
+def benchmark_workspace(workdir: str | os.PathLike, workspace: str | os.PathLike | None, participants: int,
+                        gestures: tuple[str, ...], frames: int, seed: int = 0,
+                        progress: Progress = NULL_PROGRESS) -> Workspace:
+    """The learning benchmarks' data: `workspace` if given (any annotated
+    workspace), else the `benchmark_sim_config` dataset simulated (once) under
+    `workdir` with its ground-truth annotation."""
+    if workspace:
+        return Workspace(workspace)
+    sim = benchmark_sim_config(participants, tuple(gestures), frames, seed)
+    return simulate_annotated_workspace(workdir, sim, progress)[0]
+
+
+__all__ = ["GT_ANNOTATION_SOURCE", "GT_SHAPE_STAGE", "benchmark_sim_config", "benchmark_workspace", "build_groundtruth_workspace", "groundtruth_annotation",
            "groundtruth_ref", "publish_groundtruth_annotation", "simulate_annotated_workspace", "visible_vertices"]

@@ -70,3 +70,11 @@ def bumpy_sphere(seed=0, subdivisions=2):
     rng = np.random.default_rng(seed)
     m.vertices = m.vertices * (1 + 0.15 * rng.uniform(-1, 1, size=(len(m.vertices), 1))) + [0, 0.01, -0.05]
     return m
+
+
+def two_frame_sphere_scene(views, image_size=(40, 40)):
+    """The rasterizer oracle tests' scene: the bumpy sphere in two frames (the
+    second moved 2 cm along every axis), seen by the `seven_views` subset
+    `views`. Returns (verts (2, V, 3), faces (F, 3), cameras)."""
+    verts, faces = mesh_tensors(bumpy_sphere())
+    return torch.cat([verts, verts + 0.02]), faces, seven_views(image_size)[list(views)]

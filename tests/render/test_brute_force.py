@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from render_helpers import bumpy_sphere, mesh_tensors, seven_views
+from render_helpers import bumpy_sphere, mesh_tensors, two_frame_sphere_scene
 
 from egopressure.render import BruteForceMeshRasterizer, MeshRasterizer, OrthographicPadCamera, RasterSettings
 
@@ -21,9 +21,7 @@ from egopressure.render import BruteForceMeshRasterizer, MeshRasterizer, Orthogr
     ],
 )
 def test_tiles_match_brute_force(settings):
-    verts, faces = mesh_tensors(bumpy_sphere())
-    verts = torch.cat([verts, verts + 0.02])  # two frames
-    cams = seven_views((40, 40))[[0, 2, 6]]
+    verts, faces, cams = two_frame_sphere_scene((0, 2, 6))
     ours = MeshRasterizer(settings)(verts, faces, cams)
     ref = BruteForceMeshRasterizer(settings)(verts, faces, cams)
     assert ours.pix_to_face.shape == (2, 3, 40, 40, settings.faces_per_pixel)

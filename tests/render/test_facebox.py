@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from render_helpers import bumpy_sphere, mesh_tensors, seven_views
+from render_helpers import two_frame_sphere_scene
 
 from egopressure.render import BruteForceMeshRasterizer, RasterSettings
 from egopressure.render.facebox import FaceBoxRasterizer
@@ -22,9 +22,7 @@ from egopressure.render.facebox import FaceBoxRasterizer
     ],
 )
 def test_face_boxes_match_brute_force(settings):
-    verts, faces = mesh_tensors(bumpy_sphere())
-    verts = torch.cat([verts, verts + 0.02])  # two frames
-    cams = seven_views((40, 40))[[0, 3, 5]]
+    verts, faces, cams = two_frame_sphere_scene((0, 3, 5))
     ours = FaceBoxRasterizer(settings)(verts, faces, cams)
     ref = BruteForceMeshRasterizer(settings)(verts, faces, cams)
     drawn = (ref.pix_to_face >= 0).any(-1)
