@@ -22,32 +22,41 @@ Prints a table; the last line is one JSON object (units in the key names).
 fields (e.g. `--set depth_refine=false --set mask_depth_support=false` is
 the stage before the depth refinement).
 
-Measured (built-in models, 2-core shared CPU, 4 sequences x 16 frames, 394
-view-frames; the two runs back to back, same machine):
+Measured 2026-12-14 (built-in models, 2-core CPU, 4 sequences x 16 frames,
+394 view-frames; each run alone on the machine unless noted):
 
-    .venv/bin/python benchmarks/init.py --session S --store A \
-        --set depth_refine=false --set mask_depth_support=false     # before
-    .venv/bin/python benchmarks/init.py --session S --store B       # after (defaults)
+    .venv/bin/python benchmarks/init.py --store A --set mask_refine='"none"' \
+        --set depth_neutral_start=false --set depth_all_views=false      # before
+    .venv/bin/python benchmarks/init.py --store B                        # after (defaults)
 
     metric                                   before     after    target
-    mask IoU, median                          0.929     0.931    >= 0.95
-    mask IoU, 10th percentile                 0.738     0.843
-    root (wrist) error, mm median              51.7       4.0    < 10
-    initial fingertip error, mm median         61.8      27.9    <= 15
-    initial keypoint error (21), mm median     31.4       8.1
-    stage, s per frame (loaded machine)        0.90      3.06
-    stage, s per frame (quieter machine)       0.74      1.10
+    mask IoU, median                          0.930     0.955    >= 0.95
+    mask IoU, 10th percentile                 0.836     0.918
+    root (wrist) error, mm median              3.7       4.2     < 10
+    initial fingertip error, mm median        27.2      11.3     <= 15
+    initial keypoint error (21), mm median     8.7       5.2
+    stage, s per timeline frame               1.46*     3.65
+    (*: that run shared the machine with a demo run)
 
-Per sequence (after): IoU 0.901 / 0.898 / 0.967 / 0.966, root 3.7 / 5.7 /
-3.8 / 3.0 mm. The timings move by 3x with the other users' load (compare
-the per-crop model times of the same run); the depth fit (ICP over the
-orientation candidates, then the articulated fit) is most of the stage's
-time after the change. `--set depth_articulated_starts=2` on two sequences:
-fingertips 26.0 -> 24.5 mm at about twice the fit's time. What is left:
-the fingertips (a finger of the init hand fitted onto its neighbour's depth
-is a local minimum of the articulated fit; with the ground-truth
-articulation the tips would be ~9 mm) and the IoU of the light-wood pad
-sequences (p_001: the segmenter's spill that is not on the pad plane).
+What each change did (same session, same models):
+
+- `mask_refine` (GrabCut seeded by the mask and the depth support): mask IoU
+  0.930 -> 0.955; the light-wood sequences 0.90 -> 0.943 / 0.958, the green
+  ones 0.967 -> 0.956 / 0.959 (GrabCut's boundary is a pixel coarser there).
+  Fingertips 27.2 -> 25.8 mm, stage 1.50 s per frame.
+- `depth_neutral_start` on top: fingertips 25.8 -> 17.8 mm (the regressor's
+  articulations put fingers on their neighbours' depth).
+- `depth_all_views` on top (depth and silhouettes of every view with a kept
+  mask, ~6 instead of the triangulation's 3): 17.8 -> 11.3 mm (without the
+  neutral start: 16.4 mm at 2.40 s per frame).
+- Not kept: `depth_articulated_starts=2` with the neutral start, 20.8 mm;
+  `depth_articulated_rounds=6`, 16.9 mm (both before `depth_all_views`): the
+  fit's cost does not rank the starts by their fingertip error well enough
+  for more starts to pay.
+
+Per sequence (after): IoU 0.958 / 0.943 / 0.959 / 0.956, fingertips 18.7 /
+11.9 / 12.8 / 7.8 mm. The regressor's own keypoints stay poor (triangulated
+keypoint error 38 mm): the depth and the masks carry the fingertips.
 """
 
 from __future__ import annotations
@@ -167,7 +176,9 @@ def evaluate(session: Path, store_root: Path, cfg, sequences: list[str] | None =
         kp_err += (1000 * np.linalg.norm(kp_init[ok2] - kp_gt[ok2], axis=-1)).ravel().tolist()
         fin = np.all(np.isfinite(kp_tri), -1)
         tri_kp_err += (1000 * np.linalg.norm(kp_tri[fin] - kp_gt[fin], axis=-1)).tolist()
+        seq_tips = 1000 * np.linalg.norm(kp_init[ok2][:, TIPS] - kp_gt[ok2][:, TIPS], axis=-1)
         per_seq[seq] = {"mask_iou_median": float(np.median(seq_iou)) if seq_iou else float("nan"),
+                        "fingertip_err_mm_median": float(np.median(seq_tips)) if seq_tips.size else float("nan"),
                         "root_err_mm_median": float(np.median(1000 * np.linalg.norm(root[ok] - kp_gt[ok, 0], axis=-1)))
                         if ok.any() else float("nan"),
                         "s": time.perf_counter() - t0}
@@ -217,7 +228,8 @@ def main() -> None:
     for name, val in rows:
         print(f"  {name:<55s} {val:10.3f}")
     for seq, d in r["per_sequence"].items():
-        print(f"  {seq:<40s} IoU {d['mask_iou_median']:.3f}  root {d['root_err_mm_median']:.1f} mm")
+        print(f"  {seq:<40s} IoU {d['mask_iou_median']:.3f}  root {d['root_err_mm_median']:.1f} mm  "
+              f"fingertips {d['fingertip_err_mm_median']:.1f} mm")
     out = {k: v for k, v in r.items() if k != "per_sequence"}
     out["backend"] = args.backend
     print(json.dumps(out, sort_keys=True))

@@ -72,8 +72,12 @@ init:
   pca_components: 25
   mask_depth_support: true
   mask_support_grow_px: 2
+  mask_refine: grabcut
+  mask_refine_sure_erode_px: 3
+  mask_refine_iterations: 2
   depth_refine: true
   depth_orientation_candidates: true
+  depth_all_views: true
   depth_erode_px: 2
   depth_points_per_view: 300
   depth_iterations: 5
@@ -81,6 +85,7 @@ init:
   depth_min_points: 60
   depth_articulated: true
   depth_articulated_starts: 1
+  depth_neutral_start: true
   depth_articulated_rounds: 4
   depth_articulated_iterations: 20
   depth_silhouette_weight: 1.0

@@ -112,11 +112,15 @@ def keying_mask(bgr: np.ndarray, depth_mm: np.ndarray, calib: CameraCalibration,
 
     `bgr` (H, W, 3) uint8, `depth_mm` (Hd, Wd) uint16 in the depth sensor's
     frame (`SequenceFrames.depth`)."""
-    support = depth_support(depth_mm, calib, params)
+    return depth_support(depth_mm, calib, params) & keying_colour(bgr, params)
+
+
+def keying_colour(bgr: np.ndarray, params: KeyingParams = KeyingParams()) -> np.ndarray:
+    """(H, W) bool pixels of `bgr` (H, W, 3) uint8 that are neither surround
+    green (G exceeds max(R, B) by `green_margin`) nor stocking dark (R below
+    `dark_red`): the keying's colour rules."""
     b, g, r = (bgr[..., i].astype(np.int16) for i in range(3))
-    green = (g - np.maximum(r, b)) > params.green_margin
-    dark = r < params.dark_red
-    return support & ~green & ~dark
+    return ((g - np.maximum(r, b)) <= params.green_margin) & (r >= params.dark_red)
 
 
 def keying_and_support(bgr: np.ndarray, depth_mm: np.ndarray, calib: CameraCalibration,
@@ -130,9 +134,7 @@ def keying_and_support(bgr: np.ndarray, depth_mm: np.ndarray, calib: CameraCalib
     fine = depth_support(depth_mm, calib, KeyingParams(**{**params.__dict__, "grow_px": g}))
     k = 2 * (params.grow_px - g) + 1
     coarse = cv2.dilate(fine.astype(np.uint8), np.ones((k, k), np.uint8)) > 0 if k > 1 else fine
-    b, gr, r = (bgr[..., i].astype(np.int16) for i in range(3))
-    colour = ((gr - np.maximum(r, b)) <= params.green_margin) & (r >= params.dark_red)
-    return coarse & colour, fine
+    return coarse & keying_colour(bgr, params), fine
 
 
 def box_of_mask(mask: np.ndarray, min_area_px: int = 1) -> np.ndarray | None:
@@ -199,5 +201,5 @@ class DetectorBoxes:
         return b.astype(np.float32)
 
 
-__all__ = ["DetectorBoxes", "KeyingParams", "box_of_mask", "color_rays", "hand_box_of_keying", "keying_and_support", "keying_mask",
-           "rig_hand_box"]
+__all__ = ["DetectorBoxes", "KeyingParams", "box_of_mask", "color_rays", "hand_box_of_keying", "keying_and_support",
+           "keying_colour", "keying_mask", "rig_hand_box"]

@@ -22,8 +22,10 @@ Per timeline frame and static view (`egopressure.io.frames.SequenceFrames`):
    regressor (harmless for SAM, the built-in model is trained on right-hand
    crops). With `mask_depth_support` (default) the mask keeps only pixels that
    a depth measurement above the pad lands on (the segmenter spills onto the
-   pad). With `refine_box_from_mask` the box is replaced by the mask's box
-   and the regressor runs once more on the tighter crop;
+   pad), and with `mask_refine` it is sharpened by GrabCut on the view's
+   colours (`egopressure.init.mask_refine`). With `refine_box_from_mask`
+   the box is replaced by the mask's box and the regressor runs once more on
+   the tighter crop;
 5. all 21 keypoints are triangulated the same way; a view's confidence is its
    mask score times the agreement of its keypoints with the triangulated ones;
    orientation and articulation come from the most confident used view
@@ -34,14 +36,17 @@ Per timeline frame and static view (`egopressure.io.frames.SequenceFrames`):
    by a least-squares MANO fit to the triangulated keypoints of all views
    (`egopressure.init.keypoint_fit`; the MediaPipe backend always does this);
 7. with `depth_refine` (default) the hand is fitted to the depth of the used
-   views (`egopressure.init.depth_fit`): their depth pixels inside the masks
+   views (with `depth_all_views`, of every view with a kept mask;
+   `egopressure.init.depth_fit`): their depth pixels inside the masks
    form one world point cloud per frame; the hand of step 6 and each used
    view's regressor pose are moved rigidly onto it (ICP about the wrist) and
    the pose that explains the points best is kept (multi-view consistency of
    the orientation); with `depth_articulated` (default) articulation (PCA),
    orientation and translation are then fitted to the points and the masks of
-   every used view. `root` is the fitted wrist: the per-view 2D wrists of a
-   small regressor are centimetres off, the depth is not. Frames with fewer
+   every used view, from the best rigid fit and (`depth_neutral_start`) from
+   the same fit with the neutral articulation, keeping the lower cost.
+   `root` is the fitted wrist: the per-view 2D wrists of a small regressor
+   are centimetres off, the depth is not. Frames with fewer
    than `depth_min_points` points keep steps 3-6.
 
 A view without a hand, or rejected as an outlier, is recorded (NaN box, not
@@ -128,12 +133,24 @@ class InitConfig(ConfigBase):
     support): removes the segmenter's spill onto the pad."""
     mask_support_grow_px: int = Field(2, ge=0, le=3)
     """Growth of that depth support, colour pixels (the sensor is coarser; the box keying grows 3)."""
+    mask_refine: Literal["none", "grabcut"] = "grabcut"
+    """With `mask_depth_support`: sharpen the mask by GrabCut on the view's colours, seeded by the mask and
+    the depth support (`egopressure.init.mask_refine`). Benchmark: mask IoU median 0.919 -> 0.957 on three
+    held-out sequences (light-wood pad 0.90 -> 0.95-0.96, green 0.967 -> 0.960)."""
+    mask_refine_sure_erode_px: int = Field(3, ge=0)
+    """Erosion of the segmenter's mask that GrabCut takes as sure hand, colour pixels."""
+    mask_refine_iterations: int = Field(2, ge=1)
+    """GrabCut iterations."""
     depth_refine: bool = True
     """Refine root, translation and orientation by a rigid fit of the init hand to the used views'
     depth points inside their masks (`egopressure.init.depth_fit`); `root` is then the fitted wrist."""
     depth_orientation_candidates: bool = True
     """Try every used view's regressor pose (besides the keypoint-refined one) in the depth fit and keep
     the one whose fitted surface explains the depth points best (multi-view consistency)."""
+    depth_all_views: bool = True
+    """The depth fit takes the depth points and silhouettes of every view whose mask passed
+    `min_mask_score`, not only the root triangulation's inliers (a view whose regressor keypoints are off
+    still has a good mask and depth)."""
     depth_erode_px: int = Field(2, ge=0)
     """Mask erosion before taking a view's depth pixels (mixed silhouette pixels), colour pixels."""
     depth_points_per_view: int = Field(300, ge=10)
@@ -151,6 +168,10 @@ class InitConfig(ConfigBase):
     """The articulated fit starts from each frame's best this many rigid fits (candidate poses) and keeps
     the one with the lowest final cost (fingers of a wrong candidate are a local minimum). Benchmark: 2
     starts 26.0 -> 24.5 mm fingertips at about twice the fit's time, so 1 by default."""
+    depth_neutral_start: bool = True
+    """The articulated fit also starts from each frame's best rigid fit with the neutral (flat, PCA-mean)
+    articulation, keeping the lower final cost: a regressor's articulation with a finger on its
+    neighbour's depth is a local minimum the fit cannot leave."""
     depth_articulated_rounds: int = Field(4, ge=1)
     """Correspondence updates of the articulated fit."""
     depth_articulated_iterations: int = Field(20, ge=1)
@@ -382,9 +403,10 @@ class Initializer:
 
         from egopressure.hand.lbs import HandLayer
         from egopressure.hand.pca import articulation_to_pca
-        from egopressure.init.boxes import box_of_mask, keying_and_support
+        from egopressure.init.boxes import box_of_mask, keying_and_support, keying_colour
         from egopressure.init.depth_fit import hand_cloud, hand_points_world
         from egopressure.init.keypoint_fit import fit_mano_to_keypoints
+        from egopressure.init.mask_refine import grabcut_refine
         from egopressure.init.triangulation import projection_matrix, triangulate_robust
 
         cfg = self.cfg
@@ -410,6 +432,7 @@ class Initializer:
         view_conf = np.zeros((T, V), np.float32)
         root_res = np.full((T, V), np.nan, np.float32)
         views_used = np.zeros((T, V), bool)
+        depth_views = np.zeros((T, V), bool)
         has_detection = np.zeros((T, V), bool)
         root = np.full((T, 3), np.nan)
         kp3 = np.full((T, 21, 3), np.nan)
@@ -447,6 +470,10 @@ class Initializer:
                 self.segment(imgs[v], views[v], root_uv[v], side)
                 if cfg.mask_depth_support and v in keyed and views[v].mask is not None:
                     views[v].mask = views[v].mask & keyed[v]
+                    if cfg.mask_refine == "grabcut":
+                        views[v].mask = grabcut_refine(imgs[v], views[v].mask, keyed[v],
+                                                       keying_colour(imgs[v], self.keying),
+                                                       cfg.mask_refine_sure_erode_px, cfg.mask_refine_iterations)
                 if cfg.refine_box_from_mask and views[v].mask is not None and views[v].mask.any():
                     b2 = box_of_mask(views[v].mask)
                     if b2 is not None and max(b2[2] - b2[0], b2[3] - b2[1]) >= cfg.min_box_px:
@@ -496,8 +523,10 @@ class Initializer:
             elif len(use) == 1:
                 view_conf[t, use[0]] = float(views[use[0]].mask_score)
             if cfg.depth_refine:
+                dv = [v for v in (views if cfg.depth_all_views else use) if v in depths]
+                depth_views[t, dv] = True
                 pv = {v: hand_points_world(depths[v], cams[v], views[v].mask, cfg.depth_erode_px,
-                                           cfg.keying_min_height_m) for v in use if v in depths}
+                                           cfg.keying_min_height_m) for v in dv}
                 clouds[t] = hand_cloud(pv, {v: cams[v].center for v in pv}, cfg.depth_points_per_view, rng_seed=t)
             if use and self.regressor is not None:
                 chosen[t] = use[int(np.argmax(view_conf[t, use]))]
@@ -529,7 +558,7 @@ class Initializer:
         depth_fitted = np.zeros(T, bool)
         if cfg.depth_refine:
             full_pose, transl, root, depth_fitted = self._depth_refine(
-                layer, betas, full_pose, transl, root, clouds, view_pose, views_used, masks, cams)
+                layer, betas, full_pose, transl, root, clouds, view_pose, views_used, depth_views, masks, cams)
         pose_pca = articulation_to_pca(full_pose[:, 3:], model.hands_components, cfg.pca_components)
         flags = np.where(n_used < 2, FLAG_FEW_VIEWS, 0).astype(np.uint8)
         with torch.no_grad():
@@ -551,6 +580,7 @@ class Initializer:
         put("view_confidence", view_conf)
         put("view_root_residual_px", root_res)
         put("views_used", views_used)
+        put("depth_views", depth_views)
         put("has_detection", has_detection)
         put("chosen_view", chosen)
         put("root", root)
@@ -572,10 +602,13 @@ class Initializer:
         })
         out.summary["models"] = {k: file_digest(p) for k, p in resolved_models(cfg).items()}
 
-    def _depth_refine(self, layer, betas, full_pose, transl, root, clouds, view_pose, views_used, masks, cams):
+    def _depth_refine(self, layer, betas, full_pose, transl, root, clouds, view_pose, views_used, depth_views,
+                      masks, cams):
         """Rigid (optionally articulated) fit of the init hand to each frame's depth cloud
-        (`egopressure.init.depth_fit`); returns full_pose, transl, root (the fitted wrist) and
-        the frames fitted (T,) bool. Frames without enough depth points keep their input."""
+        (`egopressure.init.depth_fit`) and the masks of its `depth_views` (T, V) bool; the regressor
+        poses of `views_used` (T, V) are the orientation candidates. Returns full_pose, transl, root
+        (the fitted wrist) and the frames fitted (T,) bool. Frames without enough depth points keep
+        their input."""
         import torch
 
         from egopressure.init.depth_fit import ViewEvidence, fit_mano_to_clouds, fit_rigid_to_points, \
@@ -618,17 +651,22 @@ class Initializer:
             fitted[t] = True
         if cfg.depth_articulated and fitted.any():
             evidence = [[ViewEvidence.from_mask(masks[t, v] > 0, cams[v].R, cams[v].T, cams[v].color)
-                         for v in np.nonzero(views_used[t])[0]] if fitted[t] else [] for t in range(T)]
+                         for v in np.nonzero(depth_views[t])[0]] if fitted[t] else [] for t in range(T)]
             best_cost = np.full(T, np.inf)
             fp_best, tr_best = full_pose.copy(), transl.copy()
-            for k in range(cfg.depth_articulated_starts):
-                # Start k: each frame's k-th best rigid fit (frames with fewer candidates sit out).
-                use = np.array([fitted[t] and len(starts[t]) > k for t in range(T)])
+            n_starts = cfg.depth_articulated_starts + int(cfg.depth_neutral_start)
+            for k in range(n_starts):
+                # Start k: each frame's k-th best rigid fit (frames with fewer candidates sit out);
+                # the last, with `depth_neutral_start`: the best rigid fit, articulation neutral.
+                neutral = cfg.depth_neutral_start and k == n_starts - 1
+                use = np.array([fitted[t] and len(starts[t]) > (0 if neutral else k) for t in range(T)])
                 if not use.any():
-                    break
+                    continue
                 fp0, tr0 = full_pose.copy(), transl.copy()
                 for t in np.nonzero(use)[0]:
-                    fp0[t], tr0[t] = starts[t][k][1], starts[t][k][2]
+                    fp0[t], tr0[t] = starts[t][0 if neutral else k][1], starts[t][0 if neutral else k][2]
+                    if neutral:
+                        fp0[t, 3:] = layer.model.hands_mean
                 cf = fit_mano_to_clouds(layer, [clouds[t] if use[t] else None for t in range(T)], evidence,
                                         fp0, tr0, betas, layer.model.hands_components,
                                         n_pca=cfg.pca_components, outer=cfg.depth_articulated_rounds,

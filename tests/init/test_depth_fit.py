@@ -280,6 +280,50 @@ def test_depth_options_change_the_stage_key():
     up = [StageRef("s", "ingest", "a" * 32, "x"), StageRef("s", "sync", "b" * 32, "y")]
     keys = {STAGE.key(up, InitConfig(**kw)) for kw in
             ({}, {"depth_refine": False}, {"mask_depth_support": False}, {"depth_articulated": False},
-             {"depth_silhouette_weight": 0.5})}
-    assert len(keys) == 5
+             {"depth_silhouette_weight": 0.5}, {"mask_refine": "none"}, {"mask_refine_sure_erode_px": 2})}
+    assert len(keys) == 7
     assert "egopressure.init.depth_fit" in STAGE.code
+
+
+def test_neutral_start_escapes_a_wrong_articulation(right_hand):
+    """The stage's depth refinement (`Initializer._depth_refine`) on one frame of
+    a near-neutral hand seen by 4 RGB-D views, started from a regressor-like
+    articulation far off (a local minimum of the articulated fit): only the
+    neutral start finds the hand; started from the truth, the neutral start
+    does not pull it away."""
+    from egopressure.hand.lbs import HandLayer
+    from egopressure.init.depth_fit import hand_cloud
+    from egopressure.init.stage import InitConfig, Initializer
+
+    fp = _pose()
+    fp[3:] = right_hand.hands_mean + np.random.default_rng(3).normal(0, 0.1, 45)
+    V, _, K = _posed(right_hand, fp, np.zeros(3))
+    transl = np.array([0.0, 0.0, -(V[:, 2].max() + 0.008)])
+    V, K = V + transl, K + transl
+    cams = _rig()
+    per_view, centers, masks = {}, {}, []
+    for v, cam in enumerate(cams):
+        depth, mask = _depth_and_mask(cam, V, right_hand.faces)
+        per_view[v], centers[v] = hand_points_world(depth, cam, mask, erode_px=1), cam.center
+        masks.append(mask)
+    cloud = hand_cloud(per_view, centers, 400)
+    masks = np.stack(masks)[None].astype(np.uint8)
+    wrong = fp.copy()
+    wrong[3:] += np.array([2.5, -1.5, 1.5, 1.0]) @ np.asarray(right_hand.hands_components)[:4]
+    tips = [4, 8, 12, 16, 20]
+
+    def tips_error_mm(start, neutral):
+        ini = Initializer(InitConfig(depth_neutral_start=neutral))
+        _, _, K0 = _posed(right_hand, start, transl)
+        full_pose, tr, _, fitted = ini._depth_refine(
+            HandLayer(right_hand), np.zeros(10), start[None], transl[None], K0[:1].copy(), [cloud],
+            np.full((1, len(cams), 48), np.nan), np.ones((1, len(cams)), bool), np.ones((1, len(cams)), bool),
+            masks, cams)
+        assert fitted.all()
+        _, _, K1 = _posed(right_hand, full_pose[0], tr[0])
+        return 1000 * np.median(np.linalg.norm(K1[tips] - K[tips], axis=1))
+
+    # Measured: 74 mm without the neutral start, 2.8 mm with it; 0.5 mm from the truth.
+    assert tips_error_mm(wrong, False) > 30
+    assert tips_error_mm(wrong, True) < 6
+    assert tips_error_mm(fp, True) < 3
