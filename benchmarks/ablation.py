@@ -35,7 +35,8 @@ frame) so that the 11 variants x 16 frames run in ~7 minutes on 2 cores.
 Measured (CPU, 1 torch thread, 2 cores shared with other jobs; the tiny
 preset session, seed 0: calibration routine + index_press_high, 16 pulses
 each, 320 x 180 colour; 14 annotated frames, 24 click-triangulated tips kept;
-~7 min in all), `.venv/bin/python benchmarks/ablation.py --quick --session out/smoke/session`:
+~7 min in all; with the shape stage's earlier `lr_displacement` of 3e-4, the
+default is now 1e-4), `.venv/bin/python benchmarks/ablation.py --quick --session out/smoke/session`:
 
     variant           tips vs clicks mm  median mm  tips vs GT mm  MPJPE mm     L_D     L_M   s
     init                          14.91                     13.06     11.78  0.3550  0.2538

@@ -287,7 +287,7 @@ shape:
     min_mask_pixels: 40
     min_views: 2
   batch_size: 8
-  lr_displacement: 0.0003
+  lr_displacement: 0.0001
   lr_pressure: 0.1
   lr_texture: 0.05
   pressure_iterations: 30

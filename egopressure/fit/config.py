@@ -184,8 +184,11 @@ class ShapeConfig(ConfigBase):
     """The render objective and crops."""
     batch_size: int = Field(8, ge=1)
     """Frames refined together (they share the appearance texture)."""
-    lr_displacement: float = Field(3e-4, gt=0)
-    """Adam learning rate of the displacement, metres."""
+    lr_displacement: float = Field(1e-4, gt=0)
+    """Adam learning rate of the displacement, metres (Adam's steps are about this long, so the default
+    schedule moves a vertex at most ~1.4 mm). Demo session, QA after shape vs 3e-4: index press L_M
+    0.0632 -> 0.0608 and L_D 0.0801 -> 0.0775 (pose stage: 0.0603 / 0.0769), pressure contact IoU
+    0.933 -> 0.983; palm press L_M 0.0985 -> 0.0980 (pose: 0.0980)."""
     lr_pressure: float = Field(0.1, gt=0)
     """Adam learning rate of the pressure UV map (units of pressure_scale_kpa)."""
     lr_texture: float = Field(0.05, gt=0)
