@@ -37,9 +37,9 @@ def grabcut_refine(bgr: np.ndarray, mask: np.ndarray, support: np.ndarray, colou
     `bgr` (H, W, 3) uint8 colour image; `mask` (H, W) bool the segmenter's
     mask; `support` (H, W) bool pixels a depth measurement above the pad
     lands on; `colour_ok` (H, W) bool pixels that are neither surround green
-    nor stocking dark (`egopressure.init.boxes.keying_colour`). The result lies inside `support & colour_ok`. Returns
-    `mask` itself when there is nothing to cut (no sure hand or no
-    candidate background pixel)."""
+    nor stocking dark (`egopressure.init.boxes.keying_colour`). The result
+    lies inside `support & colour_ok`. Returns `mask` itself when there is
+    nothing to cut (no sure hand or no candidate background pixel)."""
     mask = np.asarray(mask, bool)
     cand = np.asarray(support, bool) & np.asarray(colour_ok, bool)
     base = mask & cand

@@ -43,7 +43,7 @@ Per timeline frame and static view (`egopressure.io.frames.SequenceFrames`):
    the pose that explains the points best is kept (multi-view consistency of
    the orientation); with `depth_articulated` (default) articulation (PCA),
    orientation and translation are then fitted to the points and the masks of
-   every used view, from the best rigid fit and (`depth_neutral_start`) from
+   those views, from the best rigid fit and (`depth_neutral_start`) from
    the same fit with the neutral articulation, keeping the lower cost.
    `root` is the fitted wrist: the per-view 2D wrists of a small regressor
    are centimetres off, the depth is not. Frames with fewer
@@ -135,8 +135,8 @@ class InitConfig(ConfigBase):
     """Growth of that depth support, colour pixels (the sensor is coarser; the box keying grows 3)."""
     mask_refine: Literal["none", "grabcut"] = "grabcut"
     """With `mask_depth_support`: sharpen the mask by GrabCut on the view's colours, seeded by the mask and
-    the depth support (`egopressure.init.mask_refine`). Benchmark: mask IoU median 0.919 -> 0.957 on three
-    held-out sequences (light-wood pad 0.90 -> 0.95-0.96, green 0.967 -> 0.960)."""
+    the depth support (`egopressure.init.mask_refine`). benchmarks/init.py: mask IoU median 0.930 -> 0.955
+    (light-wood pad 0.90 -> 0.943 / 0.958, green 0.967 -> 0.956 / 0.959)."""
     mask_refine_sure_erode_px: int = Field(3, ge=0)
     """Erosion of the segmenter's mask that GrabCut takes as sure hand, colour pixels."""
     mask_refine_iterations: int = Field(2, ge=1)
