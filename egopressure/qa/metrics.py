@@ -21,6 +21,9 @@ from egopressure.fit.observations import ObservationSource
 STAGES = ("init", "pose", "shape")
 """The meshes the QA compares, in pipeline order (the table's Initial / Pose. / Pose. + Shape.)."""
 TABLE_ROWS = ("overall", "with_contact", "without_contact")
+GROUNDTRUTH_METRICS = ("mpjpe_mm", "tips_mm", "v2v_mm")
+"""The errors against the simulator's ground truth, per stage (`qa` layout): 21 keypoints, the 5
+fingertip keypoints (the paper's "3D tips error"), 778 vertices; mean over the frames, mm."""
 
 FLAG_MASK = 1
 """The shape stage's hard L_M is above `max_mask_loss`."""
@@ -124,6 +127,6 @@ def qa_flags(lm_shape: np.ndarray, ld_shape: np.ndarray, pressure_iou: np.ndarra
     return f
 
 
-__all__ = ["FLAG_BITS", "FLAG_DEPTH", "FLAG_GROUNDTRUTH", "FLAG_MASK", "FLAG_NOT_ANNOTATED", "FLAG_PRESSURE", "STAGES",
-           "TABLE_ROWS", "hard_render_losses", "losses_by_stages", "match_timeline", "mpjpe_mm", "qa_flags", "v2v_mm",
-           "view_mean"]
+__all__ = ["FLAG_BITS", "FLAG_DEPTH", "FLAG_GROUNDTRUTH", "FLAG_MASK", "FLAG_NOT_ANNOTATED", "FLAG_PRESSURE",
+           "GROUNDTRUTH_METRICS", "STAGES", "TABLE_ROWS", "hard_render_losses", "losses_by_stages", "match_timeline",
+           "mpjpe_mm", "qa_flags", "v2v_mm", "view_mean"]

@@ -35,7 +35,7 @@ import numpy as np
 
 from egopressure.io.store import SequenceStore, Workspace
 from egopressure.pipeline import StageRef
-from egopressure.qa.metrics import STAGES
+from egopressure.qa.metrics import GROUNDTRUTH_METRICS, STAGES
 
 STAGE_TITLES = {"init": "Initial", "pose": "Pose.", "shape": "Pose. + Shape."}
 ROW_TITLES = {"overall": "Overall", "with_contact": "With Contact", "without_contact": "Without Contact"}
@@ -311,7 +311,7 @@ def write_report(workspace: Workspace | str | os.PathLike, out_dir: str | os.Pat
         g = s["table"].get("groundtruth")
         if g:
             grow = [["error vs ground truth (mm)"] + [STAGE_TITLES[x] for x in STAGES]]
-            grow += [[m] + [_fmt(g.get(f"{m}_{x}"), 2) for x in STAGES] for m in ("mpjpe_mm", "v2v_mm")]
+            grow += [[m] + [_fmt(g.get(f"{m}_{x}"), 2) for x in STAGES] for m in GROUNDTRUTH_METRICS]
             md.append(f"### Errors vs simulator ground truth\n\n{_markdown_table(grow)}\n")
             body.append(f"<h3>Errors vs simulator ground truth</h3>{_html_table(grow)}")
         for st, m in s["metrics"].items():

@@ -12,7 +12,8 @@ Per timeline frame (columns of `frame_metrics`, names in `metric_names`):
   rendered through the virtual pad camera on the shape mesh vs the measured
   grid (`pressure_reprojection_metrics`);
 - with ground truth (`groundtruth` upstream: the simulator's
-  `<session>.groundtruth/<sequence>.h5`): mpjpe_mm_<stage> (21 keypoints)
+  `<session>.groundtruth/<sequence>.h5`): mpjpe_mm_<stage> (21 keypoints),
+  tips_mm_<stage> (the 5 fingertip keypoints, the paper's "3D tips error")
   and v2v_mm_<stage> (778 vertices, the deformed ground-truth surface).
 
 Frames are flagged (`qa_flags`), never dropped. Attribute `table_json`: the
@@ -39,8 +40,9 @@ from egopressure.hand.lbs import HandLayer
 from egopressure.pipeline import RawRef, StageDef
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.qa.config import QaConfig
-from egopressure.qa.metrics import (FLAG_BITS, STAGES, hard_render_losses, losses_by_stages, match_timeline, mpjpe_mm,
-                                    qa_flags, v2v_mm, view_mean)
+from egopressure.qa.manual import TIP_KEYPOINTS
+from egopressure.qa.metrics import (FLAG_BITS, GROUNDTRUTH_METRICS, STAGES, hard_render_losses, losses_by_stages,
+                                    match_timeline, mpjpe_mm, qa_flags, v2v_mm, view_mean)
 
 STAGE = StageDef("qa", code=FIT_CODE + ("egopressure.qa.config", "egopressure.qa.metrics", "egopressure.qa.stage",
                                         "egopressure.fit.pressure_render", "egopressure.fit.shape_refinement",
@@ -171,9 +173,11 @@ def _qa_stage(out, ingest, sync, init, pose_ref, shape_ref, groundtruth, cfg: Qa
                "shape": shape["joint_position"]}
         for s in STAGES:
             cols[f"mpjpe_mm_{s}"] = mpjpe_mm(kps[s], gk)
+            cols[f"tips_mm_{s}"] = mpjpe_mm(kps[s][:, list(TIP_KEYPOINTS)], gk[:, list(TIP_KEYPOINTS)])
             cols[f"v2v_mm_{s}"] = v2v_mm(meshes[s], gv)
         mpjpe_shape = cols["mpjpe_mm_shape"]
-        gt_summary = {f"{m}_{s}": _nanmean(cols[f"{m}_{s}"][annotated]) for m in ("mpjpe_mm", "v2v_mm") for s in STAGES}
+        gt_summary = {f"{m}_{s}": _nanmean(cols[f"{m}_{s}"][annotated]) for m in GROUNDTRUTH_METRICS
+                      for s in STAGES}
         gt_summary["frames_matched"] = int(has.sum())
 
     flags = qa_flags(cols["L_M_shape"], cols["L_D_shape"], cols["pressure_contact_iou"], annotated, mpjpe_shape, cfg)

@@ -102,7 +102,7 @@ def test_qa_stage_layout_and_table(annotated):
     T = len(ann)
     assert fm.shape == (T, len(names)) and flags.shape == (T,) and flags.dtype == np.uint8
     for s in ("init", "pose", "shape"):
-        for m in ("L_M", "L_D", "mpjpe_mm", "v2v_mm"):
+        for m in ("L_M", "L_D", "mpjpe_mm", "tips_mm", "v2v_mm"):
             assert f"{m}_{s}" in names
     assert "pressure_contact_iou" in names and "contact" in names
     col = {n: fm[:, i] for i, n in enumerate(names)}
@@ -112,6 +112,7 @@ def test_qa_stage_layout_and_table(annotated):
     # errors against the simulator's ground truth are finite and plausible (mm)
     for s in ("init", "pose", "shape"):
         assert np.isfinite(col[f"mpjpe_mm_{s}"][ann]).all() and 0 < np.nanmean(col[f"mpjpe_mm_{s}"][ann]) < 50
+        assert table["groundtruth"][f"tips_mm_{s}"] == pytest.approx(np.mean(col[f"tips_mm_{s}"][ann]), rel=1e-5)
     for metric in ("L_M", "L_D"):
         for row in ("overall", "with_contact", "without_contact"):
             assert set(table[metric][row]) == {"init", "pose", "shape"}
