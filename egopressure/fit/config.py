@@ -111,8 +111,11 @@ class PoseConfig(ConfigBase):
     first_batch_iterations_factor: float = Field(2.0, ge=1.0)
     """The first batch (cold start from init) runs this many times the schedule's iterations."""
     warm_start: bool = True
-    """Start a batch's orientation and articulation from the previous batch's last frame
-    (translation: init plus the previous batch's mean correction)."""
+    """Also start a batch's orientation and articulation from the previous batch's last frame
+    (translation: init plus the previous batch's median correction); each frame keeps the start
+    with the lowest objective (L_R + intersection + pad terms)."""
+    revert_diverged: bool = True
+    """A frame the iterations leave with a higher objective than its start keeps its start (flag 8)."""
     align_translation: bool = True
     """Before the render iterations, move each frame's translation so that the rendered
     silhouettes' centroids and median depths match the observed ones (Gauss-Newton, no rasterizer gradients)."""

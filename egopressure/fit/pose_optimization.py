@@ -15,9 +15,11 @@ that batches meet smoothly).
 
 Per batch:
 
-1. start: per frame the better (lower L_R) of init's estimate and the
-   previous batch's last orientation and articulation (warm start), the
-   translation from init corrected by the previous batch's mean correction;
+1. start: per frame the best (lowest `_frame_objective`: L_R + intersection
+   + pad terms) of init's estimate with the translation corrected by the
+   previous batch's median correction, the previous batch's last
+   orientation and articulation on that translation (warm start), and init
+   as it is (a batch that failed must not pass its correction on);
 2. translation alignment (`align_translation`): Gauss-Newton steps moving
    each frame so that the hard-rendered silhouettes' centroids and median
    depths match the observed ones in every view (cheap, no gradients through
@@ -25,7 +27,10 @@ Per batch:
    iterations);
 3. Adam over the coarse-to-fine crop levels (`render.crop_schedule`), the
    learning rates decayed at each level; colliding triangle pairs are
-   re-detected every `intersection_every` iterations.
+   re-detected every `intersection_every` iterations;
+4. a frame whose objective ends above its start's keeps the start
+   (`revert_diverged`, flag 8): the demo's palm press had a frame thrown
+   79 mm off, whose batch's correction then misplaced the next batches.
 
 `optimize_sequence` runs the batches over a sequence (also used by
 β-calibration with a shared, l2-regularized betas variable);
@@ -60,6 +65,8 @@ FLAG_BETAS_FALLBACK = 2
 """Betas came from init, not from a β-calibration."""
 FLAG_NO_INIT = 4
 """Frame not annotated: init has no finite estimate."""
+FLAG_REVERTED = 8
+"""Annotated with its start: the iterations left the frame's objective (`_frame_objective`) above the start's."""
 
 
 def resolve_device(device=None) -> torch.device:
@@ -189,13 +196,28 @@ class BatchResult:
     losses: dict[str, np.ndarray]
     joints_tensor: Tensor
     steps: int
+    reverted: np.ndarray | None = None
+    """(B,) bool: frames the iterations left worse than their start, put back to it."""
 
 
-def _frame_loss_start(fitter: Fitter, betas: Tensor, orient, pca, transl, views: FrameViews, texture) -> Tensor:
+def _frame_objective(fitter: Fitter, betas: Tensor, orient, pca, transl, views: FrameViews, cfg: PoseConfig) -> Tensor:
+    """(B,) a frame's objective without the texture and the temporal term: L_R
+    (mask and depth) + w_insec L_insec + w_pad L_pad. It ranks the starts of a
+    batch and tells whether the iterations improved a frame."""
+    icfg = cfg.intersection
     with torch.no_grad():
         out = fitter.forward(betas, orient, pca, transl)
-        rend = fitter.render(out.vertices, views, texture)
-        return fitter.objective.render_loss(fitter.objective.losses(rend, views), views)
+        rend = fitter.render(out.vertices, views, None)
+        loss = fitter.objective.render_loss(fitter.objective.losses(rend, views), views)
+        if cfg.weight_intersection > 0:
+            col = detect_collisions(out.vertices, fitter.faces_np,
+                                    fitter.part_filter if icfg.ignore_adjacent_parts else None)
+            loss = loss + cfg.weight_intersection * mesh_intersection_loss(out.vertices, fitter.faces, col,
+                                                                           icfg.sigma_mm, icfg.cone_height_factor)
+        if cfg.weight_pad_collision > 0:
+            loss = loss + cfg.weight_pad_collision * pad_collision_loss(out.vertices, icfg.pad_box,
+                                                                        icfg.pad_tolerance_mm)
+        return loss
 
 
 def pose_optimization(fitter: Fitter, source: ObservationSource, frames: np.ndarray, betas: Tensor,
@@ -203,20 +225,23 @@ def pose_optimization(fitter: Fitter, source: ObservationSource, frames: np.ndar
                       context: Tensor | None = None, context_frames: np.ndarray | None = None,
                       iterations_factor: float = 1.0, betas_param: Tensor | None = None, betas_lr: float = 0.0,
                       betas_weight: float = 0.0, max_abs_beta: float = 3.0, betas_step_scale: Tensor | None = None,
-                      progress: Progress = NULL_PROGRESS, step: int = 0, prefix: str = "pose") -> BatchResult:
+                      progress: Progress = NULL_PROGRESS, step: int = 0, prefix: str = "pose",
+                      revert_diverged: bool = True) -> BatchResult:
     """Optimize one temporal batch (see the module docstring).
 
     frames (B,) timeline indices; betas (10,); start: {"orient" (B, 3),
     "pca" (B, n), "transl" (B, 3)}; candidates: other starts, each frame
-    takes the one with the lowest L_R; context (C, 21, 3) fixed joints of the
-    timeline frames `context_frames` (C,) before the batch. With
+    takes the one with the lowest `_frame_objective`; context (C, 21, 3)
+    fixed joints of the timeline frames `context_frames` (C,) before the batch. With
     `betas_param` (a (10,) tensor) the betas are optimized too (β-calibration)
     with `betas_lr`, an l2 weight and clamping to +-`max_abs_beta`, and
     written back into it. `betas_step_scale` (10,) scales each beta's Adam
     step (Adam's step does not depend on the gradient's size, so without it a
     beta that barely changes the mesh moves as fast as one that does).
     Reports `<prefix>/loss_total` etc. per iteration through `progress`
-    (step = `step` + iteration)."""
+    (step = `step` + iteration). Starts are ranked by `_frame_objective`;
+    with `revert_diverged`, a frame whose `_frame_objective` at the finest
+    level ends above its start's keeps its start (`BatchResult.reverted`)."""
     rcfg = cfg.render
     levels = [(size, max(1, int(round(iters * iterations_factor))) if iters > 0 else 0)
               for size, iters in rcfg.crop_schedule]
@@ -246,16 +271,20 @@ def pose_optimization(fitter: Fitter, source: ObservationSource, frames: np.ndar
     if cfg.align_translation:
         transl = align_translation(fitter, use_betas.detach(), orient, pca, transl, first)
     if candidates:
-        best = _frame_loss_start(fitter, use_betas.detach(), orient, pca, transl, first, None)
+        best = _frame_objective(fitter, use_betas.detach(), orient, pca, transl, first, cfg)
         for cand in candidates:
             o2, p2, t2 = tens(cand)
             if cfg.align_translation:
                 t2 = align_translation(fitter, use_betas.detach(), o2, p2, t2, first)
-            loss2 = _frame_loss_start(fitter, use_betas.detach(), o2, p2, t2, first, None)
+            loss2 = _frame_objective(fitter, use_betas.detach(), o2, p2, t2, first, cfg)
             better = (loss2 < best)[:, None]
             orient, pca, transl = torch.where(better, o2, orient), torch.where(better, p2, pca), torch.where(better, t2, transl)
             best = torch.minimum(best, loss2)
 
+    # The start as the finest level sees it: a frame the iterations leave worse is put back.
+    finest = all_views[levels[-1][0]]
+    start_params = tuple(x.detach().clone() for x in (orient, pca, transl))
+    start_loss = _frame_objective(fitter, use_betas.detach(), *start_params, finest, cfg) if revert_diverged else None
     orient, pca, transl = (x.clone().requires_grad_(True) for x in (orient, pca, transl))
     groups = [{"params": [orient], "lr": cfg.lr_orient}, {"params": [pca], "lr": cfg.lr_pose},
               {"params": [transl], "lr": cfg.lr_transl}]
@@ -322,6 +351,13 @@ def pose_optimization(fitter: Fitter, source: ObservationSource, frames: np.ndar
         use_betas = current_betas()
         if betas_param is not None:
             betas_param.copy_(use_betas)
+        if revert_diverged:
+            end_loss = _frame_objective(fitter, use_betas, orient, pca, transl, views, cfg)
+            worse = (end_loss > start_loss)[:, None]
+            if bool(worse.any()):
+                for x, x0 in zip((orient, pca, transl), start_params):
+                    x.copy_(torch.where(worse, x0, x))
+        reverted = worse[:, 0] if revert_diverged else torch.zeros(len(frames), dtype=torch.bool)
         out = fitter.forward(use_betas, orient, pca, transl)
         rend = fitter.render(out.vertices, views, texture if texture.requires_grad else None)
         L = fitter.objective.losses(rend, views)
@@ -341,7 +377,8 @@ def pose_optimization(fitter: Fitter, source: ObservationSource, frames: np.ndar
                               + cfg.weight_temporal * l_temp)
     np_ = lambda x: x.detach().cpu().double().numpy()  # noqa: E731
     return BatchResult(frames, np_(orient), np_(pca), np_(transl), np_(out.vertices), np_(out.keypoints),
-                       np_(out.normals), {k: np_(v) for k, v in last.items()}, out.keypoints.detach(), it)
+                       np_(out.normals), {k: np_(v) for k, v in last.items()}, out.keypoints.detach(), it,
+                       reverted.cpu().numpy())
 
 
 def _view_mean(x: Tensor, views: FrameViews) -> Tensor:
@@ -407,6 +444,9 @@ def optimize_sequence(fitter: Fitter, source: ObservationSource, init: InitEstim
         if prev is not None and cfg.warm_start:
             cands.append({"orient": np.repeat(prev.orient[-1:], len(fr), 0), "pca": np.repeat(prev.pca[-1:], len(fr), 0),
                           "transl": start["transl"]})
+        if np.any(correction != 0):
+            # init as it is: a batch whose correction is off (a diverged frame) must not carry it on
+            cands.append({"orient": start["orient"], "pca": start["pca"], "transl": init.transl[fr]})
         if prev is not None:
             context, context_frames = prev.joints_tensor[-2:], prev.frames[-2:]
         r = pose_optimization(fitter, source, fr, betas_t, start, cfg, candidates=cands, context=context,
@@ -414,9 +454,12 @@ def optimize_sequence(fitter: Fitter, source: ObservationSource, init: InitEstim
                               iterations_factor=cfg.first_batch_iterations_factor if bi == 0 else 1.0,
                               betas_param=betas_param, betas_lr=betas_lr, betas_weight=betas_weight,
                               max_abs_beta=max_abs_beta, betas_step_scale=betas_step_scale, progress=progress,
-                              step=step, prefix=prefix)
+                              step=step, prefix=prefix, revert_diverged=cfg.revert_diverged)
         step += r.steps
-        correction = np.mean(r.transl - init.transl[fr], axis=0)
+        # the median: robust to a frame the batch could not fit
+        correction = np.median(r.transl - init.transl[fr], axis=0)
+        if r.reverted is not None:
+            res.flags[fr[r.reverted]] |= FLAG_REVERTED
         res.orient[fr], res.pca[fr], res.transl[fr] = r.orient, r.pca, r.transl
         res.vertices[fr], res.keypoints[fr], res.normals[fr] = r.vertices, r.keypoints, r.normals
         res.losses[fr] = np.stack([r.losses[k] for k in LOSS_NAMES], -1)
@@ -430,7 +473,7 @@ def optimize_sequence(fitter: Fitter, source: ObservationSource, init: InitEstim
 
 
 __all__ = [
-    "FLAG_BETAS_FALLBACK", "FLAG_FEW_VIEWS", "FLAG_NO_INIT", "Fitter", "LOSS_NAMES", "SequenceFit",
+    "FLAG_BETAS_FALLBACK", "FLAG_FEW_VIEWS", "FLAG_NO_INIT", "FLAG_REVERTED", "Fitter", "LOSS_NAMES", "SequenceFit",
     "align_translation", "annotatable_frames", "optimize_sequence", "pose_optimization", "resolve_device",
 ]
 
@@ -537,7 +580,8 @@ def write_pose_result(out, res: SequenceFit, fitter: Fitter, betas: np.ndarray, 
     flags = res.flags.copy()
     flags[ann] |= np.uint8(extra_flags)
     f["flags"] = flags
-    f["flags"].attrs["bits"] = "1: fewer usable views than min_views; 2: betas from init (no calibration); 4: no init"
+    f["flags"].attrs["bits"] = ("1: fewer usable views than min_views; 2: betas from init (no calibration); 4: no init; "
+                                "8: the optimization left the frame worse than its start, which is kept")
 
 
 __all__ += ["STAGE", "resolve_betas", "run_pose", "write_pose_result"]

@@ -18,8 +18,8 @@ from fit_workspace import POSE_CFG, TIPS, fit_workspace, groundtruth_hand, hand_
 
 from egopressure.fit.calibration import CalibrationMissingError  # noqa: E402
 from egopressure.fit.config import PoseConfig, RenderObjectiveConfig  # noqa: E402
-from egopressure.fit.pose_optimization import (FLAG_BETAS_FALLBACK, LOSS_NAMES, Fitter, align_translation,  # noqa: E402
-                                               run_pose)
+from egopressure.fit.pose_optimization import (FLAG_BETAS_FALLBACK, FLAG_REVERTED, LOSS_NAMES, Fitter,  # noqa: E402
+                                               align_translation, pose_optimization, run_pose)
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +38,7 @@ def test_pose_layout(ws):
         ann = f["has_annotation"][()]
         assert ann.sum() == ws.pose.metrics["frames_annotated"] > 0
         assert np.isfinite(f["joints"][()][ann]).all() and np.isnan(f["joints"][()][~ann]).all()
-        assert np.all(f["flags"][()][~ann] != 0) and np.all(f["flags"][()][ann] == 0)
+        assert np.all(f["flags"][()][~ann] != 0) and np.all((f["flags"][()][ann] & ~np.uint8(FLAG_REVERTED)) == 0)
         with h5py.File(ws.calibration.ref.path, "r") as c:
             assert np.allclose(f["betas"][()], c["betas"][()][None])
         assert f.attrs["betas_source"] == f"calibration:{ws.calibration_seq.name}"
@@ -122,3 +122,42 @@ def test_align_translation_recovers_a_shift(ws):
     err = ((moved - true).norm(dim=-1) * 1000).max().item()
     assert err < 5.0 and err < 0.35 * err0, (err, err0)
     assert torch.isfinite(moved).all()
+
+
+def test_a_frame_the_iterations_leave_worse_keeps_its_start(ws):
+    """Started at the ground truth with learning rates far too large, the
+    iterations throw every frame off: with `revert_diverged` each keeps its
+    start (and says so), without it the result is worse than the start."""
+    from egopressure.fit.inputs import InitEstimate
+    from egopressure.fit.observations import ObservationSource
+    from egopressure.fit.pose_optimization import _frame_objective
+    from egopressure.hand.pca import articulation_to_pca
+    from egopressure.io.frames import SequenceFrames
+    from egopressure.synth import load_groundtruth
+
+    seq = ws.gesture_seq
+    gt = load_groundtruth(ws.session_dir, seq.name)
+    cfg = PoseConfig(lr_orient=1.0, lr_pose=3.0, lr_transl=0.05, align_translation=False,
+                     render=RenderObjectiveConfig(crop_schedule=((32, 6),)))
+    fitter = Fitter(cfg.hand_model, "right", cfg.render, "cpu")
+    est = InitEstimate.load(seq.init)
+    with SequenceFrames(seq.ingest, seq.sync) as frames:
+        src = ObservationSource(frames, est, cfg.render, fitter.device)
+        fr = np.flatnonzero(src.usable_views().sum(1) >= 2)[:3]
+        fp = gt.mano["full_pose"][fr]
+        start = {"orient": fp[:, :3], "pca": articulation_to_pca(fp[:, 3:], fitter.components, cfg.n_pca),
+                 "transl": gt.mano["transl"][fr]}
+        betas = fitter.tensor(gt.mano["betas"])
+        kept = pose_optimization(fitter, src, fr, betas, start, cfg)
+        thrown = pose_optimization(fitter, src, fr, betas, start, cfg, revert_diverged=False)
+        views = src.batch(fr, 32)
+        def objective(orient, pca, transl):
+            return _frame_objective(fitter, betas, *(fitter.tensor(x) for x in (orient, pca, transl)), views, cfg)
+
+        at_start = objective(start["orient"], start["pca"], start["transl"])
+        assert (objective(thrown.orient, thrown.pca, thrown.transl) > at_start).all()
+    est.close()
+    assert kept.reverted.all() and not thrown.reverted.any()
+    np.testing.assert_allclose(kept.transl, start["transl"], atol=1e-6)
+    np.testing.assert_allclose(kept.pca, start["pca"], atol=1e-5)
+    assert FLAG_REVERTED == 8
