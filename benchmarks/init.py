@@ -57,6 +57,25 @@ What each change did (same session, same models):
 Per sequence (after): IoU 0.958 / 0.943 / 0.959 / 0.956, fingertips 18.7 /
 11.9 / 12.8 / 7.8 mm. The regressor's own keypoints stay poor (triangulated
 keypoint error 38 mm): the depth and the masks carry the fingertips.
+
+Measured 2026-12-15, two runs side by side on the 2 cores (so s per frame
+is inflated for both), for the GrabCut erosion 3 -> 2 px and the depth
+fit's self-intersection term (`--set depth_intersection_weight=0` vs the
+defaults):
+
+    metric                                   erosion 2   + L_insec (default)
+    mask IoU, median / 10th percentile       0.954 / 0.919   0.954 / 0.919
+    root (wrist) error, mm median              3.9           4.5
+    initial fingertip error, mm median        12.2          13.3
+    initial keypoint error (21), mm median     5.4           8.4
+    stage, s per timeline frame (contended)   11.6          14.5
+
+On these press-fingers sequences the intersection term costs init 1 mm of
+fingertips and 3 mm of keypoints. It is on by default for what follows it:
+on the demo's palm press, where the depth fit put fingers through each other
+(L_insec ~400 mm^2 in 20 of 48 frames), the pose stage then ends at 2.6 mm
+MPJPE and L_M 0.078 instead of 12.1 mm and 0.172; on the index press, pose
+L_M 0.0578 -> 0.0548 and fingertips 5.5 -> 5.3 mm.
 """
 
 from __future__ import annotations

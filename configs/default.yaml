@@ -73,7 +73,7 @@ init:
   mask_depth_support: true
   mask_support_grow_px: 2
   mask_refine: grabcut
-  mask_refine_sure_erode_px: 3
+  mask_refine_sure_erode_px: 2
   mask_refine_iterations: 2
   depth_refine: true
   depth_orientation_candidates: true
@@ -90,6 +90,8 @@ init:
   depth_articulated_iterations: 20
   depth_silhouette_weight: 1.0
   depth_pad_weight: 1.0
+  depth_intersection_weight: 1.0e-07
+  depth_intersection_rounds: 4
   depth_pca_prior: 1.0e-07
   keying_min_height_m: 0.004
   keying_green_margin: 18.0
@@ -142,6 +144,7 @@ calibration:
     batch_size: 8
     first_batch_iterations_factor: 2.0
     warm_start: true
+    revert_diverged: true
     align_translation: true
     lr_orient: 0.005
     lr_pose: 0.015
@@ -220,6 +223,7 @@ pose:
   batch_size: 8
   first_batch_iterations_factor: 2.0
   warm_start: true
+  revert_diverged: true
   align_translation: true
   lr_orient: 0.005
   lr_pose: 0.015

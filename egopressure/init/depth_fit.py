@@ -34,7 +34,11 @@ by the 7 mm vertex spacing.
 first PCA directions), orientation and translation fitted to the clouds and
 to every used view's mask (vertices outside a mask are pulled in: what keeps
 fingers that no depth point explains where the views see them), L-BFGS-B
-with correspondences re-found per round.
+with correspondences re-found per round. The terms of all frames are one
+batch of tensor operations (the surface samples one sparse product, every
+frame's views one projection and one grid_sample): 1.8x faster than the
+per-frame loop it replaced (16.5 -> 9.0 s for a 14-frame sequence of the
+init benchmark, 1 CPU thread).
 
 Units: metres, radians; world frame (pad top z = 0, the hand at z < 0).
 """
@@ -169,6 +173,52 @@ def _correspond(verts: np.ndarray, normals: np.ndarray, cloud: HandCloud, min_fa
     return j, ok
 
 
+def _skew(x: np.ndarray) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) cross-product matrices [x]x."""
+    z = np.zeros(x.shape[:-1])
+    return np.stack([np.stack([z, -x[..., 2], x[..., 1]], -1), np.stack([x[..., 2], z, -x[..., 0]], -1),
+                     np.stack([-x[..., 1], x[..., 0], z], -1)], -2)
+
+
+def _so3_right_jacobian(w: np.ndarray) -> np.ndarray:
+    """Right Jacobian (3, 3) of the rotation vector w: exp(w + dw) = exp(w) exp(Jr(w) dw) to first order."""
+    th = float(np.linalg.norm(w))
+    K = _skew(np.asarray(w, np.float64))
+    if th < 1e-6:
+        return np.eye(3) - 0.5 * K + K @ K / 6.0
+    return np.eye(3) - (1 - np.cos(th)) / th ** 2 * K + (th - np.sin(th)) / th ** 3 * K @ K
+
+
+def _rigid_residuals(p: np.ndarray, A: np.ndarray, N: np.ndarray, pivot: np.ndarray, sw: float):
+    """The ICP's residuals of y = (rotation vector w, translation t) (6,) and their
+    Jacobian: correspondences p (M, 3) world, A (M, 3) their surface points
+    relative to the pivot and N (M, 3) normals, both at the current rotation;
+    the surface turned by E = exp(w) about the pivot, then moved by t:
+
+        r = [ (q - E A) . E N  (M),  sw (q - E A)  (3M) ],  q = p - pivot - t
+
+    with (E A) . (E N) = A . N (E orthogonal) and d(E x)/dw = -[E x]x E Jr(w).
+    Returns (res, jac): y -> (4M,), y -> (4M, 6)."""
+    AN = np.einsum("ij,ij->i", A, N)
+    eye = np.eye(3)
+
+    def res(y):
+        E = Rotation.from_rotvec(y[:3]).as_matrix()
+        q = p - pivot - y[3:]
+        return np.concatenate([np.einsum("ij,ij->i", q, N @ E.T) - AN, sw * (q - A @ E.T).ravel()])
+
+    def jac(y):
+        E = Rotation.from_rotvec(y[:3]).as_matrix()
+        EJ = E @ _so3_right_jacobian(y[:3])
+        q = p - pivot - y[3:]
+        En, Ea = N @ E.T, A @ E.T
+        J1 = np.concatenate([np.cross(En, q) @ EJ, -En], 1)  # q . (-[En]x E Jr) = (En x q) . E Jr
+        J2 = np.concatenate([_skew(Ea) @ EJ, np.broadcast_to(-eye, (len(q), 3, 3))], 2)  # d(-E A) = [Ea]x E Jr
+        return np.concatenate([J1, sw * J2.reshape(-1, 6)], 0)
+
+    return res, jac
+
+
 def fit_rigid_to_points(verts: np.ndarray, normals: np.ndarray, pivot: np.ndarray, cloud: HandCloud,
                         rotate: bool = True, iterations: int = 8, scale_start_m: float = 0.02,
                         scale_end_m: float = 0.004, point_weight: float = 0.1,
@@ -198,27 +248,17 @@ def fit_rigid_to_points(verts: np.ndarray, normals: np.ndarray, pivot: np.ndarra
         j, ok = _correspond(vw, nw, cloud)
         if ok.sum() < 10:
             break
-        # Correspondences in the input (unmoved) mesh frame: residuals are smooth in x.
-        pj, vj, nj = P[ok], verts[j[ok]], normals[j[ok]]
         R = Rx
+        res, jac = _rigid_residuals(P[ok], (verts[j[ok]] - pivot) @ R.T, normals[j[ok]] @ R.T, pivot, sw)
         t0 = x[3:].copy()
-
-        def res(y):
-            Ry = Rotation.from_rotvec(y[:3]).as_matrix() @ R
-            v = (vj - pivot) @ Ry.T + pivot + y[3:]
-            n = nj @ Ry.T
-            d = pj - v
-            return np.concatenate([np.einsum("ij,ij->i", d, n), sw * d.ravel()])
-
-        y0 = np.concatenate([np.zeros(3), t0])
         if not rotate:
-            def res_t(y3):
-                return res(np.concatenate([np.zeros(3), y3]))
-            sol = least_squares(res_t, t0, loss="soft_l1", f_scale=scales[it], max_nfev=30, x_scale=0.01)
+            sol = least_squares(lambda y3: res(np.concatenate([np.zeros(3), y3])), t0,
+                                jac=lambda y3: jac(np.concatenate([np.zeros(3), y3]))[:, 3:], loss="soft_l1",
+                                f_scale=scales[it], max_nfev=30, x_scale=0.01)
             x = np.concatenate([np.zeros(3), sol.x])
         else:
-            sol = least_squares(res, y0, loss="soft_l1", f_scale=scales[it], max_nfev=30,
-                                x_scale=np.array([0.1, 0.1, 0.1, 0.01, 0.01, 0.01]))
+            sol = least_squares(res, np.concatenate([np.zeros(3), t0]), jac=jac, loss="soft_l1",
+                                f_scale=scales[it], max_nfev=30, x_scale=np.array([0.1, 0.1, 0.1, 0.01, 0.01, 0.01]))
             x = sol.x
     Rf = Rotation.from_rotvec(x[:3]).as_matrix() @ R
     t = x[3:]
@@ -290,8 +330,11 @@ class ViewEvidence:
 
 
 class _StackedViews:
-    """A frame's ViewEvidence as batched tensors: one projection and one
-    grid_sample for all its views (maps padded by edge replication)."""
+    """ViewEvidence as batched tensors (of one frame, or of all frames'
+    views): one projection and one grid_sample for all of them (maps padded
+    by edge replication). The projection runs in float32 (`dtype` is the
+    output's): a silhouette term needs no finer than a micrometre, and it
+    halves the term's time."""
 
     def __init__(self, evs: list[ViewEvidence], dtype):
         import torch
@@ -300,6 +343,8 @@ class _StackedViews:
         w = max(e.dist_px.shape[1] for e in evs)
         maps = [cv2.copyMakeBorder(e.dist_px, 0, h - e.dist_px.shape[0], 0, w - e.dist_px.shape[1],
                                    cv2.BORDER_REPLICATE) for e in evs]
+        self.dtype = dtype
+        dtype = torch.float32
         self.maps = torch.as_tensor(np.stack(maps)[:, None]).to(dtype)
         self.h, self.w = h, w
         self.R = torch.as_tensor(np.stack([e.R for e in evs])).to(dtype)
@@ -314,10 +359,13 @@ class _StackedViews:
         self.off = torch.as_tensor(np.array([[e.x0, e.y0] for e in evs], np.float64)).to(dtype)
 
     def outside_m(self, x):
-        """Vertices (N, 3) world -> (V, N) distance outside each view's mask, in metres at the point's depth."""
+        """Vertices (N, 3) world seen by every view, or (V, N, 3) one set per
+        view -> (V, N) distance outside each view's mask, in metres at the
+        point's depth."""
         import torch
 
-        pc = torch.einsum("vij,nj->vni", self.R, x) + self.T[:, None]
+        pc = torch.einsum("vij,nj->vni" if x.dim() == 2 else "vij,vnj->vni", self.R, x.to(self.R.dtype)) \
+            + self.T[:, None]
         z = pc[..., 2].clamp_min(1e-4)
         a, b = pc[..., 0] / z, pc[..., 1] / z
         k1, k2, p1, p2, k3, k4, k5, k6 = (self.dist[:, i:i + 1] for i in range(8))
@@ -330,7 +378,7 @@ class _StackedViews:
         g = torch.stack([(u + 0.5) / self.w * 2 - 1, (v + 0.5) / self.h * 2 - 1], -1)[:, None]
         dpx = torch.nn.functional.grid_sample(self.maps, g, mode="bilinear", padding_mode="border",
                                               align_corners=False)[:, 0, 0]
-        return dpx * z / self.fx
+        return (dpx * z / self.fx).to(self.dtype)
 
 
 @dataclass(frozen=True)
@@ -352,7 +400,8 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
                        components: np.ndarray, n_pca: int = 25, outer: int = 4, iterations: int = 25,
                        scale_m: float = 0.004, silhouette_weight: float = 1.0, pca_prior: float = 1e-7,
                        scale_start_m: float | None = None, pad_band_m: float = 0.0, pad_weight: float = 1.0,
-                       max_points: int = 3000) -> CloudFit:
+                       max_points: int = 3000, intersection_weight: float = 0.0, intersection_sigma_mm: float = 0.5,
+                       intersection_rounds: int = 2, maxfun_factor: float = 1.5) -> CloudFit:
     """Articulated MANO fit of all frames to their clouds and silhouettes.
 
     Unknowns per frame: global orientation (3), an articulation change in the
@@ -364,15 +413,24 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
         mean_i rho(n . (p_i - s_i)) + 0.05 |p_i - s_i|^2 terms          (points)
         + w_s mean_{views, vertices} rho(dist_px(uv) z / f)             (silhouettes)
         + pad_weight mean_vertices rho(max(z, 0))                       (the pad, z = 0)
+        + intersection_weight L_insec                                    (self-intersection)
         + pca_prior |delta_pca|^2
 
     (rho soft-l1, its scale shrinking from `scale_start_m` to `scale_m` over
     the outer iterations; the silhouette term keeps fingers that no depth
     point explains inside every view's mask; vertices within `pad_band_m` of
-    the pad are exempt, the masks having lost what lies that low). Frames with no cloud keep their
-    initialization. `evidence[t]`: the used views' masks of frame t."""
+    the pad are exempt, the masks having lost what lies that low; L_insec
+    the pose stage's conical self-intersection penalty, mm^2, colliding
+    triangle pairs re-detected per outer iteration: without it a hand whose
+    lowest millimetres the masks and the depth lost, pressed flat on the pad,
+    gets fingers fitted through each other). Frames with no cloud keep their
+    initialization. `evidence[t]`: the used views' masks of frame t. Each
+    L-BFGS-B run stops after `maxfun_factor` x `iterations` evaluations (the
+    penalty's steep walls otherwise take the line search ~150)."""
     import torch
     from scipy.optimize import minimize
+
+    from egopressure.fit.intersection import PartFilter, detect_collisions, mesh_intersection_loss
 
     T = len(clouds)
     fp0 = np.asarray(init_full_pose, np.float64).reshape(T, 48)
@@ -390,8 +448,19 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
     comp = torch.as_tensor(np.array(components, np.float64)[:n_pca])
     art0 = torch.as_tensor(fp0[idx, 3:])
     faces = np.asarray(layer.model.faces)
+    faces_t = torch.as_tensor(np.array(faces, np.int64))
+    part_filter = PartFilter(layer.model) if intersection_weight > 0 else None
     sid, sw_ = surface_samples(faces)
+    S, NV = len(sid), int(sid.max()) + 1
+    # Surface samples as one sparse (S, 778) matrix: a product for all frames, and its backward
+    # is another (indexing the vertices per correspondence is twice as slow).
+    W = torch.sparse_coo_tensor(torch.as_tensor(np.stack([np.repeat(np.arange(S), 3), sid.ravel()])),
+                                torch.as_tensor(sw_.ravel()), (S, NV), check_invariants=True).coalesce()
     sid, sw_ = torch.as_tensor(sid), torch.as_tensor(sw_)
+
+    def samples(x):
+        """Vertices (B, 778, 3) -> surface samples (B * S, 3), frame-major."""
+        return torch.sparse.mm(W, x.permute(1, 0, 2).reshape(NV, -1)).reshape(S, B, 3).permute(1, 0, 2).reshape(-1, 3)
     rng = np.random.default_rng(0)
     clouds_b = []
     for t in idx:
@@ -400,7 +469,12 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
             keep = np.sort(rng.choice(len(c), max_points, replace=False))
             c = HandCloud(c.points[keep], c.centers, c.view[keep])
         clouds_b.append(c)
-    stacked = [_StackedViews(list(evidence[t]), dt) if len(evidence[t]) else None for t in idx]
+    # Every frame's views in one stack; `view_frame` (Vt,) the frame (index into idx) of each.
+    evs = [e for t in idx for e in evidence[t]]
+    views = _StackedViews(evs, dt) if evs else None
+    n_views = np.array([len(evidence[t]) for t in idx])
+    view_frame = torch.as_tensor(np.repeat(np.arange(B), n_views))
+    n_views = torch.as_tensor(n_views).to(dt)
 
     # Translation in centimetres: L-BFGS is scale sensitive, and a centimetre moves the
     # surface about as much as a radian of orientation or a unit of PCA moves a fingertip.
@@ -420,22 +494,34 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
         return o, dp
 
     scales = np.geomspace(scale_start_m or scale_m, scale_m, max(outer, 1))
-    def frame_loss(o, b, P, J, rho, sil_w):
-        """The data terms of frame b (a torch scalar, m^2)."""
-        loss = torch.zeros((), dtype=dt)
-        if len(P[b]):
-            d = P[b] - sample_surface(o.vertices[b], sid[J[b]], sw_[J[b]])
-            n = sample_surface(o.normals[b], sid[J[b]], sw_[J[b]])
+
+    def frames_loss(o, C, rho, sil_w, collisions=None):
+        """The data terms (B,) of every frame (torch, m^2): the per-frame means
+        of the module docstring, all frames in one batch of tensor operations.
+        `C` the correspondences of `correspond` (points (N, 3), their frame
+        (N,), surface sample (N,), 1 / points of their frame (N,))."""
+        P, bp, J, w = C
+        loss = torch.zeros(B, dtype=dt)
+        if len(P):
+            flat = bp * S + J
+            d = P - samples(o.vertices).index_select(0, flat)
+            n = samples(o.normals).index_select(0, flat)
             n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-9)
             rn = (d * n).sum(-1)
-            loss = loss + (rho(rn ** 2) + 0.05 * rho((d ** 2).sum(-1))).mean()
-        if silhouette_weight > 0 and stacked[b] is not None:
-            loss = loss + silhouette_weight * rho((stacked[b].outside_m(o.vertices[b]) * sil_w[b]) ** 2).mean()
+            loss = loss.index_add(0, bp, (rho(rn ** 2) + 0.05 * rho((d ** 2).sum(-1))) * w)
+        if silhouette_weight > 0 and views is not None:
+            out = views.outside_m(o.vertices[view_frame]) * sil_w[view_frame]  # (Vt, 778)
+            per_view = rho(out ** 2).mean(-1)
+            loss = loss + silhouette_weight * torch.zeros(B, dtype=dt).index_add(0, view_frame, per_view) \
+                / n_views.clamp_min(1)
         if pad_weight > 0:
-            loss = loss + pad_weight * rho(torch.relu(o.vertices[b, :, 2]) ** 2).mean()
+            loss = loss + pad_weight * rho(torch.relu(o.vertices[..., 2]) ** 2).mean(-1)
+        if intersection_weight > 0 and collisions is not None and len(collisions):
+            loss = loss + intersection_weight * mesh_intersection_loss(o.vertices, faces_t, collisions,
+                                                                       intersection_sigma_mm)
         return loss
 
-    def correspond(x):
+    def correspond(x, collide=True):
         with torch.no_grad():
             o, _ = forward(torch.as_tensor(x))
             samp = sample_surface(o.vertices, sid, sw_)  # (B, S, 3)
@@ -446,39 +532,42 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
         P, J = [], []
         for b, c in enumerate(clouds_b):
             j, okc = _correspond(samp[b].numpy(), nrm[b].numpy(), c)
-            P.append(torch.as_tensor(c.points[okc]))
-            J.append(torch.as_tensor(j[okc]))
-        return o, samp.numpy(), nrm.numpy(), P, J, sil_w
+            P.append(c.points[okc])
+            J.append(j[okc])
+        n = np.array([len(p) for p in P])
+        bp = np.repeat(np.arange(B), n)
+        C = (torch.as_tensor(np.concatenate(P)).to(dt), torch.as_tensor(bp), torch.as_tensor(np.concatenate(J)),
+             torch.as_tensor(1.0 / n[bp]).to(dt))
+        col = detect_collisions(o.vertices, faces, part_filter) if intersection_weight > 0 and collide else None
+        return o, samp.numpy(), P, J, C, sil_w, col
 
     def soft_l1(s):
         return lambda r2: 2 * s * s * (torch.sqrt(1 + r2 / (s * s)) - 1)  # of a squared residual, m^2
 
     for it in range(outer):
         rho = soft_l1(float(scales[it]))
-        _, _, _, P, J, sil_w = correspond(x)
+        _, _, _, _, C, sil_w, col = correspond(x, collide=it >= outer - intersection_rounds)
 
         def loss_grad(xv):
             xt = torch.tensor(xv, requires_grad=True)
             o, dp = forward(xt)
-            loss = sum(frame_loss(o, b, P, J, rho, sil_w) for b in range(B))
-            loss = loss / B + pca_prior * (dp ** 2).sum() / B
+            loss = (frames_loss(o, C, rho, sil_w, col).sum() + pca_prior * (dp ** 2).sum()) / B
             loss.backward()
             return float(loss.detach()), xt.grad.numpy().astype(np.float64)
         x = minimize(loss_grad, x, jac=True, method="L-BFGS-B",
-                     options={"maxiter": int(iterations), "ftol": 1e-15, "gtol": 1e-12}).x
-    o, samp, nrm, P, J, sil_w = correspond(x)
+                     options={"maxiter": int(iterations), "maxfun": int(maxfun_factor * iterations), "ftol": 1e-15,
+                              "gtol": 1e-12}).x
+    o, samp, P, J, C, sil_w, col = correspond(x)
     cost = np.full(T, np.inf)
     with torch.no_grad():
         go, dp, tr = unpack(torch.as_tensor(x))
         pose = torch.cat([go, art0 + dp @ comp], 1).numpy()
-        rho = soft_l1(scale_m)
-        for b, t in enumerate(idx):
-            # Unmatched points (no facing surface) count as misses, as in the rigid fit.
-            cost[t] = float(frame_loss(o, b, P, J, rho, sil_w)) * len(clouds_b[b]) / max(len(P[b]), 1)
+        per_frame = frames_loss(o, C, soft_l1(scale_m), sil_w, col).numpy()
     for b, t in enumerate(idx):
+        # Unmatched points (no facing surface) count as misses, as in the rigid fit.
+        cost[t] = float(per_frame[b]) * len(clouds_b[b]) / max(len(P[b]), 1)
         out_fp[t], out_tr[t] = pose[b], tr.numpy()[b]
-        j, okc = _correspond(samp[b], nrm[b], clouds_b[b])
-        d = np.linalg.norm(clouds_b[b].points[okc] - samp[b][j[okc]], axis=1)
+        d = np.linalg.norm(P[b] - samp[b][J[b]], axis=1)
         d = d[d < 3 * scale_m]
         rms[t] = float(np.sqrt(np.mean(d ** 2))) if len(d) else np.nan
     return CloudFit(out_fp, out_tr, rms, ok, cost)

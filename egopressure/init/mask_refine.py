@@ -31,7 +31,7 @@ import numpy as np
 
 
 def grabcut_refine(bgr: np.ndarray, mask: np.ndarray, support: np.ndarray, colour_ok: np.ndarray,
-                   sure_erode_px: int = 3, iterations: int = 2, margin_px: int = 15, seed: int = 0) -> np.ndarray:
+                   sure_erode_px: int = 2, iterations: int = 2, margin_px: int = 15, seed: int = 0) -> np.ndarray:
     """The refined hand mask (H, W) bool of one view.
 
     `bgr` (H, W, 3) uint8 colour image; `mask` (H, W) bool the segmenter's

@@ -44,7 +44,10 @@ Per timeline frame and static view (`egopressure.io.frames.SequenceFrames`):
    the orientation); with `depth_articulated` (default) articulation (PCA),
    orientation and translation are then fitted to the points and the masks of
    those views, from the best rigid fit and (`depth_neutral_start`) from
-   the same fit with the neutral articulation, keeping the lower cost.
+   the same fit with the neutral articulation, keeping the lower cost; the
+   pose stage's self-intersection penalty (`depth_intersection_weight`)
+   keeps fingers that the masks and depth say little about (a hand pressed
+   flat on the pad) from being fitted through each other.
    `root` is the fitted wrist: the per-view 2D wrists of a small regressor
    are centimetres off, the depth is not. Frames with fewer
    than `depth_min_points` points keep steps 3-6.
@@ -137,8 +140,11 @@ class InitConfig(ConfigBase):
     """With `mask_depth_support`: sharpen the mask by GrabCut on the view's colours, seeded by the mask and
     the depth support (`egopressure.init.mask_refine`). benchmarks/init.py: mask IoU median 0.930 -> 0.955
     (light-wood pad 0.90 -> 0.943 / 0.958, green 0.967 -> 0.956 / 0.959)."""
-    mask_refine_sure_erode_px: int = Field(3, ge=0)
-    """Erosion of the segmenter's mask that GrabCut takes as sure hand, colour pixels."""
+    mask_refine_sure_erode_px: int = Field(2, ge=0)
+    """Erosion of the segmenter's mask that GrabCut takes as sure hand, colour pixels. 3 erased the
+    sure hand of fingers 6-7 px wide, and GrabCut then dropped them where the surround's green
+    bounce tints them (demo palm press, far view: mask IoU 0.79 mean; 2 px: 0.96 over the sequence's
+    views, benchmarks/init.py unchanged at 0.954 median)."""
     mask_refine_iterations: int = Field(2, ge=1)
     """GrabCut iterations."""
     depth_refine: bool = True
@@ -180,6 +186,12 @@ class InitConfig(ConfigBase):
     """Weight of the silhouette term (vertices outside a mask, metres at their depth) vs the depth points."""
     depth_pad_weight: float = Field(1.0, ge=0)
     """Weight of the articulated fit's penalty on vertices below the pad top (z > 0)."""
+    depth_intersection_weight: float = Field(1e-7, ge=0)
+    """Weight (m^2 per mm^2) of the self-intersection penalty L_insec in the articulated fit: 1e-7
+    makes a hand with fingers through each other (L_insec ~400 mm^2) cost ten times a 2 mm point fit."""
+    depth_intersection_rounds: int = Field(4, ge=0)
+    """The last outer rounds of the articulated fit that include it (each round costs about twice as
+    much with it; the final cost that ranks the starts always includes it)."""
     depth_pca_prior: float = Field(1e-7, ge=0)
     """Weight of |PCA change|^2 in the articulated fit (the data terms are mean squared metres)."""
     keying_min_height_m: float = 0.004
@@ -257,7 +269,7 @@ class InitStageDef(StageDef):
 
 INIT_CODE = ("egopressure.init.stage", "egopressure.init.sam", "egopressure.init.hamer", "egopressure.init.crops",
              "egopressure.init.boxes", "egopressure.init.triangulation", "egopressure.init.keypoint_fit",
-             "egopressure.init.depth_fit",
+             "egopressure.init.depth_fit", "egopressure.fit.intersection",
              "egopressure.init.mediapipe", "egopressure.hand", "egopressure.io.frames", "egopressure.rig")
 """The modules the stage runs (the training code is covered by the model files' sha256)."""
 STAGE = InitStageDef("init", code=INIT_CODE, version="1")
@@ -674,7 +686,9 @@ class Initializer:
                                         scale_start_m=3 * cfg.depth_scale_m, pca_prior=cfg.depth_pca_prior,
                                         silhouette_weight=cfg.depth_silhouette_weight,
                                         pad_band_m=cfg.keying_min_height_m + 0.002 if cfg.mask_depth_support
-                                        else 0.0, pad_weight=cfg.depth_pad_weight)
+                                        else 0.0, pad_weight=cfg.depth_pad_weight,
+                                        intersection_weight=cfg.depth_intersection_weight,
+                                        intersection_rounds=cfg.depth_intersection_rounds)
                 better = cf.fitted & (cf.cost < best_cost)
                 fp_best[better], tr_best[better], best_cost[better] = cf.full_pose[better], cf.transl[better], \
                     cf.cost[better]

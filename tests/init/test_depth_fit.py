@@ -280,7 +280,7 @@ def test_depth_options_change_the_stage_key():
     up = [StageRef("s", "ingest", "a" * 32, "x"), StageRef("s", "sync", "b" * 32, "y")]
     keys = {STAGE.key(up, InitConfig(**kw)) for kw in
             ({}, {"depth_refine": False}, {"mask_depth_support": False}, {"depth_articulated": False},
-             {"depth_silhouette_weight": 0.5}, {"mask_refine": "none"}, {"mask_refine_sure_erode_px": 2})}
+             {"depth_silhouette_weight": 0.5}, {"mask_refine": "none"}, {"mask_refine_sure_erode_px": 3})}
     assert len(keys) == 7
     assert "egopressure.init.depth_fit" in STAGE.code
 
@@ -313,7 +313,9 @@ def test_neutral_start_escapes_a_wrong_articulation(right_hand):
     tips = [4, 8, 12, 16, 20]
 
     def tips_error_mm(start, neutral):
-        ini = Initializer(InitConfig(depth_neutral_start=neutral))
+        # This random articulation about the mean has fingers through each other (L_insec 139 mm^2,
+        # unlike the simulator's hands): the self-intersection term would fight the truth, so it is off.
+        ini = Initializer(InitConfig(depth_neutral_start=neutral, depth_intersection_weight=0.0))
         _, _, K0 = _posed(right_hand, start, transl)
         full_pose, tr, _, fitted = ini._depth_refine(
             HandLayer(right_hand), np.zeros(10), start[None], transl[None], K0[:1].copy(), [cloud],
@@ -327,3 +329,59 @@ def test_neutral_start_escapes_a_wrong_articulation(right_hand):
     assert tips_error_mm(wrong, False) > 30
     assert tips_error_mm(wrong, True) < 6
     assert tips_error_mm(fp, True) < 3
+
+
+def test_rigid_residual_jacobian_matches_finite_differences():
+    from egopressure.init.depth_fit import _rigid_residuals
+
+    rng = np.random.default_rng(3)
+    M = 40
+    A = rng.normal(0, 0.03, (M, 3))
+    N = rng.normal(size=(M, 3))
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    pivot = np.array([0.01, -0.02, -0.05])
+    p = pivot + A + rng.normal(0, 0.005, (M, 3))
+    res, jac = _rigid_residuals(p, A, N, pivot, np.sqrt(0.1))
+    for y in (np.zeros(6), np.array([0.3, -0.2, 0.5, 0.01, -0.004, 0.02])):
+        J = jac(y)
+        assert J.shape == (4 * M, 6)
+        h = 1e-7
+        fd = np.stack([(res(y + h * e) - res(y - h * e)) / (2 * h) for e in np.eye(6)], 1)
+        np.testing.assert_allclose(J, fd, atol=1e-6)
+    # at y = 0 the residuals are the point-to-plane and point-to-point offsets
+    r0 = res(np.zeros(6))
+    np.testing.assert_allclose(r0[:M], np.einsum("ij,ij->i", p - pivot - A, N), atol=1e-12)
+
+
+def test_intersection_term_keeps_the_fingers_apart(scene, right_hand):
+    """From an articulation with fingers through each other (L_insec ~530 mm^2)
+    and the depth and mask of one view, the fit without the self-intersection
+    term pushes them further in; with it they end nearly apart."""
+    from egopressure.fit.intersection import PartFilter, detect_collisions, mesh_intersection_loss
+    from egopressure.hand.lbs import HandLayer
+    from egopressure.init.depth_fit import ViewEvidence, fit_mano_to_clouds
+
+    comps = np.asarray(right_hand.hands_components)
+    faces = np.asarray(right_hand.faces)
+    faces_t = torch.as_tensor(np.array(faces, np.int64))
+    pf = PartFilter(right_hand)
+
+    def insec(fp, tr):
+        V = torch.as_tensor(_posed(right_hand, fp, tr)[0][None])
+        return float(mesh_intersection_loss(V, faces_t, detect_collisions(V, faces, pf))[0])
+
+    fp = scene["fp"].copy()
+    fp[3:] = fp[3:] + np.array([2.61, 1.89, -1.41, -2.53, -1.25, 0.08]) @ comps[:6]
+    cam = scene["cams"][0]
+    cloud = hand_cloud({0: scene["per_view"][0]}, {0: cam.center}, 400)
+    ev = [ViewEvidence.from_mask(_depth_and_mask(cam, scene["V"], faces)[1], cam.R, cam.T, cam.color)]
+    start = insec(fp, scene["transl"])
+    end = {}
+    for w in (0.0, 1e-7):
+        fit = fit_mano_to_clouds(HandLayer(right_hand), [cloud], [ev], fp[None], scene["transl"][None], np.zeros(10),
+                                 comps, outer=4, iterations=20, scale_start_m=0.012, intersection_weight=w,
+                                 intersection_rounds=4)
+        end[w] = insec(fit.full_pose[0], fit.transl[0])
+    assert start > 300
+    # Measured (the L-BFGS path varies with the thread count): 528 -> 2109 without, 88-176 with.
+    assert end[0.0] > start and end[1e-7] < 0.5 * start and end[1e-7] < 0.15 * end[0.0], (start, end)

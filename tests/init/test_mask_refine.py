@@ -69,3 +69,21 @@ def test_nothing_to_cut_returns_the_mask():
     assert grabcut_refine(img, empty, support, ok) is empty
     # The mask already fills the support: no candidate background pixel.
     assert grabcut_refine(img, support, support, ok) is support
+
+
+def test_grabcut_keeps_thin_fingers_tinted_by_the_surround():
+    """A real view-frame of the simulator (demo palm press, the far static
+    view 7, frame 30; tests/init/data/palm_press_view7.npz: the colour crop,
+    the segmenter's mask, the depth support and the ground-truth mask). The
+    fingers reach over the surround green, whose bounce tints them; with a
+    3 px sure-hand erosion nothing of them was sure hand and GrabCut dropped
+    them (IoU 0.77). The default keeps them."""
+    from pathlib import Path
+
+    c = np.load(Path(__file__).parent / "data" / "palm_press_view7.npz")
+    ok = keying_colour(c["bgr"], KeyingParams())
+    seg = c["segmenter"] & c["support"]
+    out = grabcut_refine(c["bgr"], seg, c["support"], ok)
+    gt = c["groundtruth"]
+    assert _iou(out, gt) > 0.9, _iou(out, gt)
+    assert (out & gt).sum() > 0.9 * gt.sum()
