@@ -18,6 +18,11 @@ stage (with the calibrated betas) at their default configs, and reports
 - the shape: L2 error of the betas and V2V of the shape in the canonical
   (flat) pose, mm, for init's median betas and the calibrated betas.
 
+Also the shape stage after each pose stage (`run_shape`, default config):
+its seconds per frame and accuracy, and the issue's figure, seconds per
+annotated frame for pose + shape, with the share the stages' own timers put
+on rendering (the rasterizer and the virtual pressure render).
+
 Prints a table; the last line is one JSON object (units in the key names).
 
 Measured (tiny preset, seed 0, CPU, 1 torch thread, 3 repeats, on a 2-core
@@ -32,6 +37,25 @@ and CPU times are the better guide),
     shape         beta L2 error  canonical V2V mm
     init median            2.07              7.86
     calibrated             1.34              1.97
+
+Measured 2026-12-15 (same command, 1 repeat, while `make test` ran on the
+other core: wall inflated, CPU the guide), after this session's pose-stage
+changes (start ranking by the full objective, median batch correction,
+diverged frames reverted):
+
+    stage        frames  s/frame wall  s/frame CPU  MPJPE mm  tips mm  V2V mm
+    calibration       8          2.37         2.29      1.73     2.39    1.71
+    pose             14          3.33         1.78      3.27     4.96    2.81
+    shape            14          1.68         1.13      3.28     5.01    2.81
+    pose + shape: 5.01 s wall / 2.91 s CPU per annotated frame, 54% rendering
+
+Calibrated shape: beta L2 error 1.49, canonical V2V 1.18 mm (above: 1.34,
+1.97). Pose is 0.44 mm MPJPE worse than in the table above, already in the
+first batch, where no start ranking or correction acts; with the median
+replaced by the mean, or without the init-as-is start, it is within 0.05
+mm of this. The table above predates several sessions' changes and I did
+not bisect it. On the demo's ONNX-initialized palm press these changes,
+with init's new self-intersection term, took pose from 12.1 to 2.6 mm.
 
 Before the fixes that came with this benchmark, the same session gave
 calibration 16.5 -> 51.8 mm MPJPE (diverging) and pose 12.0 -> 9.6 mm at
@@ -91,8 +115,9 @@ def run_once(session: Path, store_root: Path, device: str) -> dict:
     from sim_setup import prepare_session
 
     from egopressure.fit.calibration import run_calibration
-    from egopressure.fit.config import CalibrationConfig, PoseConfig
+    from egopressure.fit.config import CalibrationConfig, PoseConfig, ShapeConfig
     from egopressure.fit.pose_optimization import run_pose
+    from egopressure.fit.shape_refinement import run_shape
 
     seqs = prepare_session(session, store_root)
     cal = next(s for s in seqs.values() if s.is_calibration)
@@ -102,14 +127,24 @@ def run_once(session: Path, store_root: Path, device: str) -> dict:
     rc = run_calibration(cal.store, cal.ingest, cal.sync, cal.init, CalibrationConfig(), device=device)
     out["cal_wall"], out["cal_cpu"] = time.perf_counter() - w0, time.process_time() - c0
     out["cal_ref"], out["cal_frames"] = rc.ref, int(rc.metrics["frames_fitted"])
-    out["pose_refs"], out["pose_wall"], out["pose_cpu"], out["pose_frames"] = [], 0.0, 0.0, 0
-    for s in ges:
+    for st in ("pose", "shape"):
+        out[f"{st}_refs"], out[f"{st}_wall"], out[f"{st}_cpu"], out[f"{st}_frames"] = [], 0.0, 0.0, 0
+    out["render_s"] = 0.0
+
+    def timed(st, run):
         c0, w0 = time.process_time(), time.perf_counter()
-        rp = run_pose(s.store, s.ingest, s.sync, s.init, rc.ref, PoseConfig(), device=device)
-        out["pose_wall"] += time.perf_counter() - w0
-        out["pose_cpu"] += time.process_time() - c0
-        out["pose_refs"].append(rp.ref)
-        out["pose_frames"] += int(rp.metrics["frames_annotated"])
+        r = run()
+        out[f"{st}_wall"] += time.perf_counter() - w0
+        out[f"{st}_cpu"] += time.process_time() - c0
+        out[f"{st}_refs"].append(r.ref)
+        out[f"{st}_frames"] += int(r.metrics["frames_annotated"])
+        # the stage's own timers: rasterization (+ the shape stage's virtual pressure render)
+        out["render_s"] += r.metrics["render_share"] * r.metrics["seconds"]
+        return r
+
+    for s in ges:
+        rp = timed("pose", lambda: run_pose(s.store, s.ingest, s.sync, s.init, rc.ref, PoseConfig(), device=device))
+        timed("shape", lambda: run_shape(s.store, s.ingest, s.sync, s.init, rp.ref, ShapeConfig(), device=device))
     return out
 
 
@@ -140,19 +175,24 @@ def accuracy(session: Path, run: dict) -> dict:
     res["shape_init_canonical_v2v_mm"] = float(np.linalg.norm(_hand(layer, med, *zeros)[1][0] - v_gt, axis=-1).mean() * 1000)
     res["shape_calibrated_canonical_v2v_mm"] = float(
         np.linalg.norm(_hand(layer, cb, *zeros)[1][0] - v_gt, axis=-1).mean() * 1000)
-    Js, Vs, Jis, Vis, Jgs, Vgs = [], [], [], [], [], []
-    for s, ref in zip(run["pose_seqs"], run["pose_refs"]):
+    Js, Vs, Jis, Vis, Jgs, Vgs, Jss, Vss = [], [], [], [], [], [], [], []
+    for s, ref, sref in zip(run["pose_seqs"], run["pose_refs"], run["shape_refs"]):
         gt = load_groundtruth(session, s.name)
         Jg, Vg = _hand(layer, np.asarray(gt.mano["betas"], np.float64), gt.mano["full_pose"], gt.mano["transl"])
         with h5py.File(s.init.path, "r") as f:
             Ji, Vi = _hand(layer, f["betas"][()], f["full_pose"][()], f["transl"][()])
         with h5py.File(ref.path, "r") as f:
             ann, J, V = f["has_annotation"][()], f["joints"][()], f["vertices"][()]
-        for acc, x in ((Js, J), (Vs, V), (Jis, Ji), (Vis, Vi), (Jgs, Jg), (Vgs, Vg)):
+        with h5py.File(sref.path, "r") as f:
+            ann = ann & f["has_annotation"][()].astype(bool)
+            Jsh, Vsh = f["joint_position"][()], f["vertices"][()]
+        for acc, x in ((Js, J), (Vs, V), (Jis, Ji), (Vis, Vi), (Jgs, Jg), (Vgs, Vg), (Jss, Jsh), (Vss, Vsh)):
             acc.append(x[ann])
     cat = np.concatenate
     res.update({f"pose_{k}": v for k, v in _errors(cat(Js), cat(Vs), cat(Jgs), cat(Vgs)).items()})
+    res.update({f"shape_{k}": v for k, v in _errors(cat(Jss), cat(Vss), cat(Jgs), cat(Vgs)).items()})
     res.update({f"pose_init_{k}": v for k, v in _errors(cat(Jis), cat(Vis), cat(Jgs), cat(Vgs)).items()})
+    res.update({f"shape_init_{k}": res[f"pose_init_{k}"] for k in ("mpjpe_mm", "tips_mm", "v2v_mm")})
     return res
 
 
@@ -189,14 +229,26 @@ def main(argv=None) -> dict:
         "calibration_s_per_frame_cpu": med([r["cal_cpu"] / max(r["cal_frames"], 1) for r, _ in runs]),
         "pose_s_per_frame_wall": med([r["pose_wall"] / max(r["pose_frames"], 1) for r, _ in runs]),
         "pose_s_per_frame_cpu": med([r["pose_cpu"] / max(r["pose_frames"], 1) for r, _ in runs]),
+        "shape_frames": r0["shape_frames"],
+        "shape_s_per_frame_wall": med([r["shape_wall"] / max(r["shape_frames"], 1) for r, _ in runs]),
+        "shape_s_per_frame_cpu": med([r["shape_cpu"] / max(r["shape_frames"], 1) for r, _ in runs]),
+        # the issue's figure: one annotated frame = its pose optimization + its shape refinement
+        "pose_shape_s_per_frame_wall": med([r["pose_wall"] / max(r["pose_frames"], 1)
+                                            + r["shape_wall"] / max(r["shape_frames"], 1) for r, _ in runs]),
+        "pose_shape_s_per_frame_cpu": med([r["pose_cpu"] / max(r["pose_frames"], 1)
+                                           + r["shape_cpu"] / max(r["shape_frames"], 1) for r, _ in runs]),
+        "pose_shape_render_share": med([r["render_s"] / max(r["pose_wall"] + r["shape_wall"], 1e-9) for r, _ in runs]),
         **acc,
     }
     print(f"{'stage':<12} {'frames':>6} {'s/frame wall':>13} {'s/frame CPU':>12} {'MPJPE mm':>9} {'tips mm':>8} "
           f"{'V2V mm':>7} {'init MPJPE mm':>14} {'init tips mm':>13} {'init V2V mm':>12}")
-    for st, n in (("calibration", out["calibration_frames"]), ("pose", out["pose_frames"])):
+    for st, n in (("calibration", out["calibration_frames"]), ("pose", out["pose_frames"]),
+                  ("shape", out["shape_frames"])):
         print(f"{st:<12} {n:>6} {out[f'{st}_s_per_frame_wall']:>13.2f} {out[f'{st}_s_per_frame_cpu']:>12.2f} "
               f"{out[f'{st}_mpjpe_mm']:>9.2f} {out[f'{st}_tips_mm']:>8.2f} {out[f'{st}_v2v_mm']:>7.2f} "
               f"{out[f'{st}_init_mpjpe_mm']:>14.2f} {out[f'{st}_init_tips_mm']:>13.2f} {out[f'{st}_init_v2v_mm']:>12.2f}")
+    print(f"pose + shape: {out['pose_shape_s_per_frame_wall']:.2f} s wall / {out['pose_shape_s_per_frame_cpu']:.2f} s CPU "
+          f"per annotated frame (target <= 3 on 2 CPU cores), {100 * out['pose_shape_render_share']:.0f}% of it rendering")
     print()
     print(f"{'shape':<12} {'beta L2 error':>14} {'canonical V2V mm':>17}")
     print(f"{'init median':<12} {out['betas_init_l2_error']:>14.2f} {out['shape_init_canonical_v2v_mm']:>17.2f}")
