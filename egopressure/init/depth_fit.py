@@ -401,7 +401,7 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
                        scale_m: float = 0.004, silhouette_weight: float = 1.0, pca_prior: float = 1e-7,
                        scale_start_m: float | None = None, pad_band_m: float = 0.0, pad_weight: float = 1.0,
                        max_points: int = 3000, intersection_weight: float = 0.0, intersection_sigma_mm: float = 0.5,
-                       intersection_rounds: int = 2, maxfun_factor: float = 1.5) -> CloudFit:
+                       intersection_rounds: int = 4, maxfun_factor: float = 1.5) -> CloudFit:
     """Articulated MANO fit of all frames to their clouds and silhouettes.
 
     Unknowns per frame: global orientation (3), an articulation change in the
