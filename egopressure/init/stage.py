@@ -671,12 +671,13 @@ class Initializer:
                 # Start k: each frame's k-th best rigid fit (frames with fewer candidates sit out);
                 # the last, with `depth_neutral_start`: the best rigid fit, articulation neutral.
                 neutral = cfg.depth_neutral_start and k == n_starts - 1
-                use = np.array([fitted[t] and len(starts[t]) > (0 if neutral else k) for t in range(T)])
+                rank = 0 if neutral else k  # which rigid fit the start takes
+                use = np.array([fitted[t] and len(starts[t]) > rank for t in range(T)])
                 if not use.any():
                     continue
                 fp0, tr0 = full_pose.copy(), transl.copy()
                 for t in np.nonzero(use)[0]:
-                    fp0[t], tr0[t] = starts[t][0 if neutral else k][1], starts[t][0 if neutral else k][2]
+                    fp0[t], tr0[t] = starts[t][rank][1], starts[t][rank][2]
                     if neutral:
                         fp0[t, 3:] = layer.model.hands_mean
                 cf = fit_mano_to_clouds(layer, [clouds[t] if use[t] else None for t in range(T)], evidence,
