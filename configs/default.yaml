@@ -97,6 +97,7 @@ init:
   keying_green_margin: 18.0
   keying_dark_red: 55.0
   threads: 1
+  calibration_frame_stride: 2
 calibration:
   pose:
     hand_model: synthetic

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import Field, ValidationError
+from pydantic import Field, ValidationError, model_validator
 
 from egopressure.configbase import ConfigBase, canonical_json, content_hash
 from egopressure.fit.config import CalibrationConfig, PoseConfig, ShapeConfig
@@ -77,6 +77,14 @@ class PipelineConfig(ConfigBase):
     qa: QaConfig = Field(default_factory=QaConfig)
     export: ExportConfig = Field(default_factory=ExportConfig)
     runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)
+
+    @model_validator(mode="after")
+    def _calibration_frames_initialized(self) -> "PipelineConfig":
+        k, m = self.init.calibration_frame_stride, self.calibration.frame_stride
+        if m % k:
+            raise ValueError(f"calibration.frame_stride={m} fits frames that init.calibration_frame_stride={k} "
+                             f"leaves uninitialized: it must be a multiple of it")
+        return self
 
     def section(self, name: str) -> ConfigBase:
         """One stage's config (what its stage key hashes)."""

@@ -37,6 +37,12 @@ def test_wrong_type_is_named():
         load_config(overrides=["ingest.workers=many"])
 
 
+def test_calibration_stride_must_fit_the_initialized_frames():
+    assert load_config(overrides=["init.calibration_frame_stride=2", "calibration.frame_stride=4"])
+    with pytest.raises(ConfigError, match=r"calibration\.frame_stride=2.*init\.calibration_frame_stride=3"):
+        load_config(overrides=["init.calibration_frame_stride=3"])
+
+
 def test_override_parsing():
     assert parse_override("pose.lr=0.003") == (["pose", "lr"], 0.003)
     assert parse_override("a.b=[1, 2]") == (["a", "b"], [1, 2])

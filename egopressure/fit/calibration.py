@@ -5,10 +5,11 @@ Each participant records, per hand, a calibration sequence: the hand turns
 slowly, fingers spread, so every camera sees it. On it the MANO betas are
 optimized jointly with the per-frame pose and translation, with the
 pose-optimization objective plus an l2 penalty on the betas; the betas are
-one variable shared by every batch (carried from batch to batch), and every
-`frame_stride`-th usable frame is fitted. The other sequences of that
-participant and hand take these betas as fixed (`run_pose(...,
-calibration=ref)`).
+one variable shared by every batch (carried from batch to batch), and the
+usable frames t with t % `frame_stride` == 0 are fitted (init initializes
+only those on a calibration sequence: `InitConfig.calibration_frame_stride`).
+The other sequences of that participant and hand take these betas as fixed
+(`run_pose(..., calibration=ref)`).
 
 Two details keep it from diverging. The fitted frames are a strided subset
 of a hand that turns, so L_temp counts only triplets of frames that are
@@ -110,7 +111,10 @@ def _calibrate(out: StageWriter, ingest, sync, init, cfg: CalibrationConfig, pro
         if len(usable) == 0:
             raise CalibrationError(f"sequence {meta.name!r} ({init.path}): no frame with {pcfg.render.min_views} "
                                    f"usable views to calibrate on")
-        chosen = usable[::cfg.frame_stride]
+        if not (usable % cfg.frame_stride == 0).any():
+            raise CalibrationError(f"sequence {meta.name!r} ({init.path}): no usable frame on the frame_stride "
+                                   f"{cfg.frame_stride} grid (t % {cfg.frame_stride} == 0) to calibrate on")
+        chosen = usable[usable % cfg.frame_stride == 0]
         start = est.median_betas() if cfg.betas_start == "init" else np.zeros(est.betas.shape[1])
         start = np.clip(start, -cfg.max_abs_beta, cfg.max_abs_beta)
         betas = fitter.tensor(start).clone()

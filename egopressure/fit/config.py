@@ -159,7 +159,8 @@ class CalibrationConfig(ConfigBase):
     pose: PoseConfig = Field(default_factory=PoseConfig)
     """The pose objective, schedule and batches used during calibration."""
     frame_stride: int = Field(2, ge=1)
-    """Optimize every k-th usable frame of the calibration sequence (betas need a subset)."""
+    """Optimize the usable timeline frames t % k == 0 of the calibration sequence (betas need a subset;
+    a multiple of `InitConfig.calibration_frame_stride`, the frames init initializes there)."""
     lr_betas: float = Field(0.1, gt=0)
     """Adam learning rate of the betas (units of beta; with `betas_step_by_effect`, of the beta that moves the mesh most)."""
     weight_betas: float = Field(0.2, ge=0)

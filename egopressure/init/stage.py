@@ -56,6 +56,14 @@ A view without a hand, or rejected as an outlier, is recorded (NaN box, not
 in `views_used`) and left out; a frame with fewer than 2 usable views is
 flagged (bit 0 of `flags`) for the optimizer, never dropped.
 
+On a β-calibration sequence only the frames the calibration fits are
+initialized: timeline frames t with t % `calibration_frame_stride` == 0
+(`CalibrationConfig.frame_stride` must be a multiple; nothing else reads
+init there). The others are written empty (no boxes, masks 0, NaN
+translation) and flagged (bit 1 of `flags`). On the demo session this halves
+the calibration sequence's init, the start of the session's critical path
+(init -> calibration -> every other sequence's pose).
+
 The stage key includes the sha256 of every model file the config resolves to
 (`InitStageDef`): pointing the config at other ONNX files, or replacing a
 file in place, re-runs init and everything after it.
@@ -85,6 +93,8 @@ MEDIAPIPE_ONNX = "hand_landmark_full.onnx"
 """File name of the converted MediaPipe landmark model (built by `make models`, not committed)."""
 FLAG_FEW_VIEWS = 1
 """`flags` bit 0: fewer than 2 usable views."""
+FLAG_SKIPPED = 2
+"""`flags` bit 1: a calibration sequence's frame off `calibration_frame_stride`, not initialized."""
 
 
 class InitConfig(ConfigBase):
@@ -199,6 +209,9 @@ class InitConfig(ConfigBase):
     keying_dark_red: float = 55.0
     threads: int = Field(1, ge=1)
     """onnxruntime threads per model (how to run; the output does not depend on it)."""
+    calibration_frame_stride: int = Field(2, ge=1)
+    """On a β-calibration sequence, initialize only the timeline frames t % k == 0 (the calibration
+    fits no others; `CalibrationConfig.frame_stride` must be a multiple of k). 1: every frame."""
 
 
 # -- model files and the stage key --------------------------------------------------
@@ -451,8 +464,13 @@ class Initializer:
         kp3_views = np.zeros((T, 21), np.int16)
         chosen = np.full(T, -1, np.int16)
         clouds: list = [None] * T
+        stride = cfg.calibration_frame_stride if frames.meta.is_calibration else 1
+        skipped = np.arange(T) % stride != 0
         t_start = time.perf_counter()
         for t in range(T):
+            if skipped[t]:
+                progress.advance("init frames", t + 1, T)
+                continue
             views: dict[int, ViewResult] = {}
             imgs: dict[int, np.ndarray] = {}
             depths: dict[int, np.ndarray] = {}
@@ -572,7 +590,7 @@ class Initializer:
             full_pose, transl, root, depth_fitted = self._depth_refine(
                 layer, betas, full_pose, transl, root, clouds, view_pose, views_used, depth_views, masks, cams)
         pose_pca = articulation_to_pca(full_pose[:, 3:], model.hands_components, cfg.pca_components)
-        flags = np.where(n_used < 2, FLAG_FEW_VIEWS, 0).astype(np.uint8)
+        flags = np.where(skipped, FLAG_SKIPPED, np.where(n_used < 2, FLAG_FEW_VIEWS, 0)).astype(np.uint8)
         with torch.no_grad():
             kp_init = layer(torch.as_tensor(np.tile(betas, (T, 1)), dtype=torch.float64),
                             torch.as_tensor(full_pose, dtype=torch.float64),
@@ -606,11 +624,13 @@ class Initializer:
         f.attrs["hand_side"] = side
         f.attrs["backend"] = cfg.backend
         f.attrs["view_tokens"] = list(STATIC_TOKENS)
+        n_init = max(int((~skipped).sum()), 1)
         out.metrics.update({
-            "frames": float(T), "flagged_frames": float((flags & FLAG_FEW_VIEWS > 0).sum()),
-            "views_used_median": float(np.median(n_used)) if T else 0.0,
-            "detections": float(has_detection.sum()), "s_per_frame": (time.perf_counter() - t_start) / max(T, 1),
-            "views_s_per_frame": t_views / max(T, 1), "depth_fitted_frames": float(depth_fitted.sum()),
+            "frames": float(T), "frames_initialized": float((~skipped).sum()),
+            "flagged_frames": float((flags & FLAG_FEW_VIEWS > 0).sum()),
+            "views_used_median": float(np.median(n_used[~skipped])) if (~skipped).any() else 0.0,
+            "detections": float(has_detection.sum()), "s_per_frame": (time.perf_counter() - t_start) / n_init,
+            "views_s_per_frame": t_views / n_init, "depth_fitted_frames": float(depth_fitted.sum()),
         })
         out.summary["models"] = {k: file_digest(p) for k, p in resolved_models(cfg).items()}
 
@@ -734,5 +754,5 @@ class Initializer:
         return out
 
 
-__all__ = ["FLAG_FEW_VIEWS", "InitConfig", "InitStageDef", "Initializer", "STAGE", "file_digest", "models_digest",
+__all__ = ["FLAG_FEW_VIEWS", "FLAG_SKIPPED", "InitConfig", "InitStageDef", "Initializer", "STAGE", "file_digest", "models_digest",
            "resolved_models", "run_init"]

@@ -44,6 +44,7 @@ def test_calibration_layout(ws):
         assert np.isfinite(f["full_pose"][()][fitted]).all() and np.isfinite(f["transl"][()][fitted]).all()
         assert np.isnan(f["full_pose"][()][~fitted]).all()
         assert np.all(np.diff(frames) >= CALIBRATION_CFG.frame_stride)
+        assert np.all(frames % CALIBRATION_CFG.frame_stride == 0)  # the frames init initialized there
         assert f.attrs["participant"] == "p_001" and f.attrs["hand_side"] == "right"
         assert not f.attrs["fallback"]
 

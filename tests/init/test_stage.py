@@ -4,7 +4,7 @@ import h5py
 import numpy as np
 import pytest
 
-from egopressure.init.stage import FLAG_FEW_VIEWS, STAGE, InitConfig, resolved_models
+from egopressure.init.stage import FLAG_FEW_VIEWS, FLAG_SKIPPED, STAGE, InitConfig, resolved_models
 from egopressure.pipeline import StageDef, StageRef
 
 
@@ -110,3 +110,32 @@ def test_stage_on_session_with_a_blind_camera(blanked_sequence, tiny_onnx, tmp_p
     # Up to date: the second call reads the key only.
     again = run_init(store, ing, sync, cfg)
     assert not again.computed and again.key == res.key
+
+
+@pytest.mark.slow
+def test_calibration_sequence_initializes_only_the_calibration_frames(tmp_path, tiny_onnx):
+    """On a β-calibration sequence init runs on the frames t % calibration_frame_stride == 0
+    only; the others are written empty and flagged, never dropped."""
+    from egopressure.init.stage import run_init
+    from egopressure.synth.config import sim_preset
+    from egopressure.synth.session import simulate_session
+    from sim_helpers import ingest_and_sync
+
+    cfg = sim_preset("tiny", color_scale=0.25, depth_scale=0.5, workers=1)
+    session = simulate_session(tmp_path / "session", cfg)
+    seq = "p_001_calibration_routine_right"
+    store, ing, sync = ingest_and_sync(session, seq, tmp_path / "store")
+    paths = _user_models(tmp_path, tiny_onnx)
+    icfg = InitConfig(backend="sam+hamer", min_mask_score=0.0, max_residual_px=1e6, keypoint_max_residual_px=1e6,
+                      fit_iterations=5, depth_refine=False, calibration_frame_stride=3, **paths)
+    res = run_init(store, ing, sync, icfg)
+    with h5py.File(res.ref.path, "r") as f:
+        T = len(f["flags"])
+        off = np.arange(T) % 3 != 0
+        flags, det = f["flags"][()], f["has_detection"][()]
+        np.testing.assert_array_equal(flags & FLAG_SKIPPED > 0, off)
+        assert not det[off].any() and det[~off].any(1).mean() > 0.8
+        assert np.isnan(f["transl"][()][off]).all() and np.isnan(f["boxes"][()][off]).all()
+        assert f["masks"][np.flatnonzero(off)[0]].max() == 0
+        assert np.isfinite(f["transl"][()][~off]).all(1).mean() > 0.8
+    assert res.metrics["frames_initialized"] == (~off).sum() < T
