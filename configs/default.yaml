@@ -146,6 +146,8 @@ calibration:
     first_batch_iterations_factor: 2.0
     warm_start: true
     revert_diverged: true
+    backward_pass: true
+    backward_pass_ratio: 1.5
     align_translation: true
     lr_orient: 0.005
     lr_pose: 0.015
@@ -225,6 +227,8 @@ pose:
   first_batch_iterations_factor: 2.0
   warm_start: true
   revert_diverged: true
+  backward_pass: true
+  backward_pass_ratio: 1.5
   align_translation: true
   lr_orient: 0.005
   lr_pose: 0.015

@@ -116,6 +116,12 @@ class PoseConfig(ConfigBase):
     with the lowest objective (L_R + intersection + pad terms)."""
     revert_diverged: bool = True
     """A frame the iterations leave with a higher objective than its start keeps its start (flag 8)."""
+    backward_pass: bool = True
+    """After the batches, optimize the first batch's frames that ended above `backward_pass_ratio` x the
+    second batch's median objective once more, from the second batch's first frame (the first batch has
+    no predecessor to warm-start from); each frame keeps the lower objective."""
+    backward_pass_ratio: float = Field(1.5, ge=1.0)
+    """See `backward_pass`."""
     align_translation: bool = True
     """Before the render iterations, move each frame's translation so that the rendered
     silhouettes' centroids and median depths match the observed ones (Gauss-Newton, no rasterizer gradients)."""

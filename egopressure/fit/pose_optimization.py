@@ -31,6 +31,14 @@ Per batch:
 4. a frame whose objective ends above its start's keeps the start
    (`revert_diverged`, flag 8): the demo's palm press had a frame thrown
    79 mm off, whose batch's correction then misplaced the next batches.
+The first batch has no predecessor to warm-start from. With
+`backward_pass`, its frames whose objective ends above `backward_pass_ratio`
+times the second batch's median are optimized once more after the forward
+pass, from the second batch's first frame (orientation and articulation,
+translation corrected by that batch's median correction) as a further start,
+and each keeps the lower objective of its two results: on the demo's palm
+press the hand comes down onto the pad in the first batch, whose frames stayed
+7-11 mm off while every later batch reached 2 mm.
 
 `optimize_sequence` runs the batches over a sequence (also used by
 β-calibration with a shared, l2-regularized betas variable);
@@ -415,6 +423,48 @@ def annotatable_frames(source: ObservationSource, init: InitEstimate, min_views:
     return flags == 0, flags
 
 
+def _objective_of(losses: np.ndarray, cfg: PoseConfig) -> np.ndarray:
+    """(F,) `_frame_objective` of recorded per-frame losses (F, len(LOSS_NAMES))."""
+    i = {k: LOSS_NAMES.index(k) for k in ("L_R", "L_insec", "L_pad")}
+    return (losses[:, i["L_R"]] + cfg.weight_intersection * losses[:, i["L_insec"]]
+            + cfg.weight_pad_collision * losses[:, i["L_pad"]])
+
+
+def _backward_pass(fitter: Fitter, source: ObservationSource, init: InitEstimate, init_pca: np.ndarray,
+                   betas: Tensor, first: np.ndarray, second: BatchResult, res: "SequenceFit", cfg: PoseConfig,
+                   **kw) -> int:
+    """Re-optimize the first batch's frames (`first` (B,) timeline indices)
+    whose objective in `res` ends above `cfg.backward_pass_ratio` times the
+    second batch's median, with the second batch's first frame as a further
+    start; a frame keeps the lower objective of its two results. Updates
+    `res` in place; returns the iterations run."""
+    obj = _objective_of(res.losses[first], cfg)
+    bad = first[obj > cfg.backward_pass_ratio * np.median(_objective_of(np.stack(
+        [second.losses[k] for k in LOSS_NAMES], -1), cfg))]
+    if not len(bad):
+        return 0
+    correction = np.median(second.transl - init.transl[second.frames], axis=0)
+    start = {"orient": init.full_pose[bad, :3], "pca": init_pca[bad], "transl": init.transl[bad] + correction}
+    cand = {"orient": np.repeat(second.orient[:1], len(bad), 0), "pca": np.repeat(second.pca[:1], len(bad), 0),
+            "transl": start["transl"]}
+    # the forward pass's own result is a start too: the second pass can only keep or lower the objective
+    keep = {"orient": res.orient[bad], "pca": res.pca[bad], "transl": res.transl[bad]}
+    r = pose_optimization(fitter, source, bad, betas, start, cfg, candidates=[cand, keep],
+                          revert_diverged=cfg.revert_diverged, **kw)
+    new = np.stack([r.losses[k] for k in LOSS_NAMES], -1)
+    better = _objective_of(new, cfg) < _objective_of(res.losses[bad], cfg)
+    fr = bad[better]
+    if len(fr):
+        res.orient[fr], res.pca[fr], res.transl[fr] = r.orient[better], r.pca[better], r.transl[better]
+        res.vertices[fr], res.keypoints[fr], res.normals[fr] = (r.vertices[better], r.keypoints[better],
+                                                                r.normals[better])
+        res.losses[fr] = new[better]
+        res.flags[fr] &= ~np.uint8(FLAG_REVERTED)
+        if r.reverted is not None:
+            res.flags[fr[r.reverted[better]]] |= FLAG_REVERTED
+    return r.steps
+
+
 def optimize_sequence(fitter: Fitter, source: ObservationSource, init: InitEstimate, betas: np.ndarray,
                       cfg: PoseConfig, frames: np.ndarray | None = None, *, betas_param: Tensor | None = None,
                       betas_lr: float = 0.0, betas_weight: float = 0.0, max_abs_beta: float = 3.0,
@@ -434,6 +484,7 @@ def optimize_sequence(fitter: Fitter, source: ObservationSource, init: InitEstim
                       np.full((T, len(LOSS_NAMES)), np.nan), np.zeros(T, bool), flags, 0, np.asarray(betas, float))
     betas_t = fitter.tensor(betas)
     prev: BatchResult | None = None
+    second: BatchResult | None = None
     correction = np.zeros(3)
     step = 0
     batches = [todo[i:i + cfg.batch_size] for i in range(0, len(todo), cfg.batch_size)]
@@ -466,6 +517,13 @@ def optimize_sequence(fitter: Fitter, source: ObservationSource, init: InitEstim
         res.has_annotation[fr] = True
         progress.advance(f"{prefix} frames", int(res.has_annotation.sum()), int(len(todo)))
         prev = r
+        if bi == 1:
+            second = r
+    if cfg.backward_pass and len(batches) > 1:
+        step += _backward_pass(fitter, source, init, init_pca, betas_t, batches[0], second, res, cfg,
+                               betas_param=betas_param, betas_lr=betas_lr, betas_weight=betas_weight,
+                               max_abs_beta=max_abs_beta, betas_step_scale=betas_step_scale, progress=progress,
+                               step=step, prefix=prefix)
     res.steps = step
     if betas_param is not None:
         res.betas = betas_param.detach().cpu().double().numpy()

@@ -161,3 +161,43 @@ def test_a_frame_the_iterations_leave_worse_keeps_its_start(ws):
     np.testing.assert_allclose(kept.transl, start["transl"], atol=1e-6)
     np.testing.assert_allclose(kept.pca, start["pca"], atol=1e-5)
     assert FLAG_REVERTED == 8
+
+
+def test_backward_pass_recovers_a_first_batch_lost_from_init(ws):
+    """The first batch has no predecessor to warm-start from: started from an
+    init turned 2 rad about the vertical, it ends far off. The backward pass
+    restarts it from the second batch's first frame and brings it back; the
+    later batches stay exactly as the forward pass left them."""
+    from scipy.spatial.transform import Rotation
+
+    from egopressure.fit.inputs import InitEstimate
+    from egopressure.fit.observations import ObservationSource
+    from egopressure.fit.pose_optimization import optimize_sequence
+    from egopressure.io.frames import SequenceFrames
+    from egopressure.synth import load_groundtruth
+
+    seq = ws.gesture_seq
+    gt = load_groundtruth(ws.session_dir, seq.name)
+    J_gt, _, _ = groundtruth_hand(ws.session_dir, seq.name)
+    cfg = PoseConfig(batch_size=3, first_batch_iterations_factor=1.0,
+                     render=RenderObjectiveConfig(crop_schedule=((32, 8),)))
+    fitter = Fitter(cfg.hand_model, "right", cfg.render, "cpu")
+    est = InitEstimate.load(seq.init)
+    with SequenceFrames(seq.ingest, seq.sync) as frames:
+        src = ObservationSource(frames, est, cfg.render, fitter.device)
+        fr = np.flatnonzero(src.usable_views().sum(1) >= 2)[:6]
+        est.full_pose, est.transl, est.pose_pca = est.full_pose.copy(), est.transl.copy(), None
+        est.full_pose[fr], est.transl[fr] = gt.mano["full_pose"][fr], gt.mano["transl"][fr]
+        turned = Rotation.from_rotvec([0.0, 0.0, 2.0]) * Rotation.from_rotvec(est.full_pose[fr[:3], :3])
+        est.full_pose[fr[:3], :3] = turned.as_rotvec()
+        on = optimize_sequence(fitter, src, est, gt.mano["betas"], cfg, frames=fr)
+        off = optimize_sequence(fitter, src, est, gt.mano["betas"], cfg.model_copy(update={"backward_pass": False}),
+                                frames=fr)
+    est.close()
+
+    def err(res, f):
+        return np.linalg.norm(res.keypoints[f] - J_gt[f], axis=-1).mean()
+
+    assert err(off, fr[:3]) > 0.02, "the turned first batch should stay lost without the backward pass"
+    assert err(on, fr[:3]) < 0.3 * err(off, fr[:3]), (err(on, fr[:3]), err(off, fr[:3]))
+    np.testing.assert_array_equal(on.keypoints[fr[3:]], off.keypoints[fr[3:]])
