@@ -36,7 +36,8 @@ The first batch has no predecessor to warm-start from. With
 times the second batch's median are optimized once more after the forward
 pass, from the second batch's first frame (orientation and articulation,
 translation corrected by that batch's median correction) as a further start,
-and each keeps the lower objective of its two results: on the demo's palm
+betas fixed (in β-calibration too), and each keeps the lower objective of its
+two results: on the demo's palm
 press the hand comes down onto the pad in the first batch, whose frames stayed
 7-11 mm off while every later batch reached 2 mm.
 
@@ -520,10 +521,11 @@ def optimize_sequence(fitter: Fitter, source: ObservationSource, init: InitEstim
         if bi == 1:
             second = r
     if cfg.backward_pass and len(batches) > 1:
-        step += _backward_pass(fitter, source, init, init_pca, betas_t, batches[0], second, res, cfg,
-                               betas_param=betas_param, betas_lr=betas_lr, betas_weight=betas_weight,
-                               max_abs_beta=max_abs_beta, betas_step_scale=betas_step_scale, progress=progress,
-                               step=step, prefix=prefix)
+        # β-calibration: the betas stay as the forward pass left them (a re-fit of a few frames
+        # must not pull the shape every frame shares).
+        fixed = betas_t if betas_param is None else betas_param.detach().clone()
+        step += _backward_pass(fitter, source, init, init_pca, fixed, batches[0], second, res, cfg,
+                               progress=progress, step=step, prefix=prefix)
     res.steps = step
     if betas_param is not None:
         res.betas = betas_param.detach().cpu().double().numpy()
