@@ -32,51 +32,55 @@ JSON object (units in the key names).
 10 pressure iterations; calibration at the quick pose schedule, every 2nd
 frame) so that the 11 variants x 16 frames run in ~7 minutes on 2 cores.
 
-Measured (CPU, 1 torch thread, 2 cores shared with other jobs; the tiny
-preset session, seed 0: calibration routine + index_press_high, 16 pulses
-each, 320 x 180 colour; 14 annotated frames, 24 click-triangulated tips kept;
-~7 min in all; with the shape stage's earlier `lr_displacement` of 3e-4, the
-default is now 1e-4), `.venv/bin/python benchmarks/ablation.py --quick --session out/smoke/session`:
+Measured at 0d03a02 (CPU, 1 torch thread, 2 cores; the tiny preset session,
+seed 0: calibration routine + index_press_high, 16 pulses each, 320 x 180
+colour; 14 annotated frames, 24 click-triangulated tips kept; ~5 min in
+all), `.venv/bin/python benchmarks/ablation.py --quick --session out/smoke/session`:
 
     variant           tips vs clicks mm  median mm  tips vs GT mm  MPJPE mm     L_D     L_M   s
     init                          14.91                     13.06     11.78  0.3550  0.2538
-    full                           5.34       4.19           4.76      3.35  0.1720  0.0967  31
-    no_mask                        5.25       4.40           5.24      3.80  0.1782  0.1045  37
-    no_appearance                  5.01       5.01           4.61      3.38  0.1724  0.0979  45
-    no_depth                       4.85       4.38           4.76      3.71  0.1809  0.1004  35
-    no_intersection                4.03       3.91           4.42      3.08  0.1666  0.0912  47
-    no_temporal                    4.52       4.28           4.77      3.15  0.1679  0.0937  40
-    no_arap                        5.33       4.19           4.77      3.35  0.1717  0.0964  16
-    no_normal                      5.32       4.19           4.75      3.35  0.1721  0.0966  17
-    no_laplacian                   5.34       4.21           4.75      3.35  0.1714  0.0962  14
-    no_offset                      5.34       4.20           4.76      3.35  0.1722  0.0967  11
-    no_pressure                    5.38       4.33           4.77      3.36  0.1711  0.0964  15
+    full                           4.38       3.58           4.65      3.37  0.1742  0.0843  18
+    no_mask                        4.45       3.68           5.17      4.05  0.1854  0.0966  20
+    no_appearance                  4.24       3.48           4.62      3.31  0.1723  0.0828  18
+    no_depth                       4.19       3.77           4.63      3.70  0.1822  0.0903  83
+    no_intersection                3.76       3.28           4.85      3.54  0.1674  0.0830  18
+    no_temporal                    4.94       4.43           5.86      3.98  0.1756  0.0883  21
+    no_arap                        4.38       3.57           4.65      3.37  0.1741  0.0844   9
+    no_normal                      4.38       3.57           4.65      3.37  0.1743  0.0844   9
+    no_laplacian                   4.38       3.60           4.65      3.37  0.1743  0.0846   9
+    no_offset                      4.38       3.58           4.65      3.37  0.1741  0.0843   8
+    no_pressure                    4.38       3.58           4.65      3.37  0.1737  0.0840   8
+
+The run before the pose stage's backward pass (80d1539 + the init stride)
+gave the same figures to the last digit; no_depth took 18 s there (83 s
+here, not investigated).
 
 What it shows (and where it disagrees with the paper's table: 5.68 mm full,
 7.7-8.6 mm for every ablated term):
 
-- The full objective takes init's 14.9 mm tips error (vs clicks) to 5.3 mm,
-  L_D 0.355 -> 0.172 and L_M 0.254 -> 0.097: the same size of gain as the
-  paper's (its full: 5.68 mm, L_D 0.125, L_M 0.049).
-- Dropping the mask or the depth term is the only ablation that hurts
-  consistently: MPJPE 3.35 -> 3.80 / 3.71 mm and both hard losses up (L_M
-  0.097 -> 0.104 / 0.100, L_D 0.172 -> 0.178 / 0.181); without the mask the
-  tips vs ground truth go 4.76 -> 5.24 mm.
-- Dropping the intersection or the temporal term *improves* every figure
-  here (intersection: tips vs GT 4.42 mm, MPJPE 3.08 mm). The simulated
-  index press has no finger-finger contact and smooth motion, and the quick
-  schedule is short: the extra terms only slow the render terms down. The
-  paper's +2.3 mm for L_insec is not reproduced on this data.
+- The full objective takes init's 14.9 mm tips error (vs clicks) to 4.4 mm
+  (4.65 mm vs the exact tips), L_D 0.355 -> 0.174 and L_M 0.254 -> 0.084:
+  the same size of gain as the paper's (its full: 5.68 mm, L_D 0.125,
+  L_M 0.049).
+- Against the ground truth, dropping the mask, the depth or the temporal
+  term hurts: MPJPE 3.37 -> 4.05 / 3.70 / 3.98 mm, tips vs GT 4.65 -> 5.17
+  / 4.63 / 5.86 mm, and L_M rises in all three (0.084 -> 0.097 / 0.090 /
+  0.088). In the previous table (older pose stage) dropping the temporal
+  term had improved every figure.
+- Dropping the intersection term lowers the tips error against the clicks
+  (3.76 mm) and the hard losses, but raises it against the exact tips
+  (4.65 -> 4.85 mm) and the MPJPE (3.37 -> 3.54 mm): the clicks column (24
+  tips) and the ground-truth column disagree, and the ground truth is the
+  one to trust. The paper's +2.3 mm is not reproduced at this size.
+- Dropping the appearance term helps slightly (MPJPE 3.31 mm): the
+  simulated skin is nearly uniform, so L_A carries little here.
 - The shape-stage terms (ARAP, normal, Laplacian, offset, pressure/contact)
-  change nothing beyond 0.05 mm: the shape stage displaces vertices by
-  0.13 mm on average (max 2.4 mm) and moves the tip keypoints by 0.15 mm, so
-  the tips error cannot see its regularizers (the paper reports 2.6-2.9 mm
-  for each). With ~8 shape iterations (`--quick`) that is partly the
-  schedule; the full schedule has not been run here.
+  change nothing beyond 0.01 mm: the shape stage displaces vertices by about
+  0.1 mm on average, and the tips error cannot see its regularizers (the
+  paper reports 2.6-2.9 mm for each). With ~8 shape iterations (`--quick`)
+  that is partly the schedule; the full schedule has not been run here.
 - 24 triangulated tips from one 16-frame sequence: differences below ~0.5 mm
-  in the clicks column are noise (the clicks' own triangulation error, and
-  a different subset of tips than the ground-truth column, which uses all 5
-  tips of the 14 annotated frames). More sequences and frames, and the
+  in the clicks column are noise. More sequences and frames, and the
   default schedules, are needed before reading the small differences.
 """
 
