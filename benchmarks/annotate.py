@@ -57,6 +57,18 @@ mm of this. The table above predates several sessions' changes and I did
 not bisect it. On the demo's ONNX-initialized palm press these changes,
 with init's new self-intersection term, took pose from 12.1 to 2.6 mm.
 
+Measured at 0d03a02 (same command, 1 repeat, machine otherwise idle), with
+the pose stage's backward pass for the first batch and the calibration
+fitting the frames t % 2 == 0 (7 of them here):
+
+    stage        frames  s/frame wall  s/frame CPU  MPJPE mm  tips mm  V2V mm
+    calibration       7          1.81         1.82      1.72     2.40    1.73
+    pose             14          1.63         1.63      3.07     4.64    2.65
+    shape            14          0.99         0.99      3.08     4.68    2.66
+    pose + shape: 2.61 s wall / 2.63 s CPU per annotated frame, 53% rendering
+
+Calibrated shape: beta L2 error 1.49, canonical V2V 1.17 mm.
+
 Before the fixes that came with this benchmark, the same session gave
 calibration 16.5 -> 51.8 mm MPJPE (diverging) and pose 12.0 -> 9.6 mm at
 2.6 s/frame wall. `--device cuda` has not been measured (no GPU was lent).
