@@ -111,10 +111,10 @@ def _calibrate(out: StageWriter, ingest, sync, init, cfg: CalibrationConfig, pro
         if len(usable) == 0:
             raise CalibrationError(f"sequence {meta.name!r} ({init.path}): no frame with {pcfg.render.min_views} "
                                    f"usable views to calibrate on")
-        if not (usable % cfg.frame_stride == 0).any():
+        chosen = usable[usable % cfg.frame_stride == 0]
+        if len(chosen) == 0:
             raise CalibrationError(f"sequence {meta.name!r} ({init.path}): no usable frame on the frame_stride "
                                    f"{cfg.frame_stride} grid (t % {cfg.frame_stride} == 0) to calibrate on")
-        chosen = usable[usable % cfg.frame_stride == 0]
         start = est.median_betas() if cfg.betas_start == "init" else np.zeros(est.betas.shape[1])
         start = np.clip(start, -cfg.max_abs_beta, cfg.max_abs_beta)
         betas = fitter.tensor(start).clone()

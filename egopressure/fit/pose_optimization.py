@@ -37,9 +37,9 @@ times the second batch's median are optimized once more after the forward
 pass, from the second batch's first frame (orientation and articulation,
 translation corrected by that batch's median correction) as a further start,
 betas fixed (in β-calibration too), and each keeps the lower objective of its
-two results: on the demo's palm
-press the hand comes down onto the pad in the first batch, whose frames stayed
-7-11 mm off while every later batch reached 2 mm.
+two results: on the demo's palm press the hand comes down onto the pad in the
+first batch, whose frames stayed 3-11 mm off while every later batch reached
+2 mm.
 
 `optimize_sequence` runs the batches over a sequence (also used by
 β-calibration with a shared, l2-regularized betas variable);

@@ -624,13 +624,14 @@ class Initializer:
         f.attrs["hand_side"] = side
         f.attrs["backend"] = cfg.backend
         f.attrs["view_tokens"] = list(STATIC_TOKENS)
-        n_init = max(int((~skipped).sum()), 1)
+        n_init = int((~skipped).sum())
         out.metrics.update({
-            "frames": float(T), "frames_initialized": float((~skipped).sum()),
+            "frames": float(T), "frames_initialized": float(n_init),
             "flagged_frames": float((flags & FLAG_FEW_VIEWS > 0).sum()),
-            "views_used_median": float(np.median(n_used[~skipped])) if (~skipped).any() else 0.0,
-            "detections": float(has_detection.sum()), "s_per_frame": (time.perf_counter() - t_start) / n_init,
-            "views_s_per_frame": t_views / n_init, "depth_fitted_frames": float(depth_fitted.sum()),
+            "views_used_median": float(np.median(n_used[~skipped])) if n_init else 0.0,
+            "detections": float(has_detection.sum()),
+            "s_per_frame": (time.perf_counter() - t_start) / max(n_init, 1),
+            "views_s_per_frame": t_views / max(n_init, 1), "depth_fitted_frames": float(depth_fitted.sum()),
         })
         out.summary["models"] = {k: file_digest(p) for k, p in resolved_models(cfg).items()}
 
@@ -754,5 +755,5 @@ class Initializer:
         return out
 
 
-__all__ = ["FLAG_FEW_VIEWS", "FLAG_SKIPPED", "InitConfig", "InitStageDef", "Initializer", "STAGE", "file_digest", "models_digest",
-           "resolved_models", "run_init"]
+__all__ = ["FLAG_FEW_VIEWS", "FLAG_SKIPPED", "InitConfig", "InitStageDef", "Initializer", "STAGE", "file_digest",
+           "models_digest", "resolved_models", "run_init"]
