@@ -102,15 +102,15 @@ calibration:
   pose:
     hand_model: synthetic
     render:
-      weight_mask: 1.0
+      weight_mask: 3.0
       weight_appearance: 1.0
       weight_depth: 1.0
       crop_margin: 1.3
       crop_schedule:
       - - 32
-        - 24
-      - - 64
         - 12
+      - - 64
+        - 20
       blur_sigma: 0.1
       blur_eps: 0.001
       texture_size: 32
@@ -141,6 +141,7 @@ calibration:
           - 0.022
           - 0.28
       min_mask_pixels: 40
+      views: masked
       min_views: 2
     batch_size: 8
     first_batch_iterations_factor: 2.0
@@ -153,7 +154,7 @@ calibration:
     lr_pose: 0.015
     lr_transl: 0.0005
     lr_texture: 0.05
-    lr_decay: 0.5
+    lr_decay: 1.0
     intersection:
       sigma_mm: 0.5
       cone_height_factor: 2.0
@@ -183,15 +184,15 @@ calibration:
 pose:
   hand_model: synthetic
   render:
-    weight_mask: 1.0
+    weight_mask: 3.0
     weight_appearance: 1.0
     weight_depth: 1.0
     crop_margin: 1.3
     crop_schedule:
     - - 32
-      - 24
-    - - 64
       - 12
+    - - 64
+      - 20
     blur_sigma: 0.1
     blur_eps: 0.001
     texture_size: 32
@@ -222,6 +223,7 @@ pose:
         - 0.022
         - 0.28
     min_mask_pixels: 40
+    views: masked
     min_views: 2
   batch_size: 8
   first_batch_iterations_factor: 2.0
@@ -234,7 +236,7 @@ pose:
   lr_pose: 0.015
   lr_transl: 0.0005
   lr_texture: 0.05
-  lr_decay: 0.5
+  lr_decay: 1.0
   intersection:
     sigma_mm: 0.5
     cone_height_factor: 2.0
@@ -294,6 +296,7 @@ shape:
         - 0.022
         - 0.28
     min_mask_pixels: 40
+    views: masked
     min_views: 2
   batch_size: 8
   lr_displacement: 0.0001
@@ -359,6 +362,7 @@ qa:
       - 0.022
       - 0.28
   min_mask_pixels: 40
+  views: masked
   hand_model: null
   contact_threshold_kpa: 1.0
   pad_supersample: 2

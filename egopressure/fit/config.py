@@ -47,8 +47,10 @@ class RenderObjectiveConfig(ConfigBase):
     """lambda_D, weight of the depth volumetric IoU loss L_D (dimensionless)."""
     crop_margin: float = Field(1.3, ge=1.0)
     """Side of the square crop around the hand box, as a multiple of the box's longer side."""
-    crop_schedule: tuple[tuple[int, int], ...] = ((32, 24), (64, 12))
-    """Coarse-to-fine levels: (crop side in pixels, Adam iterations) per level, run in order."""
+    crop_schedule: tuple[tuple[int, int], ...] = ((32, 12), (64, 20))
+    """Coarse-to-fine levels: (crop side in pixels, Adam iterations) per level, run in order. The
+    pose stage's default: the warm-started batches need little of the coarse level, and the 64-px
+    level is where the fit converges (see `PoseConfig.render` for the measurements)."""
     blur_sigma: float = Field(0.1, gt=0)
     """Soft-silhouette width, pixels^2 of the crop at its level (DIB-R exp(-d^2 / sigma) outside faces).
     The DIB-R halo adds about sqrt(pi sigma) / 2 pixels around the silhouette (0.63 px at 0.5,
@@ -65,6 +67,12 @@ class RenderObjectiveConfig(ConfigBase):
     """Scene obstacles for depth culling: axis-aligned boxes [min corner, max corner], world metres."""
     min_mask_pixels: int = Field(40, ge=1)
     """A view is usable for a frame if its hand mask has at least this many pixels (full image)."""
+    views: Literal["masked", "triangulated"] = "masked"
+    """Which views of a frame are fitted: "masked", every view whose mask init kept (init's
+    `mask_views`, the paper's all static views); "triangulated", only the inliers of init's root
+    triangulation (`views_used`). The triangulation rejects a view whose regressor keypoints are off,
+    which says nothing about its mask or depth: on the demo's index press it dropped the two nearest
+    cameras in every frame, and fitting them took the pose stage's MPJPE from 3.33 to 2.65 mm."""
     min_views: int = Field(2, ge=1)
     """Frames with fewer usable views are not annotated (kept at their initial pose and flagged)."""
 
@@ -104,8 +112,15 @@ class PoseConfig(ConfigBase):
 
     hand_model: str = "synthetic"
     """"synthetic" (the platform's MANO-format hand) or the path of an official MANO_{RIGHT,LEFT}.pkl folder."""
-    render: RenderObjectiveConfig = Field(default_factory=RenderObjectiveConfig)
-    """The render objective and crops."""
+    render: RenderObjectiveConfig = Field(default_factory=lambda: RenderObjectiveConfig(weight_mask=3.0))
+    """The render objective and crops. Measured on the demo session (pose stage alone, every masked
+    view, QA L_M over those views / MPJPE / 3D tips, index press then palm press; s per frame, one
+    thread, two runs at once): the former 24 + 12 iterations at 32 / 64 px, lr_decay 0.5, lambda_M 1:
+    0.0646 / 2.65 / 4.25 mm and 0.0643 / 1.76 / 2.97 mm, 1.15 s; lr_decay 1: 0.0610 / 2.43 / 4.07 and
+    0.0645 / 1.77 / 2.92, 1.13 s; with lambda_M 2: 0.0594 / 2.37 / 4.06 and 0.0628 / 1.73 / 2.88,
+    1.21 s; lambda_M 3 and 12 + 20 iterations (the defaults): 0.0578 / 2.10 / 3.53 and 0.0606 / 1.60
+    / 2.60, 1.30 s. 24 + 24 iterations at lambda_M 1 reached 0.0594 / 2.32 / 3.91 at 2.0 s; lambda_D
+    2 did not help (0.0590 / 2.29 / 3.94)."""
     batch_size: int = Field(8, ge=1)
     """B, consecutive frames optimized together (temporal continuity inside a batch)."""
     first_batch_iterations_factor: float = Field(2.0, ge=1.0)
@@ -134,8 +149,9 @@ class PoseConfig(ConfigBase):
     """Adam learning rate of the translation, metres (0.5 mm per step; `align_translation` does the coarse move)."""
     lr_texture: float = Field(0.05, gt=0)
     """Adam learning rate of the appearance texture."""
-    lr_decay: float = Field(0.5, gt=0, le=1)
-    """Learning rates are multiplied by this at every new crop level."""
+    lr_decay: float = Field(1.0, gt=0, le=1)
+    """Learning rates are multiplied by this at every new crop level (1: none; 0.5 left the 64-px level
+    short of converging, see `render`)."""
     intersection: IntersectionConfig = Field(default_factory=IntersectionConfig)
     """Collision detection and penalty."""
     weight_intersection: float = Field(0.002, ge=0)

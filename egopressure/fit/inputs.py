@@ -57,7 +57,9 @@ class InitEstimate:
     boxes (T, V, 4) float32 hand box x0, y0, x1, y1 (distorted colour pixels,
     NaN = none); full_pose (T, 48) flat-hand axis-angle; pose_pca (T, n) or
     None; betas (T, 10); transl (T, 3) metres; flags (T,) uint8;
-    views_used (T, V) bool; mask_pixels (T, V) int64 mask areas. Masks are
+    views_used (T, V) bool the root triangulation's inliers; mask_views
+    (T, V) bool the views whose mask init kept (`views_used` for an init
+    file without the field); mask_pixels (T, V) int64 mask areas. Masks are
     read per frame and view with `mask(t, v)` ((H, W) uint8 0/1)."""
 
     path: str
@@ -68,6 +70,7 @@ class InitEstimate:
     transl: np.ndarray
     flags: np.ndarray
     views_used: np.ndarray
+    mask_views: np.ndarray
     mask_pixels: np.ndarray
 
     @staticmethod
@@ -86,6 +89,7 @@ class InitEstimate:
                 area = np.zeros((t, v), np.int64)
                 for i in range(t):
                     area[i] = masks[i].reshape(v, -1).sum(-1)
+            used = f["views_used"][()].astype(bool) if "views_used" in f else np.ones((t, v), bool)
             est = InitEstimate(
                 path=p,
                 boxes=_read(f, "boxes", p).astype(np.float64),
@@ -94,10 +98,12 @@ class InitEstimate:
                 betas=_read(f, "betas", p).astype(np.float64),
                 transl=_read(f, "transl", p).astype(np.float64),
                 flags=f["flags"][()] if "flags" in f else np.zeros(t, np.uint8),
-                views_used=f["views_used"][()].astype(bool) if "views_used" in f else np.ones((t, v), bool),
+                views_used=used,
+                mask_views=f["mask_views"][()].astype(bool) if "mask_views" in f else used,
                 mask_pixels=area,
             )
-        for name, want in (("boxes", (t, v, 4)), ("full_pose", (t, 48)), ("betas", (t, 10)), ("transl", (t, 3))):
+        for name, want in (("boxes", (t, v, 4)), ("full_pose", (t, 48)), ("betas", (t, 10)), ("transl", (t, 3)),
+                       ("views_used", (t, v)), ("mask_views", (t, v))):
             got = getattr(est, name).shape
             if got != want:
                 raise FitInputError(f"{p}: field {name!r} must have shape {want}, got {got}")

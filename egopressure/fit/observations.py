@@ -194,12 +194,14 @@ class ObservationSource:
     # -- which views are usable ------------------------------------------------
 
     def usable_views(self) -> np.ndarray:
-        """(T, V) bool: the camera has a frame, init found a hand box or mask
-        of at least `min_mask_pixels` and did not reject the view."""
+        """(T, V) bool: the camera has a frame, init kept a mask of at least
+        `min_mask_pixels` there, and the view is one of `cfg.views` (init's
+        `mask_views` or its triangulation inliers `views_used`)."""
         T = len(self.frames)
         present = np.array([[self.frames.has(t, tok) for tok in self.tokens] for t in range(T)])
         big = self.init.mask_pixels >= self.cfg.min_mask_pixels
-        return present & big & self.init.views_used
+        kept = self.init.mask_views if self.cfg.views == "masked" else self.init.views_used
+        return present & big & kept
 
     # -- crops ---------------------------------------------------------------------
 

@@ -53,7 +53,10 @@ Per timeline frame and static view (`egopressure.io.frames.SequenceFrames`):
    than `depth_min_points` points keep steps 3-6.
 
 A view without a hand, or rejected as an outlier, is recorded (NaN box, not
-in `views_used`) and left out; a frame with fewer than 2 usable views is
+in `views_used`) and left out of the triangulation; `mask_views` are the
+views whose mask passed `min_mask_score`, whatever the triangulation said
+(the fitting stages fit those: a view whose regressor keypoints are off
+still has a good mask and depth). A frame with fewer than 2 usable views is
 flagged (bit 0 of `flags`) for the optimizer, never dropped.
 
 On a β-calibration sequence only the frames the calibration fits are
@@ -458,6 +461,7 @@ class Initializer:
         root_res = np.full((T, V), np.nan, np.float32)
         views_used = np.zeros((T, V), bool)
         depth_views = np.zeros((T, V), bool)
+        mask_views = np.zeros((T, V), bool)
         has_detection = np.zeros((T, V), bool)
         root = np.full((T, 3), np.nan)
         kp3 = np.full((T, 21, 3), np.nan)
@@ -515,6 +519,7 @@ class Initializer:
                     mask_score[t, v] = views[v].mask_score
                     boxes[t, v] = views[v].box
                     del views[v]
+            mask_views[t, list(views)] = True
             if cfg.refine_box_from_mask and views:
                 tri = self._triangulate_root(views, cams, P)
             for v, r in views.items():
@@ -611,6 +616,7 @@ class Initializer:
         put("view_root_residual_px", root_res)
         put("views_used", views_used)
         put("depth_views", depth_views)
+        put("mask_views", mask_views)
         put("has_detection", has_detection)
         put("chosen_view", chosen)
         put("root", root)

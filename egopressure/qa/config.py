@@ -3,6 +3,8 @@ and the thresholds a frame is flagged at."""
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field
 
 from egopressure.configbase import ConfigBase
@@ -24,6 +26,9 @@ class QaConfig(ConfigBase):
     """Scene obstacles for depth culling, world metres."""
     min_mask_pixels: int = Field(40, ge=1)
     """A view takes part if its hand mask has at least this many pixels (full image)."""
+    views: Literal["masked", "triangulated"] = "masked"
+    """The views each frame is scored on (`RenderObjectiveConfig.views`): every view with a kept mask
+    (as the paper's table, frames x 7 views), or only init's triangulation inliers."""
     hand_model: str | None = None
     """Hand model of the init mesh; None: the pose stage's `hand_model` attribute."""
     contact_threshold_kpa: float = Field(1.0, ge=0)
@@ -45,7 +50,7 @@ class QaConfig(ConfigBase):
         """The crops and culling as the fitting stages' render config (no iterations)."""
         return RenderObjectiveConfig(crop_margin=self.crop_margin, crop_schedule=((self.crop_size, 0),),
                                      depth_culling=self.depth_culling, obstacle_boxes=self.obstacle_boxes,
-                                     min_mask_pixels=self.min_mask_pixels, weight_appearance=0.0)
+                                     min_mask_pixels=self.min_mask_pixels, views=self.views, weight_appearance=0.0)
 
 
 __all__ = ["QaConfig"]

@@ -92,6 +92,28 @@ def test_pose_without_calibration(ws, tmp_path):
     assert ann.any() and np.all(flags[ann] & FLAG_BETAS_FALLBACK)
 
 
+def test_usable_views_follow_the_configured_view_set(ws):
+    """"masked" fits every view with a kept mask, "triangulated" only init's
+    root-triangulation inliers; an init file without `mask_views` (the
+    stand-in here) falls back to `views_used`."""
+    from egopressure.fit.inputs import InitEstimate
+    from egopressure.fit.observations import ObservationSource
+    from egopressure.io.frames import SequenceFrames
+
+    seq = ws.gesture_seq
+    est = InitEstimate.load(seq.init)
+    est.close()
+    np.testing.assert_array_equal(est.mask_views, est.views_used)
+    est.views_used = est.views_used.copy()
+    est.views_used[:, 1] = False  # the triangulation rejected view 1, its mask was kept
+    with SequenceFrames(seq.ingest, seq.sync) as frames:
+        masked = ObservationSource(frames, est, RenderObjectiveConfig(), "cpu").usable_views()
+        tri = ObservationSource(frames, est, RenderObjectiveConfig(views="triangulated"), "cpu").usable_views()
+    assert masked[:, 1].any() and not tri[:, 1].any()
+    others = [0, 2, 3, 4, 5, 6]
+    np.testing.assert_array_equal(masked[:, others], tri[:, others])
+
+
 def test_align_translation_recovers_a_shift(ws):
     """From the ground-truth pose moved by 15 mm, two Gauss-Newton steps of the
     silhouette centroids and median depths bring every frame back within 5 mm."""

@@ -99,6 +99,10 @@ def test_stage_on_session_with_a_blind_camera(blanked_sequence, tiny_onnx, tmp_p
         assert f["masks"][:, v3].max() == 0
         assert np.isfinite(boxes[:, [0, 1, 3, 4, 5, 6]]).mean() > 0.8
         used = f["views_used"][()]
+        mask_views = f["mask_views"][()]
+        # The fitted views: every view whose mask passed the score, triangulation inliers or not.
+        np.testing.assert_array_equal(mask_views, f["mask_score"][()] >= cfg.min_mask_score)
+        assert not mask_views[:, v3].any() and (mask_views >= used).all()
         flags = f["flags"][()]
         np.testing.assert_array_equal(flags & FLAG_FEW_VIEWS > 0, used.sum(1) < 2)
         for name, shape in (("full_pose", (T, 48)), ("pose_pca", (T, 25)), ("betas", (T, 10)), ("transl", (T, 3)),
