@@ -111,7 +111,7 @@ calibration:
         - 12
       - - 64
         - 20
-      blur_sigma: 0.1
+      blur_sigma: 0.02
       blur_eps: 0.001
       texture_size: 32
       depth_culling: true
@@ -193,7 +193,7 @@ pose:
       - 12
     - - 64
       - 20
-    blur_sigma: 0.1
+    blur_sigma: 0.02
     blur_eps: 0.001
     texture_size: 32
     depth_culling: true

@@ -51,12 +51,18 @@ class RenderObjectiveConfig(ConfigBase):
     """Coarse-to-fine levels: (crop side in pixels, Adam iterations) per level, run in order. The
     pose stage's default: the warm-started batches need little of the coarse level, and the 64-px
     level is where the fit converges (see `PoseConfig.render` for the measurements)."""
-    blur_sigma: float = Field(0.1, gt=0)
+    blur_sigma: float = Field(0.02, gt=0)
     """Soft-silhouette width, pixels^2 of the crop at its level (DIB-R exp(-d^2 / sigma) outside faces).
     The DIB-R halo adds about sqrt(pi sigma) / 2 pixels around the silhouette (0.63 px at 0.5,
-    0.28 px at 0.1), which the IoU losses offset by shrinking the hand: at hand crops of 32-64 px
-    that is a few per cent of its size (on the tiny simulated session 0.5 -> 0.1 took the pose
-    MPJPE from 5.3 to 3.1 mm and the calibrated shape's V2V from 3.4 to 2.0 mm)."""
+    0.28 px at 0.1, 0.13 px at 0.02), which the IoU losses offset by shrinking or moving the hand:
+    at hand crops of 32-64 px that is a few per cent of its size. On the tiny simulated session 0.5
+    -> 0.1 took the pose MPJPE from 5.3 to 3.1 mm and the calibrated shape's V2V from 3.4 to 2.0 mm.
+    On the demo session at 0.1, the soft silhouette of the ground-truth hand covered 4% more pixels
+    than its hard one, and a fit started at the ground truth drifted to 2.3 mm MPJPE (QA L_M 0.049 ->
+    0.058). The pose stage at 0.1 / 0.02 / 0.01 / 0.005 (QA L_M and tips, index press; palm press):
+    0.0580, 3.43 mm; 0.0624, 2.80 mm / 0.0532, 3.01; 0.0573, 2.72 / 0.0526, 3.01; 0.0578, 2.88 /
+    0.0527, 3.05; 0.0574, 2.82. The shape stage's L_M is the same at 0.5 and 0.02 (its displacement
+    is a fraction of a millimetre)."""
     blur_eps: float = Field(1e-3, gt=0, lt=0.5)
     """Coverage below which a face is not kept at a pixel (sets the blur radius)."""
     texture_size: int = Field(32, ge=4)
