@@ -32,53 +32,53 @@ JSON object (units in the key names).
 10 pressure iterations; calibration at the quick pose schedule, every 2nd
 frame) so that the 11 variants x 16 frames run in ~7 minutes on 2 cores.
 
-Measured at 0d03a02 (CPU, 1 torch thread, 2 cores; the tiny preset session,
+Measured at 5cb631d (CPU, 1 torch thread, 2 cores; the tiny preset session,
 seed 0: calibration routine + index_press_high, 16 pulses each, 320 x 180
-colour; 14 annotated frames, 24 click-triangulated tips kept; ~5 min in
+colour; 14 annotated frames, 24 click-triangulated tips kept; 4 min 51 s in
 all), `.venv/bin/python benchmarks/ablation.py --quick --session out/smoke/session`:
 
     variant           tips vs clicks mm  median mm  tips vs GT mm  MPJPE mm     L_D     L_M   s
     init                          14.91                     13.06     11.78  0.3550  0.2538
-    full                           4.38       3.58           4.65      3.37  0.1742  0.0843  18
-    no_mask                        4.45       3.68           5.17      4.05  0.1854  0.0966  20
-    no_appearance                  4.24       3.48           4.62      3.31  0.1723  0.0828  18
-    no_depth                       4.19       3.77           4.63      3.70  0.1822  0.0903  83
-    no_intersection                3.76       3.28           4.85      3.54  0.1674  0.0830  18
-    no_temporal                    4.94       4.43           5.86      3.98  0.1756  0.0883  21
-    no_arap                        4.38       3.57           4.65      3.37  0.1741  0.0844   9
-    no_normal                      4.38       3.57           4.65      3.37  0.1743  0.0844   9
-    no_laplacian                   4.38       3.60           4.65      3.37  0.1743  0.0846   9
-    no_offset                      4.38       3.58           4.65      3.37  0.1741  0.0843   8
-    no_pressure                    4.38       3.58           4.65      3.37  0.1737  0.0840   8
+    full                           3.64       3.31           3.80      2.74  0.1564  0.0680  34
+    no_mask                        3.97       3.64           4.87      3.42  0.1638  0.0765  38
+    no_appearance                  3.29       3.22           3.64      2.51  0.1531  0.0642  29
+    no_depth                       3.58       3.39           4.19      3.08  0.1650  0.0730  33
+    no_intersection                3.39       3.21           3.85      2.51  0.1498  0.0630  28
+    no_temporal                    5.15       3.75           5.12      3.29  0.1626  0.0741  33
+    no_arap                        3.64       3.31           3.79      2.73  0.1562  0.0678  15
+    no_normal                      3.64       3.31           3.79      2.73  0.1565  0.0679  15
+    no_laplacian                   3.65       3.31           3.79      2.73  0.1563  0.0679  15
+    no_offset                      3.64       3.31           3.80      2.74  0.1564  0.0679  15
+    no_pressure                    3.66       3.30           3.81      2.74  0.1562  0.0680  13
 
-The run before the pose stage's backward pass (80d1539 + the init stride)
-gave the same figures to the last digit; no_depth took 18 s there (83 s
-here, not investigated).
+At 0d03a02 (the soft-silhouette width 0.1 and the learning rate halved at
+64 px) full was 4.38 / 4.65 mm, MPJPE 3.37 mm, L_D 0.174, L_M 0.084.
 
 What it shows (and where it disagrees with the paper's table: 5.68 mm full,
 7.7-8.6 mm for every ablated term):
 
-- The full objective takes init's 14.9 mm tips error (vs clicks) to 4.4 mm
-  (4.65 mm vs the exact tips), L_D 0.355 -> 0.174 and L_M 0.254 -> 0.084:
+- The full objective takes init's 14.9 mm tips error (vs clicks) to 3.6 mm
+  (3.8 mm vs the exact tips), L_D 0.355 -> 0.156 and L_M 0.254 -> 0.068:
   the same size of gain as the paper's (its full: 5.68 mm, L_D 0.125,
   L_M 0.049).
-- Against the ground truth, dropping the mask, the depth or the temporal
-  term hurts: MPJPE 3.37 -> 4.05 / 3.70 / 3.98 mm, tips vs GT 4.65 -> 5.17
-  / 4.63 / 5.86 mm, and L_M rises in all three (0.084 -> 0.097 / 0.090 /
-  0.088). In the previous table (older pose stage) dropping the temporal
-  term had improved every figure.
+- Dropping the mask, the depth or the temporal term hurts in every column
+  against the ground truth: tips 3.80 -> 4.87 / 4.19 / 5.12 mm, MPJPE 2.74
+  -> 3.42 / 3.08 / 3.29 mm, and L_M rises in all three (0.068 -> 0.077 /
+  0.073 / 0.074). Without the temporal term the tips error against the
+  clicks rises most (3.64 -> 5.15 mm), as in the paper.
 - Dropping the intersection term lowers the tips error against the clicks
-  (3.76 mm) and the hard losses, but raises it against the exact tips
-  (4.65 -> 4.85 mm) and the MPJPE (3.37 -> 3.54 mm): the clicks column (24
-  tips) and the ground-truth column disagree, and the ground truth is the
-  one to trust. The paper's +2.3 mm is not reproduced at this size.
-- Dropping the appearance term helps slightly (MPJPE 3.31 mm): the
-  simulated skin is nearly uniform, so L_A carries little here.
+  (3.39 mm), the MPJPE (2.51 mm) and the hard losses, but not the error
+  against the exact tips (3.80 -> 3.85 mm). The paper's +2.3 mm is not
+  reproduced at this size.
+- Dropping the appearance term helps in every column (tips 3.64 / 3.29 mm
+  vs GT / clicks, MPJPE 2.51 mm): the simulated skin is nearly uniform, so
+  L_A carries little here and its shared texture adds noise.
 - The shape-stage terms (ARAP, normal, Laplacian, offset, pressure/contact)
-  change nothing beyond 0.01 mm: the shape stage displaces vertices by about
-  0.1 mm on average, and the tips error cannot see its regularizers (the
-  paper reports 2.6-2.9 mm for each). With ~8 shape iterations (`--quick`)
-  that is partly the schedule; the full schedule has not been run here.
+  change nothing beyond 0.02 mm: the shape stage displaces vertices by a
+  fraction of a millimetre, and the tips error cannot see its regularizers
+  (the paper reports 2.6-2.9 mm for each). With ~8 shape iterations
+  (`--quick`) that is partly the schedule; the full schedule has not been
+  run here.
 - 24 triangulated tips from one 16-frame sequence: differences below ~0.5 mm
   in the clicks column are noise. More sequences and frames, and the
   default schedules, are needed before reading the small differences.
