@@ -169,7 +169,7 @@ calibration:
       pad_tolerance_mm: 4.0
     weight_intersection: 0.002
     weight_pad_collision: 0.01
-    weight_temporal: 0.001
+    weight_temporal: 0.0003
     temporal_max_gap_frames: 1
     weight_pose_prior: 0.0
     intersection_every: 6
@@ -251,7 +251,7 @@ pose:
     pad_tolerance_mm: 4.0
   weight_intersection: 0.002
   weight_pad_collision: 0.01
-  weight_temporal: 0.001
+  weight_temporal: 0.0003
   temporal_max_gap_frames: 1
   weight_pose_prior: 0.0
   intersection_every: 6

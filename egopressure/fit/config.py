@@ -164,8 +164,12 @@ class PoseConfig(ConfigBase):
     """Weight of the self-intersection loss L_insec (conical distance field, mm^2)."""
     weight_pad_collision: float = Field(0.01, ge=0)
     """Weight of the pad collision-box term (squared penetration below the pad top, mm^2)."""
-    weight_temporal: float = Field(0.001, ge=0)
-    """Weight of L_temp (second-order joint differences, mm per frame^2)."""
+    weight_temporal: float = Field(0.0003, ge=0)
+    """Weight of L_temp (second-order joint differences, mm per frame^2). Demo session, the pose stage
+    alone re-run on the same init and calibration, QA L_M / tips after pose: 0.001 -> palm press
+    0.0567 / 2.74 mm, index press 0.0531 / 3.12 mm; 0.0003 -> 0.0554 / 2.70 mm and 0.0532 / 3.16 mm;
+    0.0001 -> 0.0558 / 2.71 mm and 0.0538 / 3.35 mm. (The β-calibration's strided frames have no
+    triplets within `temporal_max_gap_frames`, so this weight does not reach it.)"""
     temporal_max_gap_frames: int = Field(1, ge=1)
     """L_temp counts a triplet of fitted frames only where both timeline gaps are at most this many
     frames (1: consecutive captures, as the paper; a strided subset then has no temporal term)."""

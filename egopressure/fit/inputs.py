@@ -18,7 +18,7 @@ from egopressure.pipeline import StageRef
 from egopressure.rig.camera import STATIC_TOKENS
 
 INIT_FEW_VIEWS = 1
-"""init `flags` bit 0: fewer than 2 usable views."""
+"""init `flags` bit 0: the root was triangulated from fewer than 2 views (init QA; the fit gates on its own `min_views`)."""
 
 
 class FitInputError(ValueError):

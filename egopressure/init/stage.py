@@ -56,8 +56,10 @@ A view without a hand, or rejected as an outlier, is recorded (NaN box, not
 in `views_used`) and left out of the triangulation; `mask_views` are the
 views whose mask passed `min_mask_score`, whatever the triangulation said
 (the fitting stages fit those: a view whose regressor keypoints are off
-still has a good mask and depth). A frame with fewer than 2 usable views is
-flagged (bit 0 of `flags`) for the optimizer, never dropped.
+still has a good mask and depth). A frame whose root was triangulated from
+fewer than 2 views (`views_used`) is flagged (bit 0 of `flags`), never
+dropped; the fitting stages decide on their own view set (their
+`min_views` over `mask_views`), so this flag is init's QA, not a gate.
 
 On a β-calibration sequence only the frames the calibration fits are
 initialized: timeline frames t with t % `calibration_frame_stride` == 0
@@ -95,7 +97,7 @@ BUILTIN_DIR = Path(__file__).resolve().parents[2] / "models"
 MEDIAPIPE_ONNX = "hand_landmark_full.onnx"
 """File name of the converted MediaPipe landmark model (built by `make models`, not committed)."""
 FLAG_FEW_VIEWS = 1
-"""`flags` bit 0: fewer than 2 usable views."""
+"""`flags` bit 0: the root was triangulated from fewer than 2 views (`views_used`)."""
 FLAG_SKIPPED = 2
 """`flags` bit 1: a calibration sequence's frame off `calibration_frame_stride`, not initialized."""
 
