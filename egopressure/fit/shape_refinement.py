@@ -26,7 +26,9 @@ pad, one image cell per sensel). Per batch:
    rasterization of the pad image, then shading only).
 
 Outputs (docs/store-layout.md `shape`): the annotated mesh, its keypoints
-(the pose stage's joints, fingertips moved with their displaced vertices),
+(the pose stage's: the 21 keypoints of the LBS mesh, as MANO's joints and
+the simulator's ground truth are; the displacement models soft tissue, so a
+fingertip pressed flat keeps its skeleton's tip),
 visible_vertices (a vertex is visible in a static view where it projects
 onto a covered pixel of the hard render within `visibility_tol_m` of its
 depth), and the pressure map as the release stores it: counts normalised by
@@ -58,9 +60,6 @@ LOSS_NAMES = ("loss_total", "L_R", "L_M", "L_A", "L_D", "L_insec", "L_pad", "L_a
               "L_P", "L_contact")
 """Per-frame losses the shape stage records: render terms (dimensionless), L_insec / L_pad (mm^2),
 L_arap / L_lap (mm), L_n (dimensionless), L_offset (mm^2), L_P (MSE in pressure_scale_kpa^2), L_contact (mm)."""
-
-TIP_KEYPOINTS = (4, 8, 12, 16, 20)
-"""Keypoint indices of the fingertips (thumb, index, middle, ring, pinky) in the release order."""
 
 STAGE = StageDef("shape", code=FIT_CODE + ("egopressure.fit.shape_refinement", "egopressure.fit.pressure_render",
                                            "egopressure.learn.models.uv_scatter", "egopressure.io.release_schema"),
@@ -348,10 +347,8 @@ def _shape_stage(out, ingest, sync, init, pose_ref, cfg: ShapeConfig, progress: 
         est.close()
     ann = res.has_annotation
     T = len(ann)
-    # keypoints: the pose stage's, with the fingertips on their displaced vertices
+    # keypoints: the pose stage's (of the LBS mesh; the displacement is soft tissue, not skeleton)
     joints = np.where(ann[:, None, None], pose.joints, np.nan).astype(np.float64)
-    joints[:, list(TIP_KEYPOINTS)] = np.where(ann[:, None, None], res.vertices[:, np.asarray(fitter.model.tip_vertex_ids)],
-                                              np.nan)
     pmap, prange = uv_pressure_to_release(res.pressure_uv_kpa)
     pmap[~ann], prange[~ann] = np.nan, np.nan
     sel = lambda a, shape: np.where(ann.reshape((T,) + (1,) * len(shape)), a, np.nan)  # noqa: E731

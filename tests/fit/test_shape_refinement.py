@@ -129,6 +129,7 @@ def test_shape_stage_writes_the_annotation_layout(annotated):
     with h5py.File(annotated.pose.path) as f:
         pose_ann = f["has_annotation"][()]
         pose_v = f["vertices"][()]
+        pose_joints = f["joints"][()]
     with h5py.File(annotated.shape.path) as f:
         ann = f["has_annotation"][()]
         T = len(ann)
@@ -142,6 +143,7 @@ def test_shape_stage_writes_the_annotation_layout(annotated):
         assert f["visible_vertices"].dtype == bool and f["pressure_map"].dtype == np.float32
         d = f["displacement"][()]
         v = f["vertices"][()]
+        joints = f["joint_position"][()]
         n = f["normals"][()]
         pm, pr = f["pressure_map"][()], f["pressure_map_range"][()]
         vis = f["visible_vertices"][()]
@@ -151,6 +153,9 @@ def test_shape_stage_writes_the_annotation_layout(annotated):
     assert np.isfinite(d[ann]).all() and np.abs(d[ann]).max() <= 0.008 + 1e-7
     np.testing.assert_allclose(v[ann], pose_v[ann] + d[ann][..., None] * n[ann], atol=1e-6)
     assert np.isnan(v[~ann]).all()
+    # the keypoints are the LBS mesh's (the skeleton), not moved with the soft-tissue displacement
+    np.testing.assert_array_equal(joints[ann], pose_joints[ann])
+    assert np.isnan(joints[~ann]).all()
     assert vis[ann].any(-1).sum() >= 2 * ann.sum()  # at least two views see some vertices
     assert (pm[ann] >= 0).all() and (pm[ann] <= 1 + 1e-6).all()
     assert np.isfinite(losses[ann]).all()
