@@ -32,56 +32,58 @@ JSON object (units in the key names).
 10 pressure iterations; calibration at the quick pose schedule, every 2nd
 frame) so that the 11 variants x 16 frames run in ~7 minutes on 2 cores.
 
-Measured at 5cb631d (CPU, 1 torch thread, 2 cores; the tiny preset session,
+Measured at 180c040 (CPU, 1 torch thread, 2 cores; the tiny preset session,
 seed 0: calibration routine + index_press_high, 16 pulses each, 320 x 180
-colour; 14 annotated frames, 24 click-triangulated tips kept; 4 min 51 s in
+colour; 14 annotated frames, 24 click-triangulated tips kept; 4 min 7 s in
 all), `.venv/bin/python benchmarks/ablation.py --quick --session out/smoke/session`:
 
     variant           tips vs clicks mm  median mm  tips vs GT mm  MPJPE mm     L_D     L_M   s
     init                          14.91                     13.06     11.78  0.3550  0.2538
-    full                           3.64       3.31           3.80      2.74  0.1564  0.0680  34
-    no_mask                        3.97       3.64           4.87      3.42  0.1638  0.0765  38
-    no_appearance                  3.29       3.22           3.64      2.51  0.1531  0.0642  29
-    no_depth                       3.58       3.39           4.19      3.08  0.1650  0.0730  33
-    no_intersection                3.39       3.21           3.85      2.51  0.1498  0.0630  28
-    no_temporal                    5.15       3.75           5.12      3.29  0.1626  0.0741  33
-    no_arap                        3.64       3.31           3.79      2.73  0.1562  0.0678  15
-    no_normal                      3.64       3.31           3.79      2.73  0.1565  0.0679  15
-    no_laplacian                   3.65       3.31           3.79      2.73  0.1563  0.0679  15
-    no_offset                      3.64       3.31           3.80      2.74  0.1564  0.0679  15
-    no_pressure                    3.66       3.30           3.81      2.74  0.1562  0.0680  13
+    full                           3.83       3.54           4.05      2.52  0.1538  0.0643  29
+    no_mask                        4.07       3.86           4.95      3.09  0.1572  0.0706  29
+    no_appearance                  4.08       3.42           4.14      2.75  0.1608  0.0693  25
+    no_depth                       4.47       3.76           3.89      2.54  0.1587  0.0659  26
+    no_intersection                3.34       3.12           3.74      2.32  0.1480  0.0596  25
+    no_temporal                    5.05       3.76           5.08      3.28  0.1626  0.0741  29
+    no_arap                        3.83       3.54           4.05      2.52  0.1535  0.0641  13
+    no_normal                      3.83       3.54           4.05      2.52  0.1537  0.0641  14
+    no_laplacian                   3.83       3.54           4.05      2.52  0.1534  0.0640  13
+    no_offset                      3.83       3.54           4.05      2.52  0.1537  0.0642  13
+    no_pressure                    3.83       3.54           4.05      2.52  0.1538  0.0643  12
 
-At 0d03a02 (the soft-silhouette width 0.1 and the learning rate halved at
-64 px) full was 4.38 / 4.65 mm, MPJPE 3.37 mm, L_D 0.174, L_M 0.084.
+At 5cb631d (L_temp weight 0.001, the shape stage moving the fingertip
+keypoints with their displaced vertices) full was 3.64 / 3.80 mm, MPJPE
+2.74 mm, L_D 0.156, L_M 0.068; at 0d03a02 (soft-silhouette width 0.1 and
+the learning rate halved at 64 px) 4.38 / 4.65 mm, MPJPE 3.37 mm, L_D 0.174,
+L_M 0.084.
 
 What it shows (and where it disagrees with the paper's table: 5.68 mm full,
 7.7-8.6 mm for every ablated term):
 
-- The full objective takes init's 14.9 mm tips error (vs clicks) to 3.6 mm
-  (3.8 mm vs the exact tips), L_D 0.355 -> 0.156 and L_M 0.254 -> 0.068:
+- The full objective takes init's 14.9 mm tips error (vs clicks) to 3.8 mm
+  (4.1 mm vs the exact tips), L_D 0.355 -> 0.154 and L_M 0.254 -> 0.064:
   the same size of gain as the paper's (its full: 5.68 mm, L_D 0.125,
   L_M 0.049).
-- Dropping the mask, the depth or the temporal term hurts in every column
-  against the ground truth: tips 3.80 -> 4.87 / 4.19 / 5.12 mm, MPJPE 2.74
-  -> 3.42 / 3.08 / 3.29 mm, and L_M rises in all three (0.068 -> 0.077 /
-  0.073 / 0.074). Without the temporal term the tips error against the
-  clicks rises most (3.64 -> 5.15 mm), as in the paper.
-- Dropping the intersection term lowers the tips error against the clicks
-  (3.39 mm), the MPJPE (2.51 mm) and the hard losses, but not the error
-  against the exact tips (3.80 -> 3.85 mm). The paper's +2.3 mm is not
+- Dropping the mask, the appearance or the temporal term hurts in every
+  column: tips vs GT 4.05 -> 4.95 / 4.14 / 5.08 mm, MPJPE 2.52 -> 3.09 /
+  2.75 / 3.28 mm, L_M 0.064 -> 0.071 / 0.069 / 0.074. Without the temporal
+  term the tips error against the clicks rises most (3.83 -> 5.05 mm), as
+  in the paper.
+- Dropping the depth term raises the error against the clicks (4.47 mm)
+  and both hard losses, but not the error against the exact tips (3.89 mm).
+- Dropping the intersection term helps in every column (tips 3.34 / 3.74 mm
+  vs clicks / GT, MPJPE 2.32 mm, L_M 0.060). The paper's +2.3 mm is not
   reproduced at this size.
-- Dropping the appearance term helps in every column (tips 3.64 / 3.29 mm
-  vs GT / clicks, MPJPE 2.51 mm): the simulated skin is nearly uniform, so
-  L_A carries little here and its shared texture adds noise.
 - The shape-stage terms (ARAP, normal, Laplacian, offset, pressure/contact)
-  change nothing beyond 0.02 mm: the shape stage displaces vertices by a
-  fraction of a millimetre, and the tips error cannot see its regularizers
-  (the paper reports 2.6-2.9 mm for each). With ~8 shape iterations
-  (`--quick`) that is partly the schedule; the full schedule has not been
-  run here.
+  change L_D and L_M by at most 0.0004 and the keypoints not at all: the
+  shape stage displaces the surface by a fraction of a millimetre, and the
+  keypoints are the LBS mesh's (the paper reports 2.6-2.9 mm for each,
+  which would need its tips measured on the displaced surface). With ~8
+  shape iterations (`--quick`) that is partly the schedule.
 - 24 triangulated tips from one 16-frame sequence: differences below ~0.5 mm
-  in the clicks column are noise. More sequences and frames, and the
-  default schedules, are needed before reading the small differences.
+  in the clicks column are noise (the appearance term's effect flipped sign
+  between 5cb631d and 180c040). More sequences and frames, and the default
+  schedules, are needed before reading the small differences.
 """
 
 from __future__ import annotations
