@@ -121,7 +121,8 @@ class PoseConfig(ConfigBase):
     render: RenderObjectiveConfig = Field(default_factory=lambda: RenderObjectiveConfig(weight_mask=3.0))
     """The render objective and crops. Measured on the demo session at blur_sigma 0.1 (pose stage
     alone, every masked view, QA L_M over those views / MPJPE / 3D tips, index press then palm
-    press; s per frame, one thread, two runs at once): the former 24 + 12 iterations at 32 / 64 px, lr_decay 0.5, lambda_M 1:
+    press; s per frame, one thread, two runs at once): the former 24 + 12 iterations at 32 / 64 px,
+    lr_decay 0.5, lambda_M 1:
     0.0646 / 2.65 / 4.25 mm and 0.0643 / 1.76 / 2.97 mm, 1.15 s; lr_decay 1: 0.0610 / 2.43 / 4.07 and
     0.0645 / 1.77 / 2.92, 1.13 s; with lambda_M 2: 0.0594 / 2.37 / 4.06 and 0.0628 / 1.73 / 2.88,
     1.21 s; lambda_M 3 and 12 + 20 iterations (the defaults): 0.0578 / 2.10 / 3.53 and 0.0606 / 1.60

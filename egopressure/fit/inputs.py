@@ -17,9 +17,6 @@ from egopressure.hand.pca import articulation_to_pca
 from egopressure.pipeline import StageRef
 from egopressure.rig.camera import STATIC_TOKENS
 
-INIT_FEW_VIEWS = 1
-"""init `flags` bit 0: the root was triangulated from fewer than 2 views (init QA; the fit gates on its own `min_views`)."""
-
 
 class FitInputError(ValueError):
     """An upstream stage file lacks a field the fitting needs (names the file and field)."""
@@ -185,4 +182,4 @@ class PoseResult:
             return PoseResult(**g, hand_side=str(f.attrs["hand_side"]), hand_model=str(f.attrs["hand_model"]))
 
 
-__all__ = ["Calibration", "FitInputError", "INIT_FEW_VIEWS", "InitEstimate", "PoseResult", "load_hand_model"]
+__all__ = ["Calibration", "FitInputError", "InitEstimate", "PoseResult", "load_hand_model"]
