@@ -259,14 +259,14 @@ pose:
   betas_fallback: error
 shape:
   render:
-    weight_mask: 1.0
+    weight_mask: 20.0
     weight_appearance: 1.0
-    weight_depth: 1.0
+    weight_depth: 6.0
     crop_margin: 1.3
     crop_schedule:
     - - 64
-      - 14
-    blur_sigma: 0.5
+      - 10
+    blur_sigma: 0.02
     blur_eps: 0.001
     texture_size: 32
     depth_culling: true
@@ -299,7 +299,7 @@ shape:
     views: masked
     min_views: 2
   batch_size: 8
-  lr_displacement: 0.0001
+  lr_displacement: 0.0002
   lr_pressure: 0.1
   lr_texture: 0.05
   pressure_iterations: 30

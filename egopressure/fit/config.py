@@ -216,16 +216,29 @@ class ShapeConfig(ConfigBase):
     along the normals of the pose-stage mesh and the pressure UV map T_P;
     objective L_R + L_G + the virtual pressure render."""
 
-    render: RenderObjectiveConfig = Field(default_factory=lambda: RenderObjectiveConfig(crop_schedule=((64, 14),),
-                                                                                         blur_sigma=0.5))
-    """The render objective and crops."""
+    render: RenderObjectiveConfig = Field(default_factory=lambda: RenderObjectiveConfig(
+        crop_schedule=((64, 10),), blur_sigma=0.02, weight_mask=20.0, weight_depth=6.0))
+    """The render objective and crops. lambda_M 20, lambda_D 6 so that L_R holds its own against the
+    geometry and contact terms (mm units: a 1 mm contact residual costs 2, a pixel of silhouette
+    ~0.001 x lambda_M), and the pose stage's thin halo (blur 0.02; at 0.5 the soft silhouette's halo
+    disagreed with the hard one, and a larger lambda_M made the hard L_M worse). Demo session, the
+    shape stage alone on the same pose result, QA L_M / L_D after pose -> after shape, V2V vs the
+    simulator's truth, pressure contact IoU (index press; palm press):
+    the former blur 0.5, lambda 1 / 1, 14 iterations, lr_displacement 1e-4: 0.0532 / 0.0676 ->
+    0.0539 / 0.0685 (both rise, all in the contact frames), V2V 1.697 -> 1.695 mm, IoU 0.936;
+    0.0554 / 0.0608 -> 0.0554 / 0.0608, 1.584 -> 1.573 mm. Blur 0.02 alone: the same; lambda_M 10
+    at blur 0.5: 0.0581 / 0.0713 in the contact frames (0.0563 / 0.0704 before); blur 0.02, lambda
+    20 / 6, 14 iterations: 0.0504 / 0.0648, 1.696 mm, 0.933; 0.0525 / 0.0579, 1.568 mm; 30 / 10:
+    0.0489 / 0.0632 but V2V 1.698 mm (above the pose stage's). These defaults (10 iterations at
+    lr_displacement 2e-4): 0.0501 / 0.0646, 1.697 mm, IoU 0.952; 0.0518 / 0.0572, 1.568 mm."""
     batch_size: int = Field(8, ge=1)
     """Frames refined together (they share the appearance texture)."""
-    lr_displacement: float = Field(1e-4, gt=0)
+    lr_displacement: float = Field(2e-4, gt=0)
     """Adam learning rate of the displacement, metres (Adam's steps are about this long, so the default
-    schedule moves a vertex at most ~1.4 mm). Demo session, QA after shape vs 3e-4: index press L_M
-    0.0632 -> 0.0608 and L_D 0.0801 -> 0.0775 (pose stage: 0.0603 / 0.0769), pressure contact IoU
-    0.933 -> 0.983; palm press L_M 0.0985 -> 0.0980 (pose: 0.0980)."""
+    schedule moves a vertex at most ~2 mm). At 1e-4 and 10 iterations (at most 1 mm) the index press's
+    pressure contact IoU fell from 0.952 to 0.903 (see `render`). An earlier measurement, at blur 0.5
+    and lambda 1 / 1, vs 3e-4: index press L_M 0.0632 -> 0.0608 and L_D 0.0801 -> 0.0775 (pose stage:
+    0.0603 / 0.0769), pressure contact IoU 0.933 -> 0.983; palm press L_M 0.0985 -> 0.0980."""
     lr_pressure: float = Field(0.1, gt=0)
     """Adam learning rate of the pressure UV map (units of pressure_scale_kpa)."""
     lr_texture: float = Field(0.05, gt=0)

@@ -210,3 +210,39 @@ def test_refine_batch_decreases_the_objective(annotated):
     h = r.history
     assert len(h) == 8 and h[-1] < h[0]
     assert r.visible.shape == (3, 7, 778) and r.pressure_uv_kpa.shape == (3, 224, 224)
+
+
+def test_default_shape_settings_lower_the_qa_mask_and_depth_losses(annotated):
+    """The issue's "L_M and L_D fall at each stage", for the shape stage at its default objective
+    and schedule: the hard QA losses of the refined mesh are clearly below the pose stage's on the
+    same frames (4 presses, 4 free frames). Here: L_M 0.078 -> 0.065, L_D 0.167 -> 0.150; the former
+    defaults (blur 0.5, lambda_M / lambda_D 1, 14 steps of 1e-4) moved them by 0.2 % and 0.02 %."""
+    from egopressure.fit.config import ShapeConfig
+    from egopressure.fit.inputs import InitEstimate, PoseResult, load_hand_model
+    from egopressure.fit.objective import RenderObjective
+    from egopressure.fit.observations import ObservationSource
+    from egopressure.fit.pose_optimization import Fitter
+    from egopressure.fit.shape_refinement import ShapeRefiner, refine_sequence
+    from egopressure.io.frames import SequenceFrames
+    from egopressure.qa.config import QaConfig
+    from egopressure.qa.metrics import hard_render_losses
+
+    seq, cfg, qa = annotated.seq, ShapeConfig(), QaConfig()
+    pose = PoseResult.load(annotated.pose)
+    with SequenceFrames(seq.ingest, seq.sync) as frames:
+        kpa = frames.pressure_kpa()
+        est = InitEstimate.load(seq.init)
+        ann = np.flatnonzero(pose.has_annotation)
+        contact = kpa[ann].reshape(len(ann), -1).max(1) > 1
+        fr = np.unique(np.concatenate([ann[contact][:4], ann[~contact][:4]]))
+        fitter = Fitter(pose.hand_model, pose.hand_side, cfg.render)
+        res = refine_sequence(ShapeRefiner(fitter, cfg), ObservationSource(frames, est, cfg.render, fitter.device),
+                              pose, kpa, frames=fr)
+        obj = RenderObjective(qa.render_config(), load_hand_model(pose.hand_model, pose.hand_side))
+        qsrc = ObservationSource(frames, est, qa.render_config(), obj.device)
+        before = hard_render_losses(obj, qsrc, pose.vertices, fr, qa.crop_size)
+        after = hard_render_losses(obj, qsrc, res.vertices, fr, qa.crop_size)
+        est.close()
+    for name, b, a in zip(("L_M", "L_D"), before, after):
+        b, a = np.nanmean(b[fr]), np.nanmean(a[fr])
+        assert a < 0.95 * b, (name, b, a)
