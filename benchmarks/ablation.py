@@ -28,58 +28,61 @@ the shape-stage mesh (overall row of "Losses by Stages"). The init row gives
 the same figures for the init stand-in. Prints a table; the last line is one
 JSON object (units in the key names).
 
-`--quick`: shorter schedules (pose crops (32, 12), (64, 6); shape (64, 8),
-10 pressure iterations; calibration at the quick pose schedule, every 2nd
-frame) so that the 11 variants x 16 frames run in ~7 minutes on 2 cores.
+`--quick`: shorter schedules (pose crops (32, 12), (64, 6); shape (64, 8) at
+its default objective, 10 pressure iterations; calibration at the quick pose
+schedule, every 2nd frame) so that the 11 variants x 16 frames run in a few
+minutes on 2 cores.
 
-Measured at 180c040 (CPU, 1 torch thread, 2 cores; the tiny preset session,
+Measured at f3e9fa2 (CPU, 1 torch thread, 2 cores; the tiny preset session,
 seed 0: calibration routine + index_press_high, 16 pulses each, 320 x 180
-colour; 14 annotated frames, 24 click-triangulated tips kept; 4 min 7 s in
-all), `.venv/bin/python benchmarks/ablation.py --quick --session out/smoke/session`:
+colour; 14 annotated frames, 24 click-triangulated tips kept; 2 min 25 s in
+all), `.venv/bin/python benchmarks/ablation.py --quick --keep out/ablation`:
 
     variant           tips vs clicks mm  median mm  tips vs GT mm  MPJPE mm     L_D     L_M   s
     init                          14.91                     13.06     11.78  0.3550  0.2538
-    full                           3.83       3.54           4.05      2.52  0.1538  0.0643  29
-    no_mask                        4.07       3.86           4.95      3.09  0.1572  0.0706  29
-    no_appearance                  4.08       3.42           4.14      2.75  0.1608  0.0693  25
-    no_depth                       4.47       3.76           3.89      2.54  0.1587  0.0659  26
-    no_intersection                3.34       3.12           3.74      2.32  0.1480  0.0596  25
-    no_temporal                    5.05       3.76           5.08      3.28  0.1626  0.0741  29
-    no_arap                        3.83       3.54           4.05      2.52  0.1535  0.0641  13
-    no_normal                      3.83       3.54           4.05      2.52  0.1537  0.0641  14
-    no_laplacian                   3.83       3.54           4.05      2.52  0.1534  0.0640  13
-    no_offset                      3.83       3.54           4.05      2.52  0.1537  0.0642  13
-    no_pressure                    3.83       3.54           4.05      2.52  0.1538  0.0643  12
+    full                           3.83       3.54           4.05      2.52  0.1437  0.0556  16
+    no_mask                        4.07       3.86           4.95      3.09  0.1526  0.0675  15
+    no_appearance                  4.08       3.42           4.14      2.75  0.1497  0.0598  14
+    no_depth                       4.47       3.76           3.89      2.54  0.1543  0.0609  15
+    no_intersection                3.34       3.12           3.74      2.32  0.1399  0.0524  14
+    no_temporal                    5.05       3.76           5.08      3.28  0.1521  0.0647  17
+    no_arap                        3.83       3.54           4.05      2.52  0.1415  0.0544   7
+    no_normal                      3.83       3.54           4.05      2.52  0.1437  0.0557   8
+    no_laplacian                   3.83       3.54           4.05      2.52  0.1406  0.0519   7
+    no_offset                      3.83       3.54           4.05      2.52  0.1418  0.0541   7
+    no_pressure                    3.83       3.54           4.05      2.52  0.1436  0.0556   7
 
-At 5cb631d (L_temp weight 0.001, the shape stage moving the fingertip
-keypoints with their displaced vertices) full was 3.64 / 3.80 mm, MPJPE
-2.74 mm, L_D 0.156, L_M 0.068; at 0d03a02 (soft-silhouette width 0.1 and
-the learning rate halved at 64 px) 4.38 / 4.65 mm, MPJPE 3.37 mm, L_D 0.174,
-L_M 0.084.
+At 180c040 (the shape stage's L_R at blur 0.5 and lambda_M / lambda_D 1) the
+pose columns were the same and full's L_D / L_M 0.1538 / 0.0643: the shape
+stage hardly moved the surface. At 5cb631d (L_temp weight 0.001, the shape
+stage moving the fingertip keypoints with their displaced vertices) full was
+3.64 / 3.80 mm, MPJPE 2.74 mm, L_D 0.156, L_M 0.068; at 0d03a02
+(soft-silhouette width 0.1 and the learning rate halved at 64 px) 4.38 /
+4.65 mm, MPJPE 3.37 mm, L_D 0.174, L_M 0.084.
 
 What it shows (and where it disagrees with the paper's table: 5.68 mm full,
 7.7-8.6 mm for every ablated term):
 
 - The full objective takes init's 14.9 mm tips error (vs clicks) to 3.8 mm
-  (4.1 mm vs the exact tips), L_D 0.355 -> 0.154 and L_M 0.254 -> 0.064:
+  (4.1 mm vs the exact tips), L_D 0.355 -> 0.144 and L_M 0.254 -> 0.056:
   the same size of gain as the paper's (its full: 5.68 mm, L_D 0.125,
   L_M 0.049).
 - Dropping the mask, the appearance or the temporal term hurts in every
   column: tips vs GT 4.05 -> 4.95 / 4.14 / 5.08 mm, MPJPE 2.52 -> 3.09 /
-  2.75 / 3.28 mm, L_M 0.064 -> 0.071 / 0.069 / 0.074. Without the temporal
+  2.75 / 3.28 mm, L_M 0.056 -> 0.068 / 0.060 / 0.065. Without the temporal
   term the tips error against the clicks rises most (3.83 -> 5.05 mm), as
   in the paper.
 - Dropping the depth term raises the error against the clicks (4.47 mm)
   and both hard losses, but not the error against the exact tips (3.89 mm).
 - Dropping the intersection term helps in every column (tips 3.34 / 3.74 mm
-  vs clicks / GT, MPJPE 2.32 mm, L_M 0.060). The paper's +2.3 mm is not
+  vs clicks / GT, MPJPE 2.32 mm, L_M 0.052). The paper's +2.3 mm is not
   reproduced at this size.
-- The shape-stage terms (ARAP, normal, Laplacian, offset, pressure/contact)
-  change L_D and L_M by at most 0.0004 and the keypoints not at all: the
-  shape stage displaces the surface by a fraction of a millimetre, and the
-  keypoints are the LBS mesh's (the paper reports 2.6-2.9 mm for each,
-  which would need its tips measured on the displaced surface). With ~8
-  shape iterations (`--quick`) that is partly the schedule.
+- The shape-stage regularizers trade the fit to the masks and depth for a
+  plausible surface: without ARAP, the Laplacian or the offset term L_D and
+  L_M fall a little further (L_M 0.054 / 0.052 / 0.054); the normal and the
+  pressure / contact terms change them by at most 0.0001. None of them moves
+  the keypoints: those are the LBS mesh's (the paper reports 2.6-2.9 mm for
+  each, which would need its tips measured on the displaced surface).
 - 24 triangulated tips from one 16-frame sequence: differences below ~0.5 mm
   in the clicks column are noise (the appearance term's effect flipped sign
   between 5cb631d and 180c040). More sequences and frames, and the default
@@ -116,7 +119,8 @@ def _quick_configs(quick: bool):
     if not quick:
         return PoseConfig(), ShapeConfig(), CalibrationConfig()
     pose = PoseConfig(render=RenderObjectiveConfig(crop_schedule=((32, 12), (64, 6))))
-    shape = ShapeConfig(render=RenderObjectiveConfig(crop_schedule=((64, 8),), blur_sigma=0.5), pressure_iterations=10)
+    shape = ShapeConfig(render=ShapeConfig().render.model_copy(update={"crop_schedule": ((64, 8),)}),
+                        pressure_iterations=10)
     return pose, shape, CalibrationConfig(pose=pose)
 
 
