@@ -38,6 +38,20 @@ and CPU times are the better guide),
     init median            2.07              7.86
     calibrated             1.34              1.97
 
+Measured at f3e9fa2 (the shape stage's 10 iterations at lambda_M 20 /
+lambda_D 6) against e6561a1 (14 iterations), each twice, alternating, on
+the same session, `--repeats 3`, machine otherwise idle (the old code run
+from a worktree: `PYTHONPATH=<worktree> .venv/bin/python benchmarks/annotate.py`):
+
+    commit    pose s/frame   shape s/frame   pose + shape s/frame   rendering
+    f3e9fa2   1.12, 1.41     0.53, 0.60      1.65, 1.98             51%, 51%
+    e6561a1   1.14, 1.14     0.75, 0.71      1.89, 1.86             53%, 53%
+
+The shape stage takes 0.77x the time (medians 0.565 vs 0.73 s); the pose
+stage is unchanged code, so its 1.12 vs 1.41 is the machine's noise.
+Accuracy is the same for both (calibration MPJPE 1.26 mm, pose 1.62 mm,
+tips 2.54 mm, V2V 1.47 mm; calibrated canonical V2V 1.07 mm).
+
 Measured 2026-12-15 (same command, 1 repeat, while `make test` ran on the
 other core: wall inflated, CPU the guide), after this session's pose-stage
 changes (start ranking by the full objective, median batch correction,
