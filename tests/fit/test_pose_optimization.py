@@ -223,3 +223,46 @@ def test_backward_pass_recovers_a_first_batch_lost_from_init(ws):
     assert err(off, fr[:3]) > 0.02, "the turned first batch should stay lost without the backward pass"
     assert err(on, fr[:3]) < 0.3 * err(off, fr[:3]), (err(on, fr[:3]), err(off, fr[:3]))
     np.testing.assert_array_equal(on.keypoints[fr[3:]], off.keypoints[fr[3:]])
+
+
+def test_a_frame_with_one_usable_view_is_flagged_not_fitted(ws, tmp_path):
+    """Init keeps one view's mask at two frames: the pose stage leaves them unannotated with
+    FLAG_FEW_VIEWS (no crash, NaN outputs there), fits the others, and the shape stage after it
+    skips them too."""
+    import shutil
+
+    from sim_setup import _ref
+
+    from egopressure.fit.config import ShapeConfig
+    from egopressure.fit.pose_optimization import FLAG_FEW_VIEWS
+    from egopressure.fit.shape_refinement import run_shape
+    from egopressure.io.store import SequenceStore
+
+    seq = ws.gesture_seq
+    shutil.copytree(seq.store.dir, tmp_path / "store" / seq.name)
+    store = SequenceStore(tmp_path / "store", seq.name)
+    few = np.array([3, 4])
+    with h5py.File(store.stage_path("init"), "r+") as f:
+        # the init stand-in's kept masks are its views_used (a file without mask_views)
+        names = [n for n in ("mask_views", "views_used") if n in f]
+        keep = f[names[0]][()]
+        assert keep[few].sum(1).min() >= 2, "the frames had several views"
+        keep[few, 1:] = False
+        keep[few, 0] = True
+        for n in names:
+            f[n][...] = keep
+    quick = PoseConfig(render=RenderObjectiveConfig(crop_schedule=((16, 2),)), first_batch_iterations_factor=1.0,
+                       weight_intersection=0.0)
+    r = run_pose(store, _ref(store, "ingest"), _ref(store, "sync"), _ref(store, "init"), ws.calibration.ref, quick,
+                 device="cpu")
+    with h5py.File(r.ref.path, "r") as f:
+        ann, flags, joints = f["has_annotation"][()], f["flags"][()], f["joints"][()]
+    assert not ann[few].any() and np.all(flags[few] & FLAG_FEW_VIEWS)
+    assert np.isnan(joints[few]).all()
+    others = np.setdiff1d(np.flatnonzero(keep.sum(1) >= 2), few)
+    assert ann[others].all() and not np.any(flags[others] & FLAG_FEW_VIEWS)
+    shape = ShapeConfig(render=RenderObjectiveConfig(crop_schedule=((16, 1),)), pressure_iterations=1)
+    s = run_shape(store, _ref(store, "ingest"), _ref(store, "sync"), _ref(store, "init"), r.ref, shape, device="cpu")
+    with h5py.File(s.ref.path, "r") as f:
+        assert not f["has_annotation"][()][few].any() and np.isnan(f["vertices"][()][few]).all()
+        assert (f["has_annotation"][()] == ann).all()
