@@ -124,3 +124,26 @@ def test_part_filter_on_the_hand():
     with torch.no_grad():
         out = HandLayer(model)(torch.zeros(1, 10), full_pose=torch.zeros(1, 48))
     assert len(detect_collisions(out.vertices, faces, pf)) == 0
+
+
+def test_intersection_penalty_on_the_hand_zero_at_rest_positive_for_a_folded_finger():
+    """L_insec of the hand mesh itself: no colliding pairs (penalty 0) in the flat rest pose; the
+    index finger folded through the palm (MCP 2.2 rad, PIP / DIP 1.5 rad about the same axis)
+    collides with the hand and is penalised."""
+    from egopressure.hand import HandLayer
+    from egopressure.hand.synthetic import synthetic_hand
+
+    model = synthetic_hand("right")
+    pf = PartFilter(model)
+    faces = np.asarray(model.faces)
+    ft = torch.as_tensor(faces.copy())
+    layer = HandLayer(model)
+    rest = torch.zeros(1, 48, dtype=torch.float64)
+    folded = rest.clone()
+    folded[0, 3 * 1 + 2], folded[0, 3 * 2 + 2], folded[0, 3 * 3 + 2] = 2.2, 1.5, 1.5  # joints 1-3: the index chain
+    with torch.no_grad():
+        v = layer(torch.zeros(2, 10, dtype=torch.float64), full_pose=torch.cat([rest, folded])).vertices
+    col = detect_collisions(v, faces, pf)
+    loss = mesh_intersection_loss(v, ft, col, sigma_mm=0.5)
+    assert len(col) > 0 and (col[:, 0] == 1).all(), "only the folded hand collides"
+    assert loss[0].item() == 0.0 and loss[1].item() > 10.0, loss
