@@ -73,23 +73,27 @@ def process(session: Path = typer.Argument(..., help="Raw session folder."),
 def status(workspace: Path = typer.Argument(Path("workspace"), help="Workspace folder."),
            config: Optional[Path] = ConfigOpt, set_: list[str] = SetOpt, preset: Optional[str] = PresetOpt):
     """Which stages are done for which sequences, with their keys; a stage is
-    'stale' when its config differs from the current one or its upstream changed."""
+    'stale' when its config or code differs from the current one, or an upstream
+    stage is stale or changed. Compared against the config the workspace runs
+    (its service's, else its last run's) unless --config / --set / --preset say otherwise."""
     from egopressure.io.store import Workspace
-    from egopressure.status import workspace_status
+    from egopressure.status import workspace_config_path, workspace_status
 
-    cfg = _load(config, set_, preset)
     ws = Workspace(workspace)
+    against = config if (config or set_ or preset) else workspace_config_path(ws)
+    cfg = _load(against, set_, preset)
     rows = workspace_status(ws, cfg)
     if not rows:
         console.print(f"no sequences in {ws.store_root}")
         shown = print_prefect_runs(console)  # run states from the Prefect API, if a server is configured
         raise typer.Exit(0 if shown else 1)
-    t = Table(title=f"workspace {ws.root}")
-    for col in ("sequence", "stage", "state", "key", "created (UTC)"):
+    t = Table(title=f"workspace {ws.root} against {against or 'the default config'}")
+    for col in ("sequence", "stage", "state", "key", "created (UTC)", "why"):
         t.add_column(col)
     for r in rows:
         c = {"current": "green", "stale": "yellow", "missing": "red"}[r["state"]]
-        t.add_row(r["sequence"], r["stage"], f"[{c}]{r['state']}[/]", r["key"][:12], r["created_utc"][:19])
+        t.add_row(r["sequence"], r["stage"], f"[{c}]{r['state']}[/]", r["key"][:12], r["created_utc"][:19],
+                  r["why"] if r["state"] == "stale" else "")
     console.print(t)
     print_prefect_runs(console)  # run states from the Prefect API, if a server is configured
 

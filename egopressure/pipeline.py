@@ -7,16 +7,20 @@ returns a small result: the output reference with its content key, and
 summary metrics. Large arrays never leave the store.
 
 The stage key hashes the upstream stage keys, the stage's own config
-(canonical JSON) and the stage's code version: the source of the library
-modules it runs plus an explicit version string. So a config change re-runs
-that stage and everything downstream, and nothing upstream; an edit of the
-library code a stage calls re-runs it too (Prefect's TASK_SOURCE would not see
-that). Each `StageDef.run` first looks the key up in the store, so calling a
+(canonical JSON) and the stage's code version. The code version is derived,
+never listed by hand: the source of every `egopressure` module that the
+stage's module reaches through its imports (module-level and inside
+functions, transitively: `import_closure`), plus an explicit version string
+(and, for init, the sha256 of its model files). So a config change re-runs
+that stage and everything downstream, and nothing upstream; an edit of any
+library file a stage can run re-runs it too (Prefect's TASK_SOURCE would not
+see that), and an edit of a file it cannot reach does not. Each `StageDef.run` first looks the key up in the store, so calling a
 stage whose output is current costs one attribute read.
 """
 
 from __future__ import annotations
 
+import ast
 import functools
 import hashlib
 import importlib
@@ -101,20 +105,123 @@ def source_hash(module: str) -> str:
     return h.hexdigest()
 
 
+PACKAGE = "egopressure"
+PACKAGE_ROOT = Path(__file__).resolve().parent
+"""The library's folder; code versions cover the modules below it."""
+
+
+def module_file(module: str, root: Path = PACKAGE_ROOT) -> Path | None:
+    """The source file of `egopressure` module `module` (a package: its
+    `__init__.py`), or None if there is no such module. Found by path, not
+    by importing it."""
+    parts = module.split(".")
+    if parts[0] != PACKAGE:
+        return None
+    p = root.joinpath(*parts[1:])
+    if (p / "__init__.py").is_file():
+        return p / "__init__.py"
+    if p.with_suffix(".py").is_file():
+        return p.with_suffix(".py")
+    return None
+
+
+def _direct_imports(module: str, root: Path) -> set[str]:
+    """The `egopressure` modules that `module`'s source imports anywhere in
+    the file (module level, functions, conditionals), with the packages that
+    importing them executes (`a.b.c` runs `a/__init__` and `a/b/__init__`).
+    `from pkg import name` counts `pkg.name` when that is a module."""
+    path = module_file(module, root)
+    is_pkg = path.name == "__init__.py"
+    try:
+        tree = ast.parse(path.read_text(), filename=str(path))
+    except SyntaxError as exc:
+        raise ValueError(f"code version: cannot parse {path}: {exc}") from exc
+    named: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            named.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:  # relative: resolve against this module's package
+                base = module.split(".") if is_pkg else module.split(".")[:-1]
+                base = base[:len(base) - (node.level - 1)]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            named.add(mod)
+            named.update(f"{mod}.{a.name}" for a in node.names)
+        elif (isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant)
+              and isinstance(node.args[0].value, str) and _is_import_call(node.func)):
+            named.add(node.args[0].value.split(":")[0])  # importlib.import_module("egopressure.x")
+    out: set[str] = set()
+    for name in named:
+        parts = name.split(".")
+        for i in range(1, len(parts) + 1):
+            prefix = ".".join(parts[:i])
+            if module_file(prefix, root) is not None:
+                out.add(prefix)
+    return out
+
+
+def _is_import_call(func: ast.expr) -> bool:
+    name = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", "")
+    return name in ("import_module", "__import__")
+
+
+def import_closure(*modules: str, root: Path = PACKAGE_ROOT) -> tuple[str, ...]:
+    """Every `egopressure` module that `modules` reach through imports,
+    transitively, themselves included, sorted. Over-inclusive by design (an
+    import inside a branch that never runs still counts): a stage may re-run
+    after an edit it would not have seen, never the reverse."""
+    return _closure(tuple(sorted(modules)), root)
+
+
+@functools.lru_cache(maxsize=None)
+def _closure(modules: tuple[str, ...], root: Path) -> tuple[str, ...]:
+    seen: set[str] = set()
+    todo = list(modules)
+    while todo:
+        m = todo.pop()
+        if m in seen:
+            continue
+        if module_file(m, root) is None:
+            raise ValueError(f"code version: module {m!r} not found under {root}")
+        seen.add(m)
+        todo.extend(_direct_imports(m, root) - seen)
+    return tuple(sorted(seen))
+
+
+@functools.lru_cache(maxsize=None)
+def closure_hash(modules: tuple[str, ...], root: Path = PACKAGE_ROOT) -> str:
+    """Hash of the source of every module in `import_closure(*modules)`.
+    Read once per process, as the modules are: a running service keys its
+    outputs by the code it runs, not by files edited since it started."""
+    h = hashlib.blake2b(digest_size=16)
+    for m in import_closure(*modules, root=root):
+        h.update(m.encode() + b"\0")
+        h.update(module_file(m, root).read_bytes())
+    return h.hexdigest()
+
+
 @dataclass(frozen=True)
 class StageDef:
-    """A stage's identity: its name, the library modules whose source is its
-    code version, and an explicit version string to bump on behaviour changes
-    that live elsewhere (a model file, an external tool)."""
+    """A stage's identity: its name, the module that runs it (`code`: the
+    adapter's module, `__name__` where the stage is declared; its import
+    closure is the stage's code), and an explicit version string to bump on
+    behaviour changes that live outside the code (an external tool)."""
 
     name: str
-    code: tuple[str, ...]
+    code: str | tuple[str, ...]
     version: str = "1"
 
     @property
+    def modules(self) -> tuple[str, ...]:
+        """Every `egopressure` module the stage can run (`import_closure`)."""
+        return import_closure(*((self.code,) if isinstance(self.code, str) else self.code))
+
+    @property
     def code_version(self) -> str:
-        parts = [self.version] + [f"{m}:{source_hash(m)}" for m in sorted(self.code)]
-        return content_hash("|".join(parts))
+        roots = (self.code,) if isinstance(self.code, str) else self.code
+        return content_hash(f"{self.version}|{closure_hash(tuple(roots))}")
 
     def key(self, upstream: Sequence[Upstream], config: ConfigBase | Mapping | None) -> str:
         return stage_key(self.name, [u.key for u in upstream], config, self.code_version)

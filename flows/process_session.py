@@ -21,6 +21,7 @@ from egopressure.fit.calibration import calibration_plan
 from egopressure.io.ingest import raw_ref
 from egopressure.io.raw import read_raw_session
 from egopressure.qa.stage import groundtruth_for
+from egopressure.status import save_run_config
 from flows.failures import ORCHESTRATION_LOST, failed_on_its_own
 from flows.monitoring import publish_run_views, session_tags, tag_current_flow_run
 from flows.qa_publish import publish_qa
@@ -46,6 +47,7 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
                         tags={"session": session.session_id, "flow": "process_session"},
                         artifact_location=artifact_location(uri, ws))
     _log_config(parent, cfg)
+    save_run_config(ws, cfg, f"{session.session_id}-{parent.run_id[:8]}")  # what `egopressure status` compares with
     threads = torch_threads(cfg.runtime)
 
     def opts(t):

@@ -5,8 +5,9 @@ runs and logging.
 
 Cache keys are content keys. A trained model's key hashes the data (the
 stage keys of every sequence it reads: ingest, sync, tracking, shape and
-pose predictions), the experiment config and the code version of
-`egopressure.learn` (source hash: Prefect's TASK_SOURCE would not see the
+pose predictions), the experiment config and the code version (the
+source of every library module the learning tasks reach through imports,
+`LEARN_CODE`'s import closure: Prefect's TASK_SOURCE would not see the
 library). Training writes into `<workspace>/training/<key>/` and logs into
 one MLflow run tagged `train_key=<key>`:
 
@@ -35,15 +36,16 @@ from prefect import get_run_logger, task
 from prefect.cache_policies import CachePolicy
 
 from egopressure.configbase import canonical_json, content_hash
-from egopressure.pipeline import source_hash
+from egopressure.pipeline import closure_hash
 from tasks.tracking import MlflowProgress, MlflowTarget, create_run, end_run, mlflow_client
 
-LEARN_CODE = ("egopressure.learn", "egopressure.io.release_schema", "egopressure.render")
-"""Packages whose source is a trained model's code version."""
+LEARN_CODE = ("egopressure.learn.experiment", "egopressure.learn.datasets", "egopressure.learn.models",
+              "egopressure.learn.statistics")
+"""The library modules the learning tasks call; their import closure is a trained model's code version."""
 
 
 def learn_code_version() -> str:
-    return content_hash("|".join(f"{m}:{source_hash(m)}" for m in LEARN_CODE))
+    return closure_hash(LEARN_CODE)
 
 
 # -- inputs -----------------------------------------------------------------------------------------

@@ -33,7 +33,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from egopressure.fit.config import FIT_CODE, CalibrationConfig
+from egopressure.fit.config import CalibrationConfig
 from egopressure.fit.inputs import InitEstimate
 from egopressure.fit.observations import ObservationSource
 from egopressure.fit.pose_optimization import Fitter, annotatable_frames, optimize_sequence
@@ -43,7 +43,7 @@ from egopressure.io.store import SequenceStore, StageWriter
 from egopressure.pipeline import StageDef, StageRef, StageResult
 from egopressure.progress import NULL_PROGRESS, Progress
 
-STAGE = StageDef("calibration", code=FIT_CODE, version="1")
+STAGE = StageDef("calibration", code=__name__, version="1")
 
 
 class CalibrationMissingError(RuntimeError):
@@ -158,5 +158,5 @@ def _calibrate(out: StageWriter, ingest, sync, init, cfg: CalibrationConfig, pro
         progress.metric(f"calibration/{k}", v)
 
 
-__all__ = ["CalibrationError", "CalibrationMissingError", "FIT_CODE", "STAGE", "betas_step_scale", "calibration_plan",
+__all__ = ["CalibrationError", "CalibrationMissingError", "STAGE", "betas_step_scale", "calibration_plan",
            "missing_calibration_message", "run_calibration"]

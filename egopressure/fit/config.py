@@ -26,12 +26,6 @@ DEFAULT_OBSTACLE_BOXES: tuple[tuple[tuple[float, float, float], tuple[float, flo
     ((-0.022, -0.022, 0.0375), (0.022, 0.022, 0.28)),
 )
 
-FIT_CODE = ("egopressure.fit.calibration", "egopressure.fit.config", "egopressure.fit.inputs",
-            "egopressure.fit.intersection", "egopressure.fit.losses", "egopressure.fit.objective",
-            "egopressure.fit.observations", "egopressure.fit.pose_optimization",
-            "egopressure.hand", "egopressure.render", "egopressure.io.frames", "egopressure.rig.registration")
-"""Library modules whose source is the fitting stages' code version."""
-
 Box = tuple[tuple[float, float, float], tuple[float, float, float]]
 
 
@@ -284,4 +278,4 @@ class ShapeConfig(ConfigBase):
     """visible_vertices: a vertex is visible in a view if within this of the hard render's depth, metres."""
 
 
-__all__ = ["Box", "FIT_CODE", "CalibrationConfig", "DEFAULT_OBSTACLE_BOXES", "IntersectionConfig", "PoseConfig", "RenderObjectiveConfig", "ShapeConfig"]
+__all__ = ["Box", "CalibrationConfig", "DEFAULT_OBSTACLE_BOXES", "IntersectionConfig", "PoseConfig", "RenderObjectiveConfig", "ShapeConfig"]

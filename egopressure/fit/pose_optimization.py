@@ -55,7 +55,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from egopressure.fit.config import FIT_CODE, PoseConfig
+from egopressure.fit.config import PoseConfig
 from egopressure.fit.inputs import InitEstimate, load_hand_model
 from egopressure.fit.intersection import PartFilter, detect_collisions, mesh_intersection_loss, pad_collision_loss
 from egopressure.fit.losses import temporal_continuity_loss
@@ -540,7 +540,7 @@ __all__ = [
 
 # -- the stage --------------------------------------------------------------------------
 
-STAGE = StageDef("pose", code=FIT_CODE, version="1")
+STAGE = StageDef("pose", code=__name__, version="1")
 
 
 def resolve_betas(meta, calibration, init: InitEstimate, cfg: PoseConfig) -> tuple[np.ndarray, str, int]:

@@ -44,7 +44,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from egopressure.fit.config import FIT_CODE, ShapeConfig
+from egopressure.fit.config import ShapeConfig
 from egopressure.fit.inputs import InitEstimate, PoseResult
 from egopressure.fit.intersection import detect_collisions, mesh_intersection_loss, pad_collision_loss
 from egopressure.fit.losses import (MeshTopology, arap_loss, contact_depth_loss, laplacian_loss, normal_consistency_loss,
@@ -61,9 +61,7 @@ LOSS_NAMES = ("loss_total", "L_R", "L_M", "L_A", "L_D", "L_insec", "L_pad", "L_a
 """Per-frame losses the shape stage records: render terms (dimensionless), L_insec / L_pad (mm^2),
 L_arap / L_lap (mm), L_n (dimensionless), L_offset (mm^2), L_P (MSE in pressure_scale_kpa^2), L_contact (mm)."""
 
-STAGE = StageDef("shape", code=FIT_CODE + ("egopressure.fit.shape_refinement", "egopressure.fit.pressure_render",
-                                           "egopressure.learn.models.uv_scatter", "egopressure.io.release_schema"),
-                 version="1")
+STAGE = StageDef("shape", code=__name__, version="1")
 
 
 @dataclass

@@ -285,13 +285,9 @@ class InitStageDef(StageDef):
         return self.for_config(config).run(store, upstream, config, compute)
 
 
-INIT_CODE = ("egopressure.init.stage", "egopressure.init.sam", "egopressure.init.hamer", "egopressure.init.crops",
-             "egopressure.init.boxes", "egopressure.init.triangulation", "egopressure.init.keypoint_fit",
-             "egopressure.init.depth_fit", "egopressure.fit.intersection",
-             "egopressure.init.mediapipe", "egopressure.hand", "egopressure.io.frames", "egopressure.rig")
-"""The modules the stage runs (the training code is covered by the model files' sha256)."""
-STAGE = InitStageDef("init", code=INIT_CODE, version="1")
-"""The init stage; its code version includes the default models' sha256."""
+STAGE = InitStageDef("init", code=__name__, version="1")
+"""The init stage; its code version includes the default models' sha256 (the training code,
+`egopressure.init.build`, lies outside the stage's import closure: the model files stand for it)."""
 
 
 # -- the stage ---------------------------------------------------------------------------

@@ -45,7 +45,7 @@ from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import CAMERA_TOKENS, RigCalibration
 from egopressure.rig.timing import RigTiming
 
-STAGE = StageDef("ingest", code=("egopressure.io.ingest", "egopressure.io.raw", "egopressure.io.store"), version="1")
+STAGE = StageDef("ingest", code=__name__, version="1")
 
 
 class IngestConfig(ConfigBase):

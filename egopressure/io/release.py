@@ -74,7 +74,7 @@ from egopressure.pipeline import StageDef, StageRef, StageResult
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN, STATIC_TOKENS, CameraCalibration, project_points
 
-STAGE = StageDef("export", code=("egopressure.io.release", "egopressure.io.release_schema"), version="1")
+STAGE = StageDef("export", code=__name__, version="1")
 
 STAGING_DIRNAME = ".staging"
 

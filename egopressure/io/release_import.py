@@ -65,11 +65,10 @@ from egopressure.rig.camera import CAMERA_TOKENS, RigCalibration
 from egopressure.rig.pad import counts_to_kpa
 from egopressure.rig.timing import RigTiming
 
-_CODE = ("egopressure.io.release_import", "egopressure.io.release_schema")
-INGEST_STAGE = StageDef("ingest", code=_CODE, version="release-1")
-SYNC_STAGE = StageDef("sync", code=_CODE, version="release-1")
-TRACKING_STAGE = StageDef("tracking", code=_CODE, version="release-1")
-SHAPE_STAGE = StageDef("shape", code=_CODE, version="release-1")
+INGEST_STAGE = StageDef("ingest", code=__name__, version="release-1")
+SYNC_STAGE = StageDef("sync", code=__name__, version="release-1")
+TRACKING_STAGE = StageDef("tracking", code=__name__, version="release-1")
+SHAPE_STAGE = StageDef("shape", code=__name__, version="release-1")
 
 
 class ImportConfig(ConfigBase):

@@ -56,8 +56,7 @@ class GroundTruthAnnotationConfig(ConfigBase):
     """Always the simulator's ground truth (a label in the stage config)."""
 
 
-GT_SHAPE_STAGE = StageDef("shape", code=("egopressure.learn.gt_store", "egopressure.io.release_schema"),
-                          version="gt-1")
+GT_SHAPE_STAGE = StageDef("shape", code=__name__, version="gt-1")
 
 
 def groundtruth_ref(session_dir: str | os.PathLike, sequence: str) -> RawRef:

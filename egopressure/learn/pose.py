@@ -49,7 +49,7 @@ from egopressure.pipeline import StageDef, StageRef, StageResult
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import CAMERA_TOKENS, Intrinsics, project_points, transform_points
 
-STAGE = StageDef("pose_prediction", code=("egopressure.learn.pose",), version="1")
+STAGE = StageDef("pose_prediction", code=__name__, version="1")
 
 
 class RegressorSettings(ConfigBase):

@@ -30,7 +30,6 @@ import h5py
 import numpy as np
 import torch
 
-from egopressure.fit.config import FIT_CODE
 from egopressure.fit.inputs import InitEstimate, PoseResult, load_hand_model
 from egopressure.fit.objective import RenderObjective
 from egopressure.fit.observations import ObservationSource
@@ -44,10 +43,7 @@ from egopressure.qa.manual import TIP_KEYPOINTS
 from egopressure.qa.metrics import (FLAG_BITS, GROUNDTRUTH_METRICS, STAGES, hard_render_losses, losses_by_stages,
                                     match_timeline, mpjpe_mm, qa_flags, v2v_mm, view_mean)
 
-STAGE = StageDef("qa", code=FIT_CODE + ("egopressure.qa.config", "egopressure.qa.metrics", "egopressure.qa.stage",
-                                        "egopressure.fit.pressure_render", "egopressure.fit.shape_refinement",
-                                        "egopressure.learn.models.uv_scatter", "egopressure.io.release_schema"),
-                 version="1")
+STAGE = StageDef("qa", code=__name__, version="1")
 
 
 def groundtruth_for(raw: RawRef | None = None, session_dir: str | Path | None = None,

@@ -14,7 +14,7 @@ from egopressure.rig.camera import CAMERA_TOKENS
 from egopressure.sync.config import SyncConfig
 from egopressure.sync.synchronize import CameraStream, PadStream, synchronize
 
-STAGE = StageDef("sync", code=("egopressure.sync", "egopressure.rig"), version="1")
+STAGE = StageDef("sync", code=__name__, version="1")
 
 
 def run_sync(store: SequenceStore, ingest: StageRef, cfg: SyncConfig, progress: Progress = NULL_PROGRESS,

@@ -14,7 +14,7 @@ from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN
 from egopressure.tracking.config import TrackingConfig
 from egopressure.tracking.track import TrackStatus, track_head
 
-STAGE = StageDef("tracking", code=("egopressure.tracking", "egopressure.rig"), version="1")
+STAGE = StageDef("tracking", code=__name__, version="1")
 
 
 def run_tracking(store: SequenceStore, ingest: StageRef, sync: StageRef, cfg: TrackingConfig,
