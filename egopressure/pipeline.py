@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from egopressure.configbase import ConfigBase, canonical_json, content_hash
-from egopressure.io.store import SequenceStore, StageWriter
+from egopressure.io.store import SequenceStore, StageWriter, StoreError
 
 
 @dataclass(frozen=True)
@@ -235,18 +235,45 @@ class StageDef:
     ) -> StageResult:
         """Return the stage's current output, computing and publishing it if
         the store has none with this key. `compute(writer)` fills the
-        temporary file and the writer's metrics; it runs at most once."""
+        temporary file and the writer's metrics; it runs at most once per key:
+        one writer per (sequence, stage) at a time (`writer_lock`), and a run
+        that waited for another writer of the same key takes its output.
+        Before computing, every upstream stage file must still carry the key
+        this run was handed (`check_upstream`)."""
         key = self.key(list(upstream.values()), config)
         ref = StageRef(store.sequence, self.name, key, str(store.stage_path(self.name)))
         if store.has(self.name, key):
-            info = store.info(self.name)
-            return StageResult(ref, info.metrics, info.summary, computed=False)
-        cfg_json = config.model_dump(mode="json") if config is not None else {}
-        with store.publish(self.name, key, cfg_json, self.code_version,
-                           {name: u.key for name, u in upstream.items()}) as out:
-            compute(out)
-            metrics, summary = dict(out.metrics), dict(out.summary)
+            return _published(ref, store)
+        with store.writer_lock(self.name):
+            if store.has(self.name, key):  # computed by the writer this run waited for
+                return _published(ref, store)
+            check_upstream(self.name, upstream)
+            cfg_json = config.model_dump(mode="json") if config is not None else {}
+            with store.publish(self.name, key, cfg_json, self.code_version,
+                               {name: u.key for name, u in upstream.items()}, clean=True) as out:
+                compute(out)
+                metrics, summary = dict(out.metrics), dict(out.summary)
         return StageResult(ref, metrics, summary, computed=True)
+
+
+def _published(ref: StageRef, store: SequenceStore) -> StageResult:
+    info = store.info(ref.stage)
+    return StageResult(ref, info.metrics, info.summary, computed=False)
+
+
+def check_upstream(stage: str, upstream: Mapping[str, Upstream]) -> None:
+    """Raise `StoreError` unless every upstream stage file still carries the
+    key its reference was handed with (another run may have replaced it with
+    another config's output since, or removed it)."""
+    for name, u in upstream.items():
+        if not isinstance(u, StageRef):
+            continue
+        store = u.store
+        if store.has(u.stage, u.key):
+            continue
+        found = f"key {store.info(u.stage).key[:12]}" if store.has(u.stage) else "no complete output"
+        raise StoreError(f"stage {stage}: upstream {name!r} ({u.path}) now holds {found}, not the key "
+                         f"{u.key[:12]} this run was handed: another run replaced it; run again")
 
 
 def load_stage_def(module: str, attr: str = "STAGE") -> StageDef:

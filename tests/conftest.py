@@ -18,6 +18,16 @@ def pytest_collection_modifyitems(session, config, items):
     items.sort(key=lambda it: e2e in Path(str(it.fspath)).parents)  # stable: order kept within each part
 
 
+def pytest_sessionfinish(session, exitstatus):
+    """Stop Prefect's temporary (ephemeral) servers while pytest's capture is
+    still open: left to their atexit hook, they log "Stopping temporary
+    server" into a closed stream and print a traceback after the summary."""
+    server = sys.modules.get("prefect.server.api.server")
+    if server is not None:
+        for instance in list(server.SubprocessASGIServer._instances.values()):
+            instance.stop()
+
+
 @pytest.fixture
 def tiny_session(tmp_path):
     from tiny_session import write_tiny_session

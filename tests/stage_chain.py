@@ -1,5 +1,6 @@
 """Every stage of the tiny simulated session, run in this process without
-Prefect (the registry's order and upstream declarations, the quick preset),
+Prefect (the registry's order and upstream declarations, the quick preset with
+init's default path),
 each under a tracer that records the library files it executes. Built once
 per test process and shared by tests/test_pipeline.py and tests/test_status.py."""
 
@@ -66,7 +67,9 @@ def processed_tiny(session_dir: Path, tmp_path_factory) -> ProcessedTiny:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        cfg = load_config(preset="quick", overrides=["ingest.workers=1"])
+        # the quick preset, but init's full path (articulated depth fit, GrabCut): every branch a default run takes
+        cfg = load_config(preset="quick", overrides=["ingest.workers=1", "init.mask_refine=grabcut",
+                                                     "init.depth_articulated=true"])
         session = read_raw_session(session_dir)
         plan = calibration_plan({n: s.meta for n, s in session.sequences.items()})
         out = ProcessedTiny(tmp_path_factory.mktemp("chain") / "ws", cfg, executed={n: set() for n in STAGES})

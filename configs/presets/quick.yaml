@@ -1,9 +1,13 @@
 # A quick pass over every stage: the same stages and outputs at a fraction of
 # the optimisation budget. For smoke runs (`egopressure process --preset quick`)
-# and the orchestration tests; not for a dataset.
+# and the orchestration tests; not for a dataset. Init keeps its rigid depth
+# fit but skips the articulated one and GrabCut (the tiny session's init: 28 ->
+# 8 s on one thread).
 init:
   refine_box_from_mask: false
   fit_iterations: 20
+  mask_refine: none
+  depth_articulated: false
 calibration:
   frame_stride: 4
   pose:

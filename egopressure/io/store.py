@@ -25,9 +25,11 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import errno
+import fcntl
 import json
 import os
 import socket
+import threading
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -148,6 +150,36 @@ class SequenceStore:
 
     # -- writing -----------------------------------------------------------
 
+    @property
+    def lock_dir(self) -> Path:
+        """Where the writer locks of this sequence live: beside the store, not
+        in it (`<root>/../.locks/<root name>/<sequence>/`), so that a store
+        holds stage files only, and a read-only or full store still locks."""
+        return self.root.parent / ".locks" / self.root.name / self.sequence
+
+    @contextlib.contextmanager
+    def writer_lock(self, stage: str) -> Iterator[None]:
+        """Hold the one-writer lock of (this sequence, `stage`): another holder,
+        in this process (a thread) or another (a Dask worker, a second flow run,
+        another machine on a shared workspace), waits until it is released.
+        A POSIX record lock on `<lock_dir>/<stage>.lock` (fcntl locks hold
+        across NFS clients, flock's may not), plus a thread lock (POSIX locks
+        do not exclude threads of one process). The kernel drops the lock of
+        a killed process."""
+        path = self.lock_dir / f"{stage}.lock"
+        with _thread_lock(path):
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as exc:
+                raise StoreError(f"sequence {self.sequence!r}: stage {stage!r}: cannot create its writer lock "
+                                 f"{path}: {exc}; nothing was published") from exc
+            try:
+                fcntl.lockf(fd, fcntl.LOCK_EX)
+                yield
+            finally:
+                os.close(fd)  # releases the record lock
+
     @contextlib.contextmanager
     def publish(
         self,
@@ -156,15 +188,20 @@ class SequenceStore:
         config: dict[str, Any] | None = None,
         code_version: str = "",
         upstream: dict[str, str] | None = None,
+        clean: bool = False,
     ) -> Iterator[StageWriter]:
         """Write a stage's output atomically.
 
         Yields a `StageWriter` on a temporary file; on a clean exit the file is
         marked complete, flushed to disk and renamed onto `<stage>.h5`. On an
         exception (or a killed process) the previous output, if any, is left
-        untouched and the temporary file is removed (or ignored)."""
+        untouched and the temporary file is removed (or ignored). Other
+        temporary files of the stage are a killed writer's leftovers only when
+        the caller holds `writer_lock(stage)` (as `StageDef.run` does): pass
+        `clean=False` otherwise."""
         self._ensure_dir(stage)
-        self._remove_stale_tmp(stage)
+        if clean:
+            self._remove_stale_tmp(stage)
         tmp = self.dir / f"{stage}.h5{_TMP_MARK}{uuid.uuid4().hex[:12]}"
         try:
             # No raw-data chunk cache: datasets are written whole, and with a cache a full disk surfaces
@@ -244,6 +281,15 @@ class SequenceStore:
             # The index is a convenience view; the stage files are the truth.
             with contextlib.suppress(OSError):
                 tmp.unlink()
+
+
+_THREAD_LOCKS: dict[str, threading.Lock] = {}
+_THREAD_LOCKS_GUARD = threading.Lock()
+
+
+def _thread_lock(path: Path) -> threading.Lock:
+    with _THREAD_LOCKS_GUARD:
+        return _THREAD_LOCKS.setdefault(str(path.resolve()), threading.Lock())
 
 
 class Workspace:

@@ -88,3 +88,29 @@ def test_workspace_lists_sequences(tmp_path):
 def test_invalid_sequence_name(tmp_path):
     with pytest.raises(ValueError, match="invalid sequence name"):
         SequenceStore(tmp_path, "../x")
+
+
+def test_writer_lock_admits_one_thread_at_a_time(tmp_path):
+    """Threads of one process (a Dask worker's) exclude each other too: the
+    POSIX record lock alone would let them all in."""
+    import threading
+    import time
+
+    store = SequenceStore(tmp_path / "store", "seq")
+    inside, overlaps = [], []
+
+    def hold():
+        with store.writer_lock("pose"):
+            inside.append(1)
+            overlaps.append(len(inside))
+            time.sleep(0.05)
+            inside.pop()
+
+    threads = [threading.Thread(target=hold) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert overlaps == [1, 1, 1, 1]
+    with store.writer_lock("shape"), store.writer_lock("pose"):  # one lock per stage
+        pass
