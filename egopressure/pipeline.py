@@ -25,6 +25,7 @@ import functools
 import hashlib
 import importlib
 import importlib.util
+import threading
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -125,6 +126,9 @@ def module_file(module: str, root: Path = PACKAGE_ROOT) -> Path | None:
     return None
 
 
+_AST_LOCK = threading.Lock()
+
+
 def _direct_imports(module: str, root: Path) -> set[str]:
     """The `egopressure` modules that `module`'s source imports anywhere in
     the file (module level, functions, conditionals), with the packages that
@@ -133,7 +137,11 @@ def _direct_imports(module: str, root: Path) -> set[str]:
     path = module_file(module, root)
     is_pkg = path.name == "__init__.py"
     try:
-        tree = ast.parse(path.read_text(), filename=str(path))
+        # CPython 3.11's AST conversion keeps its recursion depth in state shared by all threads (CPython
+        # gh-106905): stage tasks parsing at once in one Dask worker's threads failed with "SystemError: AST
+        # constructor recursion depth mismatch" (seen in tests/e2e/test_caching.py)
+        with _AST_LOCK:
+            tree = ast.parse(path.read_text(), filename=str(path))
     except SyntaxError as exc:
         raise ValueError(f"code version: cannot parse {path}: {exc}") from exc
     named: set[str] = set()

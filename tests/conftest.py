@@ -84,12 +84,3 @@ def prefect_server(tmp_path_factory):
             else:
                 os.environ[k] = v
         svc.stop()
-
-
-@pytest.fixture(scope="session")
-def mlflow_server(tmp_path_factory):
-    from services import start_mlflow_server
-
-    svc = start_mlflow_server(tmp_path_factory.mktemp("mlflow"))
-    yield svc
-    svc.stop()

@@ -135,3 +135,4 @@ def test_a_stage_whose_upstream_was_replaced_fails_clearly_and_publishes_nothing
     with pytest.raises(StoreError, match=r"upstream 'pose' .*pose\.h5.* now holds key k-new.* k-old"):
         StageDef("shape", code="egopressure.pipeline").run(store, {"pose": handed}, None, ran.append)
     assert ran == [] and not store.has("shape")
+

@@ -343,8 +343,8 @@ def lab(tmp_path_factory) -> Lab:
                 os.environ[k] = v
 
 
-MODULE_ORDER = ["test_services.py", "test_screenshots.py", "test_faults.py"]
-"""The integration run first, its screenshots next, the faults last."""
+MODULE_ORDER = ["test_services.py", "test_screenshots.py", "test_caching.py", "test_faults.py"]
+"""The integration run first, its screenshots next, the cache across flow runs, the faults last."""
 
 
 def pytest_collection_modifyitems(session, config, items):
