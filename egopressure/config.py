@@ -31,8 +31,8 @@ from egopressure.qa.config import QaConfig
 from egopressure.sync.config import SyncConfig
 from egopressure.tracking.config import TrackingConfig
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-CONFIG_DIR = REPO_ROOT / "configs"
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+"""The shipped configs (package data; `configs/` at the repository root links here)."""
 
 
 class ConfigError(ValueError):

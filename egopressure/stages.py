@@ -3,9 +3,12 @@ config section and upstream inputs. The orchestration layer (tasks/, flows/)
 builds one task per entry; the library never imports it.
 
 Adding a stage: write `run_<stage>(store, <upstream>..., cfg, progress)` in
-its package, add its config section to `egopressure.config.PipelineConfig`,
-add one `StageEntry` here, one task in `tasks/stages.py` and one line in the
-flow.
+its package, add its config section to `egopressure.config.PipelineConfig`
+and one `StageEntry` here: `tasks/stages.py` makes its Prefect task and
+`process_session` wires it from `upstream` (an upstream that is a stage the
+sequence does not get, such as a gesture sequence's `calibration`, comes from
+the participant and hand's calibration sequence; `raw` and `groundtruth` are
+the raw sequence and the simulator's ground truth).
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ from prefect import flow, get_run_logger, unmapped
 from egopressure.config import RuntimeConfig
 from flows.runtime import make_task_runner, tracking_uri, workspace_dirs
 from tasks.learn import export_sequence_task, import_release_task
-from tasks.tracking import create_run, end_run
+from tasks.mlflow_records import create_run, end_run
 
 
 @flow(name="export-release", log_prints=True)

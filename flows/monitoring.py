@@ -244,7 +244,7 @@ def publish_run_views(session_id: str, rows: Sequence[Mapping], reports_dir: Pat
 
 
 def _log_quality_to_mlflow(target, md: str, rows: Sequence[Mapping], html_files: list[Path]) -> None:
-    from tasks.tracking import MlflowProgress
+    from tasks.mlflow_records import MlflowProgress
 
     stage, names, per_seq = quality_table(rows)
     progress = MlflowProgress(target)

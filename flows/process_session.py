@@ -21,14 +21,15 @@ from egopressure.fit.calibration import calibration_plan
 from egopressure.io.ingest import raw_ref
 from egopressure.io.raw import read_raw_session
 from egopressure.qa.stage import groundtruth_for
+from egopressure.stages import STAGES
 from egopressure.status import save_run_config
 from flows.failures import ORCHESTRATION_LOST, failed_on_its_own
 from flows.monitoring import publish_run_views, session_tags, tag_current_flow_run
 from flows.qa_publish import publish_qa
 from flows.runtime import (RunRecord, artifact_location, make_task_runner, torch_threads, tracking_uri,
                            workspace_dirs)
-from tasks import stages as T
-from tasks.tracking import MlflowProgress, create_run, end_run
+from tasks.stages import STAGE_TASKS
+from tasks.mlflow_records import MlflowProgress, create_run, end_run
 
 
 @flow(name="process-session", log_prints=True)
@@ -50,15 +51,9 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
     save_run_config(ws, cfg, f"{session.session_id}-{parent.run_id[:8]}")  # what `egopressure status` compares with
     threads = torch_threads(cfg.runtime)
 
-    def opts(t):
-        return t.with_options(result_storage=ws.results_dir, retries=cfg.runtime.task_retries)
-
-    def section(stage: str) -> dict:
-        return cfg.section(stage).model_dump(mode="json")
-
-    ingest, sync, tracking, init = opts(T.ingest), opts(T.sync), opts(T.tracking), opts(T.init)
-    calibration, pose, shape, qa, export = (opts(T.calibration), opts(T.pose), opts(T.shape), opts(T.qa),
-                                            opts(T.export))
+    tasks = {name: t.with_options(result_storage=ws.results_dir, retries=cfg.runtime.task_retries)
+             for name, t in STAGE_TASKS.items()}
+    sections = {name: cfg.section(entry.section).model_dump(mode="json") for name, entry in STAGES.items()}
     record = RunRecord()
     chains: dict[str, dict[str, Any]] = {}
     seq_runs = {}
@@ -71,27 +66,17 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
             "session": session.session_id, "sequence": name, "participant": seq.meta.participant_id,
             "hand_side": seq.meta.hand_side, "gesture": seq.meta.gesture})
         common = dict(store_root=str(ws.store_root), sequence=name, mlflow=seq_runs[name], torch_threads=threads)
-        fit = dict(common, device=cfg.runtime.device)
+        raw = raw_ref(session, name)
+        inputs = {"raw": raw, "groundtruth": groundtruth_for(raw=raw)}  # what no stage of the sequence produces
+        calibration_chain = chains.get(plan[name], {}) if plan[name] not in (None, name) else {}
         with tags(f"sequence:{name}", f"participant:{seq.meta.participant_id}"):
             f = {}
-            f["ingest"] = ingest.submit(upstream={"raw": raw_ref(session, name)}, cfg=section("ingest"), **common)
-            f["sync"] = sync.submit(upstream={"ingest": f["ingest"]}, cfg=section("sync"), **common)
-            f["tracking"] = tracking.submit(upstream={"ingest": f["ingest"], "sync": f["sync"]},
-                                            cfg=section("tracking"), **common)
-            f["init"] = init.submit(upstream={"ingest": f["ingest"], "sync": f["sync"]}, cfg=section("init"), **common)
-            frame_inputs = {"ingest": f["ingest"], "sync": f["sync"], "init": f["init"]}
-            if plan[name] == name:
-                f["calibration"] = calibration.submit(upstream=frame_inputs, cfg=section("calibration"), **fit)
-            else:
-                calib = chains[plan[name]]["calibration"] if plan[name] is not None else None
-                f["pose"] = pose.submit(upstream={**frame_inputs, "calibration": calib}, cfg=section("pose"), **fit)
-                f["shape"] = shape.submit(upstream={**frame_inputs, "pose": f["pose"]}, cfg=section("shape"), **fit)
-                f["qa"] = qa.submit(upstream={**frame_inputs, "pose": f["pose"], "shape": f["shape"],
-                                              "groundtruth": groundtruth_for(raw=raw_ref(session, name))},
-                                    cfg=section("qa"), **fit)
-                f["export"] = export.submit(upstream={"ingest": f["ingest"], "sync": f["sync"],
-                                                      "tracking": f["tracking"], "shape": f["shape"],
-                                                      "init": f["init"]}, cfg=section("export"), **common)
+            for stage, entry in STAGES.items():  # the DAG is the registry's upstream declarations
+                if not entry.applies_to(plan[name] == name):
+                    continue
+                upstream = {k: f[k] if k in f else calibration_chain.get(k, inputs.get(k)) for k in entry.upstream}
+                device = {"device": cfg.runtime.device} if entry.device else {}
+                f[stage] = tasks[stage].submit(upstream=upstream, cfg=sections[stage], **common, **device)
         chains[name] = f
 
     failed = []

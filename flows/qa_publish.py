@@ -21,7 +21,7 @@ import h5py
 import numpy as np
 
 from egopressure.io.store import Workspace
-from tasks.tracking import MlflowProgress, MlflowTarget
+from tasks.mlflow_records import MlflowProgress, MlflowTarget
 
 
 def table_metrics(table: Mapping) -> dict[str, float]:

@@ -25,7 +25,6 @@ COPY egopressure ./egopressure
 COPY tasks ./tasks
 COPY flows ./flows
 COPY deployments ./deployments
-COPY configs ./configs
 COPY prefect.yaml ./
 # psycopg2-binary: MLflow's PostgreSQL backend (Prefect brings asyncpg).
 RUN pip install ".[orchestration]" psycopg2-binary==2.9.13

@@ -21,8 +21,9 @@ from prefect.cache_policies import CachePolicy
 from egopressure.config import PipelineConfig
 from egopressure.io.store import SequenceStore
 from egopressure.pipeline import RawRef, StageRef, StageResult
+from egopressure.stages import STAGES
 from egopressure.stages import stage as stage_entry
-from tasks.tracking import MlflowProgress, MlflowTarget
+from tasks.mlflow_records import MlflowProgress, MlflowTarget
 
 
 def as_ref(value: Any) -> StageRef | RawRef:
@@ -129,12 +130,5 @@ def make_stage_task(name: str, retries: int = 1, timeout_seconds: float | None =
     return stage_task
 
 
-ingest = make_stage_task("ingest")
-sync = make_stage_task("sync")
-tracking = make_stage_task("tracking")
-init = make_stage_task("init")
-calibration = make_stage_task("calibration")
-pose = make_stage_task("pose")
-shape = make_stage_task("shape")
-qa = make_stage_task("qa")
-export = make_stage_task("export")
+STAGE_TASKS = {name: make_stage_task(name) for name in STAGES}
+"""One task per registry entry (`egopressure.stages.STAGES`), in pipeline order."""

@@ -44,8 +44,8 @@ from egopressure.init.sam import apply_coords, sha256_file
 from egopressure.init.synthdata import TrainingSpec, TrainingView, generate_training_views
 from egopressure.progress import NULL_PROGRESS, Progress
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-BUILTIN_MODEL_DIR = REPO_ROOT / "models"
+BUILTIN_MODEL_DIR = Path(__file__).resolve().parents[1] / "models"
+"""The shipped models (package data; `models/` at the repository root links here)."""
 """Where the versioned built-in ONNX files and their manifest live."""
 MODEL_FILES = ("segmenter_encoder.onnx", "segmenter_decoder.onnx", "pose_regressor.onnx")
 

@@ -92,7 +92,7 @@ from egopressure.pipeline import StageDef, StageRef, StageResult, Upstream
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import STATIC_TOKENS, project_points, undistort_pixels
 
-BUILTIN_DIR = Path(__file__).resolve().parents[2] / "models"
+BUILTIN_DIR = Path(__file__).resolve().parents[1] / "models"
 """The versioned built-in models (`egopressure.init.build.BUILTIN_MODEL_DIR`)."""
 MEDIAPIPE_ONNX = "hand_landmark_full.onnx"
 """File name of the converted MediaPipe landmark model (built by `make models`, not committed)."""

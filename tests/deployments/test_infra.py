@@ -100,7 +100,7 @@ def test_dockerfile_builds_the_project_image():
     assert re.search(r"^FROM python:3\.11", text, re.M)
     assert "torch==2.14.1" in text and "torchvision==0.29.1" in text
     assert 'pip install ".[orchestration]"' in text
-    for pkg in ("egopressure", "tasks", "flows", "deployments", "configs", "prefect.yaml"):
+    for pkg in ("egopressure", "tasks", "flows", "deployments", "prefect.yaml"):  # configs and models: egopressure's
         assert re.search(rf"^COPY {re.escape(pkg)}\b", text, re.M), f"the image lacks {pkg}"
     assert re.search(r"^USER (?!root)", text, re.M), "services must not run as root"
     assert not re.search(r"(PASSWORD|SECRET|TOKEN)\s*=", text), "no credentials in the image"

@@ -187,7 +187,7 @@ def test_resumed_progress_sends_each_step_once(tmp_path):
     the resumed training recomputes 4..6 from the step-3 checkpoint; the
     history keeps one value per step, the first sent."""
     from tasks.learn import CheckpointedMlflowProgress
-    from tasks.tracking import create_run
+    from tasks.mlflow_records import create_run
 
     target = create_run(f"sqlite:///{tmp_path / 'mlflow.db'}", "resume", "r",
                         artifact_location=(tmp_path / "art").as_uri())
