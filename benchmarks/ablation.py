@@ -184,7 +184,7 @@ def main(argv=None) -> int:
     from sim_setup import prepare_session
 
     from egopressure.fit.calibration import run_calibration
-    from egopressure.fit.pose_optimization import run_pose
+    from egopressure.fit.pose_stage import run_pose
     from egopressure.fit.shape_refinement import run_shape
     from egopressure.io.store import SequenceStore
     from egopressure.qa.config import QaConfig

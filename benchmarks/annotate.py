@@ -142,7 +142,7 @@ def run_once(session: Path, store_root: Path, device: str) -> dict:
 
     from egopressure.fit.calibration import run_calibration
     from egopressure.fit.config import CalibrationConfig, PoseConfig, ShapeConfig
-    from egopressure.fit.pose_optimization import run_pose
+    from egopressure.fit.pose_stage import run_pose
     from egopressure.fit.shape_refinement import run_shape
 
     seqs = prepare_session(session, store_root)

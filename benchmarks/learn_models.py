@@ -31,7 +31,7 @@ from egopressure.learn.models import (
     force_class_cross_entropy,
     synthetic_uv_layout,
 )
-from egopressure.learn.models.uv_scatter import rasterize_uv_layout
+from egopressure.hand.uv import rasterize_uv_layout
 
 ENTRIES = [
     ("pressure_vision_net", "paper"),

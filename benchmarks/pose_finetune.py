@@ -68,7 +68,7 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    from egopressure.learn.gt_store import benchmark_workspace
+    from egopressure.synth.gt_store import benchmark_workspace
     from egopressure.learn.datasets import annotated_sequences, participant_split
     from egopressure.learn.pose import RegressorSettings, annotated_pose_views, evaluate_pose_regressor, \
         finetune_pose_regressor, load_regressor, pretrain_pose_regressor

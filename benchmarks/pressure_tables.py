@@ -8,9 +8,9 @@
 1. Data: `egopressure.synth` simulates P participants x both hands x G gestures
    (cached under --work); ingest, sync and head tracking run as in the
    pipeline; the `shape` stage (the annotation) comes from the simulator's
-   ground truth (`egopressure.learn.gt_store`, labelled as such) until the
+   ground truth (`egopressure.synth.gt_store`, labelled as such) until the
    pipeline's own annotation exists (then pass --workspace).
-2. Predicted poses: a HaMeR-style regressor (`egopressure.init.nets.InitNet`)
+2. Predicted poses: a HaMeR-style regressor (`egopressure.init.training.nets.InitNet`)
    pretrained on the init's generic simulated views (`egopressure.learn.pose`;
    or --pose-regressor FILE: a HaMeR-format ONNX or a saved regressor) predicts
    MANO in every (frame, camera): the "pred pose" 2.5D channel and V_hand.
@@ -122,7 +122,7 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    from egopressure.learn.gt_store import benchmark_workspace
+    from egopressure.synth.gt_store import benchmark_workspace
     from egopressure.learn.datasets import DatasetConfig, SplitConfig, annotated_sequences, build_datasets
     from egopressure.learn.experiment import EvalConfig, ExperimentConfig, ModelSpec, evaluate_experiment, \
         load_experiment_checkpoint, run_training

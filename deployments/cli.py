@@ -7,52 +7,18 @@ library never imports Prefect. Heavy imports happen inside the commands, so
 
 from __future__ import annotations
 
-import json
-import os
 import sys
 import time
 from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.console import Console
 from rich.table import Table
+
+from deployments.cli_common import ConfigOpt, PresetOpt, SetOpt, _env_defaults, _load, console, print_run_table
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="EgoPressure: raw capture sessions -> annotated hand-pressure datasets.")
-console = Console()
-
-ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config file (overrides the defaults).")
-SetOpt = typer.Option([], "--set", "-s", help="Override a config key: --set pose.lr=0.003 (repeatable).")
-PresetOpt = typer.Option(None, "--preset", help="Named preset from configs/presets/.")
-
-
-def _env_defaults() -> None:
-    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "90")
-    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
-    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")  # the local cluster's start/stop chatter
-
-
-def _load(config: Optional[Path], overrides: list[str], preset: Optional[str]):
-    from egopressure.config import ConfigError, load_config
-
-    try:
-        return load_config(config, overrides, preset)
-    except ConfigError as exc:
-        console.print(f"[red]config error:[/red] {exc}")
-        raise typer.Exit(2) from None
-
-
-def print_run_table(rows: list[dict], title: str = "what ran") -> None:
-    t = Table(title=title)
-    for col in ("sequence", "stage", "status", "key"):
-        t.add_column(col)
-    colour = {"ran": "green", "cached": "cyan", "failed": "red"}
-    for r in rows:
-        status = r["status"] + (f": {r['error'][:60]}" if r.get("error") else "")
-        t.add_row(r["sequence"], r["stage"], f"[{colour.get(r['status'], 'white')}]{status}[/]", r["key"][:12])
-    console.print(t)
 
 
 @app.command()

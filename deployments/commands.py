@@ -97,7 +97,7 @@ def register(app: typer.Typer) -> None:
               timeout: float = typer.Option(3600.0, help="Seconds to wait for the run.")):
         """Re-process a session with config overrides: only the stages whose
         key changed execute; prints which ran and which were cached."""
-        from deployments.cli import _env_defaults, _load, print_run_table
+        from deployments.cli_common import _env_defaults, _load, print_run_table
         from egopressure.config import ConfigError, load_config
 
         try:
@@ -140,7 +140,7 @@ def register(app: typer.Typer) -> None:
                  timeout: float = typer.Option(24 * 3600.0, help="Seconds to wait.")):
         """Re-process every session of the workspace with a new config version,
         in parallel (at most --max-concurrent runs), on the served deployments."""
-        from deployments.cli import _load
+        from deployments.cli_common import _load
 
         _api_or_exit(console, "backfill", BACKFILL_DEPLOYMENT)
         from prefect.deployments import run_deployment

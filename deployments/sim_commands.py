@@ -74,7 +74,7 @@ def demo(workspace: Path = typer.Argument(Path("demo-workspace"), help="Workspac
          preset: str = typer.Option("demo", "--sim-preset", help="Simulator preset of the demo session."),
          set_: list[str] = typer.Option([], "--set", "-s", help="Pipeline config override (repeatable).")):
     """Simulate the demo session (once), process it end to end, print what ran."""
-    from deployments.cli import _env_defaults, _load, print_run_table
+    from deployments.cli_common import _env_defaults, _load, print_run_table
     from egopressure.synth.config import sim_preset
     from egopressure.synth.session import simulate_session
 
@@ -118,7 +118,7 @@ def models_build(out: Path = typer.Option(Path("models"), "--out", help="Where t
                  workers: int = typer.Option(2, "--workers", help="Render processes.")):
     """Render training views with the simulator, train the built-in segmenter
     and pose regressor, export them to ONNX and check parity (reproducible from the seed)."""
-    from egopressure.init.build import build_models
+    from egopressure.init.training.build import build_models
 
     t0 = time.perf_counter()
     with progress_bars() as bars:

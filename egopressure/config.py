@@ -24,7 +24,7 @@ from pydantic import Field, ValidationError, model_validator
 
 from egopressure.configbase import ConfigBase, canonical_json, content_hash
 from egopressure.fit.config import CalibrationConfig, PoseConfig, ShapeConfig
-from egopressure.init.stage import InitConfig
+from egopressure.init.config import InitConfig
 from egopressure.io.ingest import IngestConfig
 from egopressure.io.release import ExportConfig
 from egopressure.qa.config import QaConfig

@@ -20,19 +20,21 @@ stage whose output is current costs one attribute read.
 
 from __future__ import annotations
 
-import ast
 import functools
 import hashlib
 import importlib
 import importlib.util
-import threading
+import io
+import keyword
+import re
+import tokenize
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from egopressure.configbase import ConfigBase, canonical_json, content_hash
-from egopressure.io.store import SequenceStore, StageWriter, StoreError
+from egopressure.io.store import SequenceStore, StageWriter, StoreError, read_stage_info
 
 
 @dataclass(frozen=True)
@@ -126,9 +128,6 @@ def module_file(module: str, root: Path = PACKAGE_ROOT) -> Path | None:
     return None
 
 
-_AST_LOCK = threading.Lock()
-
-
 def _direct_imports(module: str, root: Path) -> set[str]:
     """The `egopressure` modules that `module`'s source imports anywhere in
     the file (module level, functions, conditionals), with the packages that
@@ -137,29 +136,17 @@ def _direct_imports(module: str, root: Path) -> set[str]:
     path = module_file(module, root)
     is_pkg = path.name == "__init__.py"
     try:
-        # CPython 3.11's AST conversion keeps its recursion depth in state shared by all threads (CPython
-        # gh-106905): stage tasks parsing at once in one Dask worker's threads failed with "SystemError: AST
-        # constructor recursion depth mismatch" (seen in tests/e2e/test_caching.py)
-        with _AST_LOCK:
-            tree = ast.parse(path.read_text(), filename=str(path))
-    except SyntaxError as exc:
-        raise ValueError(f"code version: cannot parse {path}: {exc}") from exc
+        statements = scan_imports(path.read_text())
+    except (tokenize.TokenError, SyntaxError) as exc:
+        raise ValueError(f"code version: cannot read the imports of {path}: {exc}") from exc
     named: set[str] = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            named.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            if node.level:  # relative: resolve against this module's package
-                base = module.split(".") if is_pkg else module.split(".")[:-1]
-                base = base[:len(base) - (node.level - 1)]
-                mod = ".".join(base + ([node.module] if node.module else []))
-            else:
-                mod = node.module or ""
-            named.add(mod)
-            named.update(f"{mod}.{a.name}" for a in node.names)
-        elif (isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant)
-              and isinstance(node.args[0].value, str) and _is_import_call(node.func)):
-            named.add(node.args[0].value.split(":")[0])  # importlib.import_module("egopressure.x")
+    for level, mod, names in statements:
+        if level:  # relative: resolve against this module's package
+            base = module.split(".") if is_pkg else module.split(".")[:-1]
+            base = base[:len(base) - (level - 1)]
+            mod = ".".join(base + ([mod] if mod else []))
+        named.add(mod)
+        named.update(f"{mod}.{n}" for n in names)
     out: set[str] = set()
     for name in named:
         parts = name.split(".")
@@ -170,9 +157,83 @@ def _direct_imports(module: str, root: Path) -> set[str]:
     return out
 
 
-def _is_import_call(func: ast.expr) -> bool:
-    name = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", "")
-    return name in ("import_module", "__import__")
+_SKIP = (tokenize.COMMENT, tokenize.NL, tokenize.ENCODING)
+_STATEMENT_START = (tokenize.NEWLINE, tokenize.INDENT, tokenize.DEDENT)
+
+
+def scan_imports(source: str) -> list[tuple[int, str, tuple[str, ...]]]:
+    """Every import in `source`, anywhere (module level, functions, branches):
+    (level, module, names) per statement, as `ast.ImportFrom` would give them
+    (`import a.b` is (0, "a.b", ()); `from ..x import y, z` is (2, "x", ("y", "z"))),
+    and `import_module("m")` / `__import__("m")` calls with a literal name as
+    (0, "m", ()).
+
+    Read with `tokenize`, not `ast`: CPython 3.11's AST conversion keeps its
+    recursion depth in state that all threads share (CPython gh-106905), and
+    stage tasks computing their keys in the threads of one Dask worker failed
+    with "SystemError: AST constructor recursion depth mismatch" even with
+    the platform's own parses serialised (other libraries parse too)."""
+    toks = [t for t in tokenize.generate_tokens(io.StringIO(source).readline) if t.type not in _SKIP]
+    out: list[tuple[int, str, tuple[str, ...]]] = []
+    n = len(toks)
+
+    def dotted(i: int) -> tuple[str, int]:
+        parts = []
+        while i < n and toks[i].type == tokenize.NAME and not keyword.iskeyword(toks[i].string):
+            parts.append(toks[i].string)
+            if i + 1 < n and toks[i + 1].string == ".":
+                i += 2
+            else:
+                i += 1
+                break
+        return ".".join(parts), i
+
+    def end(i: int) -> bool:
+        return i >= n or toks[i].type in (tokenize.NEWLINE, tokenize.ENDMARKER) or toks[i].string == ";"
+
+    for k, t in enumerate(toks):
+        start = k == 0 or toks[k - 1].type in _STATEMENT_START or toks[k - 1].string in (";", ":")
+        if t.type == tokenize.NAME and t.string == "import" and start:
+            i = k + 1
+            while not end(i):
+                name, i = dotted(i)
+                out.append((0, name, ()))
+                if i < n and toks[i].string == "as":
+                    i += 2
+                if i < n and toks[i].string == ",":
+                    i += 1
+                elif not end(i):
+                    break
+        elif t.type == tokenize.NAME and t.string == "from" and start:
+            i, level = k + 1, 0
+            while i < n and toks[i].string in (".", "..."):
+                level += len(toks[i].string)
+                i += 1
+            mod, i = dotted(i)
+            if i >= n or toks[i].string != "import":
+                continue
+            i += 1
+            names = []
+            while not end(i) and toks[i].string != ")":
+                if toks[i].string in ("(", ","):
+                    i += 1
+                    continue
+                if toks[i].type == tokenize.NAME or toks[i].string == "*":
+                    names.append(toks[i].string)
+                    i += 3 if i + 1 < n and toks[i + 1].string == "as" else 1
+                else:
+                    break
+            out.append((level, mod, tuple(names)))
+        elif (t.type == tokenize.NAME and t.string in ("import_module", "__import__") and k + 2 < n
+              and toks[k + 1].string == "(" and toks[k + 2].type == tokenize.STRING):
+            literal = _PLAIN_STRING.fullmatch(toks[k + 2].string)
+            if literal:
+                out.append((0, literal.group(2).split(":")[0], ()))
+    return out
+
+
+_PLAIN_STRING = re.compile(r"""[rRuU]?(['"])([\w.:]*)\1""")
+"""A string literal that can name a module (no escapes, no f-string)."""
 
 
 def import_closure(*modules: str, root: Path = PACKAGE_ROOT) -> tuple[str, ...]:
@@ -276,10 +337,10 @@ def check_upstream(stage: str, upstream: Mapping[str, Upstream]) -> None:
     for name, u in upstream.items():
         if not isinstance(u, StageRef):
             continue
-        store = u.store
-        if store.has(u.stage, u.key):
+        info = read_stage_info(u.path)
+        if info is not None and info.key == u.key:
             continue
-        found = f"key {store.info(u.stage).key[:12]}" if store.has(u.stage) else "no complete output"
+        found = f"key {info.key[:12]}" if info is not None else "no complete output"
         raise StoreError(f"stage {stage}: upstream {name!r} ({u.path}) now holds {found}, not the key "
                          f"{u.key[:12]} this run was handed: another run replaced it; run again")
 

@@ -60,8 +60,8 @@ STAGES: dict[str, StageEntry] = {
         # per participant and hand, on its calibration sequence; the other sequences' pose depends on it
         StageEntry("calibration", "egopressure.fit.calibration:run_calibration", "calibration",
                    ("ingest", "sync", "init"), "egopressure.fit.calibration:STAGE", device=True, sequences="calibration"),
-        StageEntry("pose", "egopressure.fit.pose_optimization:run_pose", "pose",
-                   ("ingest", "sync", "init", "calibration"), "egopressure.fit.pose_optimization:STAGE",
+        StageEntry("pose", "egopressure.fit.pose_stage:run_pose", "pose",
+                   ("ingest", "sync", "init", "calibration"), "egopressure.fit.pose_stage:STAGE",
                    optional=("calibration",), device=True, sequences="annotated"),
         StageEntry("shape", "egopressure.fit.shape_refinement:run_shape", "shape", ("ingest", "sync", "init", "pose"),
                    "egopressure.fit.shape_refinement:STAGE", device=True, sequences="annotated"),

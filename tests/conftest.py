@@ -22,10 +22,16 @@ def pytest_sessionfinish(session, exitstatus):
     """Stop Prefect's temporary (ephemeral) servers while pytest's capture is
     still open: left to their atexit hook, they log "Stopping temporary
     server" into a closed stream and print a traceback after the summary."""
+    import logging
+
     server = sys.modules.get("prefect.server.api.server")
     if server is not None:
-        for instance in list(server.SubprocessASGIServer._instances.values()):
-            instance.stop()
+        logging.disable(logging.INFO)  # nor its "Stopping temporary server" line after the summary
+        try:
+            for instance in list(server.SubprocessASGIServer._instances.values()):
+                instance.stop()
+        finally:
+            logging.disable(logging.NOTSET)
 
 
 @pytest.fixture

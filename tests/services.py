@@ -54,6 +54,14 @@ class Service:
             os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait(10)
 
+    def terminate(self) -> None:
+        """SIGTERM to the process group, without waiting (see `stop_all`)."""
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+
     def kill(self) -> None:
         """Hard kill (fault tests)."""
         if self.proc.poll() is None:
@@ -65,6 +73,16 @@ class Service:
             return "\n".join(self.log.read_text(errors="replace").splitlines()[-n:])
         except OSError:
             return ""
+
+
+def stop_all(services, timeout: float = 20.0) -> None:
+    """Stop several services at once: SIGTERM to every group first, then wait
+    (one by one they took 34 s at the end of the e2e tests)."""
+    services = [s for s in services if s is not None]
+    for svc in services:
+        svc.terminate()
+    for svc in services:
+        svc.stop(timeout)  # waits; SIGKILL if it outlives the timeout
 
 
 def _spawn(name: str, cmd: list[str], log: Path, env: dict) -> subprocess.Popen:

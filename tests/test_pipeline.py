@@ -83,7 +83,7 @@ def test_the_modules_that_were_left_out_of_hand_kept_lists_are_in_the_closures()
     hand model under export's MANO fields."""
     assert "egopressure.init.mask_refine" in STAGES["init"].definition().modules
     assert "egopressure.hand.lbs" in STAGES["export"].definition().modules
-    assert "egopressure.init.build" not in STAGES["init"].definition().modules  # training: the model files' sha256
+    assert "egopressure.init.training.build" not in STAGES["init"].definition().modules  # training: the model files' sha256
 
 
 # -- every file a stage executes lies inside its closure -------------------------------------------------------
@@ -136,3 +136,54 @@ def test_a_stage_whose_upstream_was_replaced_fails_clearly_and_publishes_nothing
         StageDef("shape", code="egopressure.pipeline").run(store, {"pose": handed}, None, ran.append)
     assert ran == [] and not store.has("shape")
 
+
+
+def _ast_imports(source: str) -> list:
+    """The reference for `scan_imports`: what `ast` says (main thread only)."""
+    import ast
+
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            out += [(0, a.name, ()) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            out.append((node.level, node.module or "", tuple(a.name for a in node.names)))
+        elif (isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant)
+              and isinstance(node.args[0].value, str)
+              and getattr(node.func, "attr", getattr(node.func, "id", "")) in ("import_module", "__import__")):
+            out.append((0, node.args[0].value.split(":")[0], ()))
+    return sorted(out)
+
+
+def test_the_import_scanner_agrees_with_ast_on_every_module_of_the_package():
+    """Code versions read imports with `tokenize` (thread-safe, unlike CPython
+    3.11's AST conversion): on every source file of the library, tasks, flows
+    and deployments it finds exactly the imports `ast` finds."""
+    from egopressure.pipeline import scan_imports
+
+    files = [p for d in ("egopressure", "tasks", "flows", "deployments") for p in (PACKAGE_ROOT.parent / d).rglob("*.py")]
+    assert len(files) > 100
+    for f in files:
+        text = f.read_text()
+        assert sorted(scan_imports(text)) == _ast_imports(text), f
+
+
+def test_the_import_scanner_on_tricky_statements():
+    from egopressure.pipeline import scan_imports
+
+    src = '''"""from egopressure.docstring import nothing"""
+import a.b as c, d
+if x: from .e import (f,
+                      g as h)
+def k():
+    from ... import m; import n.o
+    s = "import p"  # import q
+    raise ValueError() from None
+    yield from r
+    importlib.import_module("egopressure.t:run")
+    __import__(name)
+from u import *
+'''
+    assert sorted(scan_imports(src)) == sorted([(0, "a.b", ()), (0, "d", ()), (1, "e", ("f", "g")), (3, "", ("m",)),
+                                                (0, "n.o", ()), (0, "egopressure.t", ()), (0, "u", ("*",))])
+    assert sorted(scan_imports(src)) == _ast_imports(src)

@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from egopressure.learn.models.uv_scatter import UVLayout, UVScatter
+from egopressure.hand.uv import UVLayout, UVScatter
 from egopressure.render import DepthShader, MeshRasterizer, OrthographicPadCamera, RasterSettings, TextureShader
 from egopressure.render.fragments import Fragments
 from egopressure.rig.pad import GRID_COLS, GRID_ROWS, PAD_HEIGHT_M, PAD_WIDTH_M

@@ -3,7 +3,8 @@ and HaMeR-style regressor run through onnxruntime, rig keying boxes, robust
 multi-view triangulation, MANO keypoint fitting, MediaPipe landmarks, and the
 built-in models trained on the rig simulator.
 
-Modules: `stage` (InitConfig, STAGE, run_init), `sam` (SAM prompt encoding,
+Modules: `config` (InitConfig, the model files), `initializer` (the
+per-frame algorithm, Initializer), `stage` (STAGE, run_init), `sam` (SAM prompt encoding,
 SamSegmenter), `hamer` (HandRegressor, crop camera -> camera translation),
 `crops` (CropWindow), `boxes` (rig keying, DetectorBoxes), `triangulation`,
 `keypoint_fit`, `mediapipe` (HandLandmarker, build_mediapipe_onnx), `nets`
@@ -17,11 +18,11 @@ onnxruntime).
 from __future__ import annotations
 
 _EXPORTS = {
-    "InitConfig": "egopressure.init.stage",
+    "InitConfig": "egopressure.init.config",
     "STAGE": "egopressure.init.stage",
     "run_init": "egopressure.init.stage",
-    "Initializer": "egopressure.init.stage",
-    "resolved_models": "egopressure.init.stage",
+    "Initializer": "egopressure.init.initializer",
+    "resolved_models": "egopressure.init.config",
     "SamSegmenter": "egopressure.init.sam",
     "encode_prompts": "egopressure.init.sam",
     "HandRegressor": "egopressure.init.hamer",
@@ -29,8 +30,8 @@ _EXPORTS = {
     "fit_mano_to_keypoints": "egopressure.init.keypoint_fit",
     "HandLandmarker": "egopressure.init.mediapipe",
     "build_mediapipe_onnx": "egopressure.init.mediapipe",
-    "build_models": "egopressure.init.build",
-    "BUILTIN_MODEL_DIR": "egopressure.init.build",
+    "build_models": "egopressure.init.training.build",
+    "BUILTIN_MODEL_DIR": "egopressure.init.training.build",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -19,7 +19,7 @@ exports in the same format):
   (1, K), `low_res_masks` (1, K, m, m).
 
 `encode_prompts` builds the decoder's point arrays exactly as SAM's own ONNX
-example does. The built-in segmenter (`egopressure.init.nets`) follows the
+example does. The built-in segmenter (`egopressure.init.training.nets`) follows the
 same interface with a small L.
 """
 

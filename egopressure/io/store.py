@@ -125,28 +125,7 @@ class SequenceStore:
             yield f
 
     def _read_info(self, path: Path) -> StageInfo | None:
-        if not path.is_file():
-            return None
-        try:
-            with h5py.File(path, "r") as f:
-                a = f.attrs
-                if not bool(a.get("complete", False)):
-                    return None
-                return StageInfo(
-                    stage=str(a["stage"]),
-                    key=str(a["stage_key"]),
-                    config=json.loads(a["config_json"]),
-                    code_version=str(a["code_version"]),
-                    upstream=json.loads(a["upstream_json"]),
-                    metrics=json.loads(a["metrics_json"]),
-                    summary=json.loads(a["summary_json"]),
-                    write_id=str(a["write_id"]),
-                    created_utc=str(a["created_utc"]),
-                    computed_by=str(a.get("computed_by", "")),
-                )
-        except (OSError, KeyError, ValueError):
-            # Unreadable or foreign file: not a trusted stage output.
-            return None
+        return read_stage_info(path)
 
     # -- writing -----------------------------------------------------------
 
@@ -281,6 +260,33 @@ class SequenceStore:
             # The index is a convenience view; the stage files are the truth.
             with contextlib.suppress(OSError):
                 tmp.unlink()
+
+
+def read_stage_info(path: str | os.PathLike) -> StageInfo | None:
+    """What a complete stage file at `path` records (None: missing, incomplete or foreign)."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        with h5py.File(path, "r") as f:
+            a = f.attrs
+            if not bool(a.get("complete", False)):
+                return None
+            return StageInfo(
+                stage=str(a["stage"]),
+                key=str(a["stage_key"]),
+                config=json.loads(a["config_json"]),
+                code_version=str(a["code_version"]),
+                upstream=json.loads(a["upstream_json"]),
+                metrics=json.loads(a["metrics_json"]),
+                summary=json.loads(a["summary_json"]),
+                write_id=str(a["write_id"]),
+                created_utc=str(a["created_utc"]),
+                computed_by=str(a.get("computed_by", "")),
+            )
+    except (OSError, KeyError, ValueError):
+        # Unreadable or foreign file: not a trusted stage output.
+        return None
 
 
 _THREAD_LOCKS: dict[str, threading.Lock] = {}

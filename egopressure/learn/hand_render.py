@@ -40,7 +40,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from egopressure.learn.models.losses import composite_no_pressure_background
-from egopressure.learn.models.uv_scatter import UVLayout, UVScatter
+from egopressure.hand.uv import UVLayout, UVScatter
 from egopressure.render import (
     DepthShader,
     HardSilhouetteShader,

@@ -1,13 +1,13 @@
 """Predicted hand poses for the benchmarks, and the pose benchmark (the
 paper's HaMeR fine-tuning table).
 
-The HaMeR-style regressor is the init engineer's `egopressure.init.nets.InitNet`
+The HaMeR-style regressor is the init engineer's `egopressure.init.training.nets.InitNet`
 (its PyTorch side: pose head with MANO rotations, betas and a weak-perspective
 camera [s, tx, ty]; the ONNX export `pose_regressor.onnx` is its HaMeR
 interface). Here:
 
 - `pretrain_pose_regressor`: the "pretrained HaMeR" of the benchmarks: InitNet
-  trained by `egopressure.init.build.train_init_net` on the init's generic
+  trained by `egopressure.init.training.build.train_init_net` on the init's generic
   simulated training views (`generate_training_views`: random cameras, hands
   and poses, not the annotated dataset), cached as a torch file;
 - `PosePredictor` (`InitNetPosePredictor` on a torch InitNet,
@@ -133,7 +133,7 @@ class InitNetPosePredictor:
         from egopressure.hand.model import mirror_axis_angle
         from egopressure.init.crops import CropWindow, imagenet_tensor, resize_crop
         from egopressure.init.hamer import crop_to_camera
-        from egopressure.init.nets import CROP
+        from egopressure.init.training.nets import CROP
 
         win = CropWindow.around_box(np.asarray(box, np.float64), self.crop_scale)
         flip = side == "left"
@@ -270,7 +270,7 @@ def save_regressor(path: str | os.PathLike, net, info: dict) -> Path:
 
 def load_regressor(path: str | os.PathLike):
     """An InitNet from `save_regressor`'s file (eval mode)."""
-    from egopressure.init.nets import InitNet
+    from egopressure.init.training.nets import InitNet
 
     data = torch.load(path, map_location="cpu", weights_only=True)
     net = InitNet(data["width"])
@@ -283,8 +283,8 @@ def pretrain_pose_regressor(cache_dir: str | os.PathLike, settings: RegressorSet
                             progress: Progress = NULL_PROGRESS, workers: int = 1) -> Path:
     """The pretrained regressor (cached in `cache_dir/pose-regressor-<key>.pt`):
     InitNet trained on `settings.pretrain_views` generic simulated views."""
-    from egopressure.init.build import TrainSettings, train_init_net
-    from egopressure.init.synthdata import TrainingSpec, generate_training_views
+    from egopressure.init.training.build import TrainSettings, train_init_net
+    from egopressure.init.training.synthdata import TrainingSpec, generate_training_views
 
     s = settings or RegressorSettings()
     cache = Path(cache_dir)
@@ -320,10 +320,10 @@ def camera_frame_mano(full_pose_world: np.ndarray, betas: np.ndarray, transl_wor
 
 def annotated_pose_views(sequences, cameras=CAMERA_TOKENS, participants=None, frame_stride: int = 1,
                          max_views: int | None = None):
-    """`egopressure.init.synthdata.TrainingView`s from annotated stores: the
+    """`egopressure.init.training.synthdata.TrainingView`s from annotated stores: the
     full colour image, the annotated mesh's silhouette, its box, the projected
     joints, and the annotation's MANO parameters in the camera frame."""
-    from egopressure.init.synthdata import TrainingView
+    from egopressure.init.training.synthdata import TrainingView
     from egopressure.io.release import hand_model_for, hand_silhouette
 
     views = []
@@ -368,7 +368,7 @@ def finetune_pose_regressor(net, views, settings: RegressorSettings | None = Non
                             progress: Progress = NULL_PROGRESS):
     """A fine-tuned copy of `net` on `views` (the init build's crops,
     augmentation and losses; AdamW with a cosine schedule)."""
-    from egopressure.init.build import training_batch, training_step
+    from egopressure.init.training.build import training_batch, training_step
 
     s = settings or RegressorSettings()
     torch.manual_seed(s.seed)

@@ -54,7 +54,7 @@ class StatisticsConfig(ConfigBase):
 def _vertex_pressure_tables(num_vertices: int = 778):
     """(texel_vertices (S*S, 3), valid (S*S,)) of the hand's UV layout."""
     from egopressure.learn.hand_render import hand_uv_layout
-    from egopressure.learn.models.uv_scatter import UVScatter
+    from egopressure.hand.uv import UVScatter
 
     sc = UVScatter(hand_uv_layout())
     return sc.texel_vertices.numpy(), sc.valid_texels.numpy().reshape(-1), sc

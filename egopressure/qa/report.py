@@ -255,7 +255,7 @@ def _sequence_section(store: SequenceStore, out_dir: Path) -> dict:
     model = load_hand_model(hand_model, side)
     shape["faces"] = np.asarray(model.faces)
     if model.has_uv:
-        from egopressure.learn.models.uv_scatter import UVLayout, rasterize_uv_layout
+        from egopressure.hand.uv import UVLayout, rasterize_uv_layout
 
         layout = UVLayout(np.asarray(model.uv_coords), np.asarray(model.uv_faces), shape["faces"], model.num_vertices)
         shape["uv_support"] = rasterize_uv_layout(layout, shape["pressure_map"].shape[-1])[2]

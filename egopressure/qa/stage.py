@@ -52,7 +52,7 @@ def groundtruth_for(raw: RawRef | None = None, session_dir: str | Path | None = 
     if its session has no `<session>.groundtruth/<sequence>.h5`. Give the
     ingest stage's `raw` ref (its path is `<session>/<sequence>`), or the
     session folder and the sequence name."""
-    from egopressure.learn.gt_store import groundtruth_ref
+    from egopressure.synth.groundtruth import groundtruth_ref
 
     if raw is not None:
         session_dir, sequence = Path(raw.path).parent, raw.sequence

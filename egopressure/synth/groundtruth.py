@@ -178,7 +178,19 @@ def _py(v):
     return v
 
 
+def groundtruth_ref(session_dir: str | os.PathLike, sequence: str) -> "RawRef":
+    """The ground-truth file of `sequence` as an upstream input (content-keyed)."""
+    from egopressure.io.raw import hash_files
+    from egopressure.pipeline import RawRef
+
+    gt = groundtruth_dir(session_dir)
+    path = gt / f"{sequence}.h5"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no simulator ground truth for sequence {sequence!r}")
+    return RawRef("synth-groundtruth", str(path), hash_files([path], gt), sequence)
+
+
 __all__ = [
-    "CameraGroundTruth", "GT_FORMAT", "SequenceGroundTruth", "groundtruth_dir", "load_groundtruth",
+    "CameraGroundTruth", "GT_FORMAT", "SequenceGroundTruth", "groundtruth_dir", "groundtruth_ref", "load_groundtruth",
     "load_participants", "write_sequence_groundtruth",
 ]

@@ -321,7 +321,11 @@ def _led_footprints(sensor: SensorModel, R, T, markers: MarkerState) -> list:
     """Per visible LED housing: (y0, y1, x0, x1, coverage (h, w) float32, camera Z);
     cached per (sensor, pose) (static cameras compute it once)."""
     R, T = np.asarray(R), np.asarray(T)
-    key = (id(sensor), R.tobytes(), T.tobytes(), markers.positions.tobytes())
+    # by the sensor's content, not id(sensor): a collected sensor's id is reused by the next one, whose image
+    # size may differ (a test order once served one camera's footprints to another: a broadcast error)
+    i = sensor.intr
+    key = (sensor.size, i.fx, i.fy, i.cx, i.cy, np.asarray(i.dist).tobytes(), R.tobytes(), T.tobytes(),
+           markers.positions.tobytes())
     if key in _LED_CACHE:
         return _LED_CACHE[key]
     H, W = sensor.size

@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 
 from services import (Service, _spawn, free_port, prefect_env, start_dask_scheduler, start_dask_worker,
-                      start_mlflow_server, start_prefect_server, wait_workers)
+                      start_mlflow_server, start_prefect_server, stop_all, wait_workers)
 
 E2E_DIR = Path(__file__).resolve().parent
 REPO = E2E_DIR.parent.parent
@@ -38,9 +38,10 @@ SERVER_ENV = {
 }
 
 
-SIM = {"seed": 7}
+SIM = {"seed": 7, "frames_per_sequence": 12}
 """Overrides of the simulator's "tiny" preset for the session every e2e
-session is a relabelled copy of (two sequences of ~16 frames, ~25 MB)."""
+session is a relabelled copy of: two sequences of 12 frames (the simulator's
+least), since no e2e figure depends on the length and every stage's time does."""
 
 
 def simulated_base(cache_root: Path) -> Path:
@@ -225,9 +226,7 @@ class Lab:
         if self.closed:
             return
         self.closed = True
-        for svc in [self.runner, *self.workers.values(), self.scheduler, self.mlflow, self.prefect]:
-            if svc is not None:
-                svc.stop()
+        stop_all([self.runner, *self.workers.values(), self.scheduler, self.mlflow, self.prefect])
         for k, v in self.saved_env.items():  # nothing after the lab may talk to its stopped servers
             if v is None:
                 os.environ.pop(k, None)

@@ -47,7 +47,7 @@ def fit_workspace(session_dir: Path, root: Path) -> FitWorkspace:
     from sim_setup import prepare_session
 
     from egopressure.fit.calibration import run_calibration
-    from egopressure.fit.pose_optimization import run_pose
+    from egopressure.fit.pose_stage import run_pose
 
     seqs = prepare_session(session_dir, root)
     cal = next(s for s in seqs.values() if s.is_calibration)

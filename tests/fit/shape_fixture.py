@@ -46,7 +46,7 @@ def annotated_workspace(session_dir: Path, root: Path) -> AnnotatedWorkspace:
     torch.set_num_threads(1)
     from sim_setup import InitNoise, prepare_session
 
-    from egopressure.fit.pose_optimization import run_pose
+    from egopressure.fit.pose_stage import run_pose
     from egopressure.fit.shape_refinement import run_shape
     from egopressure.qa.config import QaConfig
     from egopressure.qa.stage import groundtruth_for, run_qa

@@ -19,7 +19,8 @@ from fit_workspace import POSE_CFG, TIPS, fit_workspace, groundtruth_hand, hand_
 from egopressure.fit.calibration import CalibrationMissingError  # noqa: E402
 from egopressure.fit.config import PoseConfig, RenderObjectiveConfig  # noqa: E402
 from egopressure.fit.pose_optimization import (FLAG_BETAS_FALLBACK, FLAG_REVERTED, LOSS_NAMES, Fitter,  # noqa: E402
-                                               align_translation, pose_optimization, run_pose)
+                                               align_translation, pose_optimization)
+from egopressure.fit.pose_stage import run_pose  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ SEQ = "p_001_index_press_high_right"
 def test_export_then_import_flows(prefect_server, sim_session_dir, tmp_path):
     from egopressure.io.store import Workspace
     from egopressure.learn.datasets import DatasetConfig, PressureDataset, annotated_sequences
-    from egopressure.learn.gt_store import build_groundtruth_workspace
+    from egopressure.synth.gt_store import build_groundtruth_workspace
     from flows.export import export_release, import_release
 
     shared = sim_session_dir.parent / "gt-workspace"

@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[2]
 @pytest.fixture(scope="module")
 def gt_store_dir(sim_session_dir):
     """The tiny simulated gesture sequence with a ground-truth shape stage (shared, read-only)."""
-    from egopressure.learn.gt_store import build_groundtruth_workspace
+    from egopressure.synth.gt_store import build_groundtruth_workspace
 
     ws = sim_session_dir.parent / "gt-workspace"
     build_groundtruth_workspace(sim_session_dir, ws, sequences=[SEQ])

@@ -14,7 +14,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # sim_helpers (the imp
 
 @pytest.fixture(scope="session")
 def tiny_net():
-    from egopressure.init.nets import InitNet
+    from egopressure.init.training.nets import InitNet
 
     torch.manual_seed(0)
     net = InitNet(width=0.25)
@@ -29,7 +29,7 @@ def tiny_net():
 
 @pytest.fixture(scope="session")
 def tiny_onnx(tiny_net, tmp_path_factory):
-    from egopressure.init.nets import export_onnx
+    from egopressure.init.training.nets import export_onnx
 
     return export_onnx(tiny_net, tmp_path_factory.mktemp("tiny_onnx"))
 

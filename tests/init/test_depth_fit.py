@@ -282,7 +282,7 @@ def test_depth_options_change_the_stage_key():
             ({}, {"depth_refine": False}, {"mask_depth_support": False}, {"depth_articulated": False},
              {"depth_silhouette_weight": 0.5}, {"mask_refine": "none"}, {"mask_refine_sure_erode_px": 3})}
     assert len(keys) == 7
-    assert "egopressure.init.depth_fit" in STAGE.code
+    assert "egopressure.init.depth_fit" in STAGE.modules
 
 
 def test_neutral_start_escapes_a_wrong_articulation(right_hand):

@@ -33,7 +33,7 @@ def refs(store, stages=("ingest", "sync", "tracking", "shape")):
 @pytest.fixture(scope="module")
 def annotated(sim_session_dir):
     """The tiny simulated session's gesture sequence with a ground-truth `shape` stage."""
-    from egopressure.learn.gt_store import build_groundtruth_workspace
+    from egopressure.synth.gt_store import build_groundtruth_workspace
 
     ws_dir = sim_session_dir.parent / "gt-workspace"
     build_groundtruth_workspace(sim_session_dir, ws_dir, sequences=[SEQ])

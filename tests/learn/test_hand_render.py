@@ -16,7 +16,7 @@ SEQ = "p_001_index_press_high_right"
 
 @pytest.fixture(scope="module")
 def batch(sim_session_dir):
-    from egopressure.learn.gt_store import build_groundtruth_workspace
+    from egopressure.synth.gt_store import build_groundtruth_workspace
 
     ws = sim_session_dir.parent / "gt-workspace"
     build_groundtruth_workspace(sim_session_dir, ws, sequences=[SEQ])

@@ -53,7 +53,7 @@ def test_camera_frame_mano_is_exact():
 def store(sim_session_dir):
     from egopressure.io.store import Workspace
     from egopressure.learn.datasets import annotated_sequences
-    from egopressure.learn.gt_store import build_groundtruth_workspace
+    from egopressure.synth.gt_store import build_groundtruth_workspace
 
     ws = sim_session_dir.parent / "gt-workspace"
     build_groundtruth_workspace(sim_session_dir, ws, sequences=[SEQ])
@@ -64,7 +64,7 @@ def test_pose_prediction_stage_and_predicted_keypoints(store, tmp_path):
     import shutil
 
     from egopressure.io.store import Workspace
-    from egopressure.init.nets import InitNet
+    from egopressure.init.training.nets import InitNet
     from egopressure.learn.datasets import DatasetConfig, PressureDataset, annotated_sequences
 
     ws0, _ = store
@@ -98,7 +98,7 @@ def test_pose_prediction_stage_and_predicted_keypoints(store, tmp_path):
 
 
 def test_annotated_views_finetune_and_evaluate(store):
-    from egopressure.init.nets import InitNet
+    from egopressure.init.training.nets import InitNet
 
     _, seq = store
     views = annotated_pose_views([seq], cameras=("1", "4", "d"), frame_stride=2)

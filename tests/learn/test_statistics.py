@@ -22,7 +22,7 @@ def test_vertex_pressure_is_the_max_over_the_texels_of_its_faces():
 
 def test_dataset_statistics_report(sim_session_dir, tmp_path):
     from egopressure.io.frames import SequenceFrames
-    from egopressure.learn.gt_store import build_groundtruth_workspace
+    from egopressure.synth.gt_store import build_groundtruth_workspace
 
     ws = sim_session_dir.parent / "gt-workspace"
     build_groundtruth_workspace(sim_session_dir, ws, sequences=[SEQ])

@@ -136,6 +136,7 @@ def test_qa_flags_a_frame_whose_mesh_is_off(annotated, tmp_path):
         v = f["vertices"][()]
         v[t] += np.array([0.04, 0.0, 0.0], np.float32)
         f["vertices"][...] = v
+        f.attrs["stage_key"] = "bad-" + annotated.shape.key  # another output, another key
     bad = StageRef(seq.name, "shape", "bad-" + annotated.shape.key, str(bad_path))
     out_store = SequenceStore(tmp_path / "store", seq.name)
     r = run_qa(out_store, seq.ingest, seq.sync, seq.init, annotated.pose, bad, QaConfig())

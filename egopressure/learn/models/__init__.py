@@ -39,7 +39,7 @@ from egopressure.learn.models.pressure_vision_net import (
     pressure_vision_predict,
 )
 from egopressure.learn.models.registry import PRESETS, build_model, build_model_from_config, list_models, model_config
-from egopressure.learn.models.uv_scatter import UVLayout, UVScatter, synthetic_uv_layout
+from egopressure.hand.uv import UVLayout, UVScatter, synthetic_uv_layout
 
 __all__ = [
     "Checkpoint", "WeightsReport", "latest_checkpoint", "list_checkpoints", "load_checkpoint",

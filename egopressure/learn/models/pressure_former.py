@@ -39,7 +39,7 @@ from egopressure.learn.models.losses import (
     pressure_loss,
 )
 from egopressure.learn.models.pressure_vision_net import IMAGENET_MEAN, IMAGENET_STD
-from egopressure.learn.models.uv_scatter import UVLayout, UVScatter
+from egopressure.hand.uv import UVLayout, UVScatter
 
 
 class PressureFormerConfig(ConfigBase):

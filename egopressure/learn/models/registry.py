@@ -23,7 +23,7 @@ from egopressure.configbase import ConfigBase
 from egopressure.learn.models.checkpoint import WeightsReport, load_pretrained_weights
 from egopressure.learn.models.pressure_former import PressureFormer, PressureFormerConfig
 from egopressure.learn.models.pressure_vision_net import PressureVisionNet, PressureVisionNetConfig
-from egopressure.learn.models.uv_scatter import UVLayout
+from egopressure.hand.uv import UVLayout
 from egopressure.progress import NULL_PROGRESS, Progress
 
 _PVN_PRESETS: dict[str, dict[str, Any]] = {

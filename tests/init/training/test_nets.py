@@ -2,7 +2,7 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from egopressure.init.nets import (CROP, PoseRegressor, SegmenterDecoder, SegmenterEncoder, rot6d_to_matrix)
+from egopressure.init.training.nets import (CROP, PoseRegressor, SegmenterDecoder, SegmenterEncoder, rot6d_to_matrix)
 
 
 def _sess(p):

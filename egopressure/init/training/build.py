@@ -1,9 +1,9 @@
 """`build_models`: reproduce the built-in init models from a seed.
 
 Steps: render the training views with the rig simulator
-(`egopressure.init.synthdata`), crop them exactly as the init stage crops
+(`egopressure.init.training.synthdata`), crop them exactly as the init stage crops
 recorded frames (`egopressure.init.crops`) with augmentation (box shift and
-scale, colour jitter, noise), train `egopressure.init.nets.InitNet` (PyTorch,
+scale, colour jitter, noise), train `egopressure.init.training.nets.InitNet` (PyTorch,
 CPU, fixed number of steps), export the segmenter encoder / decoder and the
 pose regressor to ONNX (opset 17), check the ONNX outputs against the PyTorch
 model, and write `manifest.json` (seed, training data spec, training
@@ -39,12 +39,12 @@ from egopressure.configbase import ConfigBase
 from egopressure.hand.model import mirror_axis_angle
 from egopressure.init.crops import CropWindow, imagenet_tensor, resize_crop
 from egopressure.init.hamer import camera_to_crop
-from egopressure.init.nets import CROP, LOG_S_MEAN, InitNet, export_onnx
+from egopressure.init.training.nets import CROP, LOG_S_MEAN, InitNet, export_onnx
 from egopressure.init.sam import apply_coords, sha256_file
-from egopressure.init.synthdata import TrainingSpec, TrainingView, generate_training_views
+from egopressure.init.training.synthdata import TrainingSpec, TrainingView, generate_training_views
 from egopressure.progress import NULL_PROGRESS, Progress
 
-BUILTIN_MODEL_DIR = Path(__file__).resolve().parents[1] / "models"
+BUILTIN_MODEL_DIR = Path(__file__).resolve().parents[2] / "models"
 """The shipped models (package data; `models/` at the repository root links here)."""
 """Where the versioned built-in ONNX files and their manifest live."""
 MODEL_FILES = ("segmenter_encoder.onnx", "segmenter_decoder.onnx", "pose_regressor.onnx")
@@ -227,7 +227,7 @@ def onnx_parity(net: InitNet, paths: dict[str, str], views: list[TrainingView], 
     """Max |ONNX - PyTorch| over the outputs of each exported model on real crops."""
     import onnxruntime as ort
 
-    from egopressure.init.nets import PoseRegressor, SegmenterDecoder, SegmenterEncoder
+    from egopressure.init.training.nets import PoseRegressor, SegmenterDecoder, SegmenterEncoder
     from egopressure.init.sam import SAM_PIXEL_MEAN, SAM_PIXEL_STD
 
     rng = np.random.default_rng([seed, 0x0AA])
@@ -293,7 +293,7 @@ def build_models(out_dir: str | Path = BUILTIN_MODEL_DIR, seed: int = 0, spec: T
     n_val = max(8, int(len(views) * settings.val_fraction))
     metrics.update(onnx_parity(net, paths, views[-n_val:], settings.crop_scale, seed))
     info = {
-        "built_by": "egopressure.init.build.build_models", "seed": int(seed),
+        "built_by": "egopressure.init.training.build.build_models", "seed": int(seed),
         "training_data": spec.model_dump(mode="json"), "training": settings.model_dump(mode="json"),
         "metrics": metrics, "render_s": round(t_render, 1), "train_s": round(t_train, 1),
         "torch": torch.__version__, "opset": 17,

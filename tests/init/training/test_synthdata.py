@@ -1,8 +1,8 @@
 import numpy as np
 
-from egopressure.init.build import training_sample
-from egopressure.init.nets import CROP
-from egopressure.init.synthdata import TrainingSpec, fast_sensor, render_training_group
+from egopressure.init.training.build import training_sample
+from egopressure.init.training.nets import CROP
+from egopressure.init.training.synthdata import TrainingSpec, fast_sensor, render_training_group
 from egopressure.rig.camera import Intrinsics
 
 

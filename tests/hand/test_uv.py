@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from egopressure.learn.models.uv_scatter import (
+from egopressure.hand.uv import (
     UVLayout,
     UVScatter,
     rasterize_uv_layout,

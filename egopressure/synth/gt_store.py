@@ -1,6 +1,6 @@
-"""Test / benchmark helper: annotated stores from the rig simulator's ground
-truth, until the pipeline's own `shape` stage (pose optimisation + shape
-refinement) lands.
+"""Annotated stores from the rig simulator's ground truth: the ground-truth
+stand-in for the pipeline's own `shape` stage (pose optimisation + shape
+refinement), for tests and for benchmarks' labelled ground-truth variants.
 
 `publish_groundtruth_annotation(store, session_dir, sync)` writes the `shape`
 stage layout (docs/store-layout.md, the release's annotation fields) from the
@@ -40,12 +40,13 @@ import numpy as np
 from egopressure.configbase import ConfigBase, canonical_json, content_hash
 from egopressure.io.release_schema import ShapeAnnotation, write_shape_annotation
 from egopressure.io.store import SequenceStore, StageWriter, Workspace
-from egopressure.pipeline import RawRef, StageDef, StageRef, StageResult
+from egopressure.pipeline import StageDef, StageRef, StageResult
+from egopressure.synth.groundtruth import groundtruth_ref
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import STATIC_TOKENS, RigCalibration
 from egopressure.rig.pad import kpa_to_counts
 
-GT_ANNOTATION_SOURCE = ("simulator ground truth (egopressure.synth.groundtruth via egopressure.learn.gt_store); "
+GT_ANNOTATION_SOURCE = ("simulator ground truth (egopressure.synth.groundtruth via egopressure.synth.gt_store); "
                         "not the pipeline's annotation")
 class GroundTruthAnnotationConfig(ConfigBase):
     """How the ground-truth annotation is derived (part of its stage key)."""
@@ -57,18 +58,6 @@ class GroundTruthAnnotationConfig(ConfigBase):
 
 
 GT_SHAPE_STAGE = StageDef("shape", code=__name__, version="gt-1")
-
-
-def groundtruth_ref(session_dir: str | os.PathLike, sequence: str) -> RawRef:
-    """The ground-truth file of `sequence` as an upstream input (content-keyed)."""
-    from egopressure.io.raw import hash_files
-    from egopressure.synth.groundtruth import groundtruth_dir
-
-    gt = groundtruth_dir(session_dir)
-    path = gt / f"{sequence}.h5"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no simulator ground truth for sequence {sequence!r}")
-    return RawRef("synth-groundtruth", str(path), hash_files([path], gt), sequence)
 
 
 def _uv_pressure_map(uv_kpa: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -247,4 +236,4 @@ def benchmark_workspace(workdir: str | os.PathLike, workspace: str | os.PathLike
 
 
 __all__ = ["GT_ANNOTATION_SOURCE", "GT_SHAPE_STAGE", "benchmark_sim_config", "benchmark_workspace", "build_groundtruth_workspace", "groundtruth_annotation",
-           "groundtruth_ref", "publish_groundtruth_annotation", "simulate_annotated_workspace", "visible_vertices"]
+           "publish_groundtruth_annotation", "simulate_annotated_workspace", "visible_vertices"]
