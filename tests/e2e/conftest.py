@@ -38,10 +38,10 @@ SERVER_ENV = {
 }
 
 
-SIM = {"seed": 7, "frames_per_sequence": 12}
+SIM = {"seed": 7}
 """Overrides of the simulator's "tiny" preset for the session every e2e
-session is a relabelled copy of: two sequences of 12 frames (the simulator's
-least), since no e2e figure depends on the length and every stage's time does."""
+session is a relabelled copy of (two sequences of ~16 frames, ~25 MB: fewer
+leave no room for the markers' switch-on and -off events)."""
 
 
 def simulated_base(cache_root: Path) -> Path:
