@@ -2,7 +2,7 @@
 Prefect (the registry's order and upstream declarations, the quick preset with
 init's default path),
 each under a tracer that records the library files it executes. Built once
-per test process and shared by tests/test_pipeline.py and tests/test_status.py."""
+per test process and shared by tests/test_codeversion.py and tests/test_status.py."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from egopressure.pipeline import PACKAGE_ROOT
+from egopressure.codeversion import PACKAGE_ROOT
 from egopressure.stages import STAGES
 
 

@@ -252,7 +252,7 @@ def run_pose_prediction(store: SequenceStore, ingest: StageRef, sync: StageRef, 
 
 
 def _settings_key(s: RegressorSettings, extra: dict | None = None) -> str:
-    from egopressure.pipeline import source_hash
+    from egopressure.codeversion import source_hash
 
     return content_hash(canonical_json({"s": s.model_dump(mode="json"), "init": source_hash("egopressure.init"),
                                         **(extra or {})}))[:16]

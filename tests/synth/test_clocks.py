@@ -15,7 +15,7 @@ def test_start_drops_and_later_gaps(clock):
     P = clock.trigger_period_us
     for t in CAMERA_TOKENS:
         cam = clock.cameras[t]
-        assert 1 <= cam.n_dropped_start <= 3
+        assert cam.n_dropped_start in (1, 2, 3)  # the simulator drops 1-3 frames at each start
         assert cam.trigger_index[0] == cam.n_dropped_start
         expected = np.setdiff1d(np.arange(cam.n_dropped_start, 60), cam.dropped)
         assert np.array_equal(cam.trigger_index, expected)

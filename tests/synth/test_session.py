@@ -61,7 +61,7 @@ def test_dropped_start_frames_are_really_missing(raw, tiny_session):
         for t in CAMERA_TOKENS:
             cam, g = seq.cameras[t], gt.cameras[t]
             assert len(g.trigger_index) == cam.n_frames
-            assert 1 <= g.n_dropped_start <= 3 and g.trigger_index[0] == g.n_dropped_start
+            assert g.n_dropped_start in (1, 2, 3) and g.trigger_index[0] == g.n_dropped_start
             steps = np.rint(np.diff(cam.device_timestamp_us) / P).astype(int)
             assert np.array_equal(steps, np.diff(g.trigger_index))  # gaps = dropped exposures
             # From the raw data alone: anchor on the first lit exposure (IR markers saturated).
