@@ -96,18 +96,17 @@ class StageDef:
     behaviour changes that live outside the code (an external tool)."""
 
     name: str
-    code: str | tuple[str, ...]
+    code: str
     version: str = "1"
 
     @property
     def modules(self) -> tuple[str, ...]:
         """Every `egopressure` module the stage can run (`import_closure`)."""
-        return import_closure(*((self.code,) if isinstance(self.code, str) else self.code))
+        return import_closure(self.code)
 
     @property
     def code_version(self) -> str:
-        roots = (self.code,) if isinstance(self.code, str) else self.code
-        return content_hash(f"{self.version}|{closure_hash(tuple(roots))}")
+        return content_hash(f"{self.version}|{closure_hash((self.code,))}")
 
     def key(self, upstream: Sequence[Upstream], config: ConfigBase | Mapping | None) -> str:
         return stage_key(self.name, [u.key for u in upstream], config, self.code_version)

@@ -52,8 +52,7 @@ def package_copy(tmp_path_factory) -> Path:
 
 
 def _roots(name: str) -> tuple[str, ...]:
-    code = STAGES[name].definition().code
-    return (code,) if isinstance(code, str) else tuple(code)
+    return (STAGES[name].definition().code,)
 
 
 @pytest.mark.parametrize("name", list(STAGES))

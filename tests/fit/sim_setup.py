@@ -34,8 +34,8 @@ from egopressure.rig.camera import CAMERA_TOKENS, STATIC_TOKENS
 from egopressure.rig.pad import apply_noise_floor, counts_to_kpa
 from egopressure.synth import load_groundtruth
 
-SYNC_STANDIN = StageDef("sync", code=("egopressure.synth.groundtruth",), version="gt-standin-1")
-INIT_STANDIN = StageDef("init", code=("egopressure.synth.groundtruth",), version="gt-standin-1")
+SYNC_STANDIN = StageDef("sync", code="egopressure.synth.groundtruth", version="gt-standin-1")
+INIT_STANDIN = StageDef("init", code="egopressure.synth.groundtruth", version="gt-standin-1")
 
 
 @dataclass(frozen=True)

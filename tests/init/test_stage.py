@@ -34,7 +34,7 @@ def test_stage_key_follows_the_model_files(tmp_path, tiny_onnx):
     assert k2 != k1
     # The code version carries the digest; a downstream stage's key follows init's key.
     assert STAGE.for_config(cfg).code_version != STAGE.for_config(InitConfig()).code_version
-    downstream = StageDef("pose", code=("egopressure.pipeline",), version="1")
+    downstream = StageDef("pose", code="egopressure.pipeline", version="1")
     keys = {downstream.key([StageRef("s", "init", k, "z")], None) for k in (k1, k2)}
     assert len(keys) == 2
     # Same files, different threads: still a different key only if the config differs (threads is config).
