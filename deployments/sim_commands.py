@@ -45,8 +45,17 @@ def synth(out: Path = typer.Argument(..., help="Folder to write the raw session 
           frames: Optional[int] = typer.Option(None, "--frames", help="Frames (30 Hz) per sequence."),
           seed: Optional[int] = typer.Option(None, "--seed", help="Random seed (same seed: identical bytes)."),
           workers: Optional[int] = typer.Option(None, "--workers", help="Render processes."),
+          format_: str = typer.Option("frames", "--format",
+                                      help="Camera layout: frames (frame folders) or mkv (one k4arecorder MKV per "
+                                           "camera and sequence)."),
           preview: bool = typer.Option(False, "--preview", help="Also write a contact sheet PNG.")):
     """Simulate a raw capture session (with ground truth beside it)."""
+    if format_ not in ("frames", "mkv"):
+        console.print(f"[red]--format must be frames or mkv, got {format_!r}[/red]")
+        raise typer.Exit(2)
+    if preview and format_ != "frames":
+        console.print("[red]--preview reads frame folders: use it with --format frames[/red]")
+        raise typer.Exit(2)
     from egopressure.synth.config import sim_preset
     from egopressure.synth.contact_sheet import write_contact_sheet
     from egopressure.synth.session import simulate_session
@@ -62,7 +71,7 @@ def synth(out: Path = typer.Argument(..., help="Folder to write the raw session 
         raise typer.Exit(2) from None
     t0 = time.perf_counter()
     with progress_bars() as bars:
-        simulate_session(out, cfg, ConsoleProgress(bars))
+        simulate_session(out, cfg, ConsoleProgress(bars), layout=format_)
     console.print(f"session written to {out} in {time.perf_counter() - t0:.1f} s "
                   f"(ground truth: {out.parent / (out.name + '.groundtruth')})")
     if preview:
@@ -74,12 +83,12 @@ def demo(workspace: Path = typer.Argument(Path("demo-workspace"), help="Workspac
          preset: str = typer.Option("demo", "--sim-preset", help="Simulator preset of the demo session."),
          set_: list[str] = typer.Option([], "--set", "-s", help="Pipeline config override (repeatable).")):
     """Simulate the demo session (once), process it end to end, print what ran."""
-    from deployments.cli_common import _env_defaults, _load, print_run_table
+    from deployments.cli_common import load_cli_config, print_run_table, set_env_defaults
     from egopressure.synth.config import sim_preset
     from egopressure.synth.session import simulate_session
 
-    _env_defaults()
-    cfg = _load(None, set_, None)
+    set_env_defaults()
+    cfg = load_cli_config(None, set_, None)
     workspace = workspace.resolve()
     session = workspace / "raw" / "demo-session"
     t0 = time.perf_counter()

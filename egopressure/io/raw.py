@@ -1,10 +1,15 @@
 """The raw-session format (docs/raw-session.md): writer, reader, validation.
 
+A session records its cameras in one of two layouts (`session.json`
+"layout"): "frames" (per camera a folder of JPEG/PNG files and a timestamp
+table) or "mkv" (per camera one k4arecorder MKV, `egopressure.io.k4a`).
+
 `RawSessionWriter` writes what the rig records (the simulator uses it);
 `read_raw_session` reads a session's structure and validates everything that
 can be checked without decoding images (files vs timestamp tables, monotonic
-clocks, the pad grid shape, calibration fields). Decoding every image is the
-ingest stage's job (`egopressure.io.ingest`).
+clocks, the pad grid shape, calibration fields; for MKV recordings their
+header: tracks, tags, modes, factory calibration, and that each file is
+whole). Decoding every image is the ingest stage's job (`egopressure.io.ingest`).
 """
 
 from __future__ import annotations
@@ -21,14 +26,19 @@ from typing import Any
 import cv2
 import numpy as np
 
-from egopressure.rig.camera import CAMERA_TOKENS, RigCalibration
+from egopressure.io.k4a import K4aDeviceConfig, K4aError, K4aRecording, K4aRecordingWriter
+from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN, CameraCalibration, RigCalibration, token_to_key
 from egopressure.rig.pad import GRID_COLS, GRID_ROWS
 from egopressure.rig.timing import RigTiming
 
 FORMAT = "egopressure-raw/1"
 COMPLETE_MARKER = "COMPLETE"
 STREAMS = ("color", "depth", "ir")
+LAYOUTS = ("frames", "mkv")
+"""Camera layouts of a session: frame folders, or one k4arecorder MKV per camera."""
 _EXT = {"color": ".jpg", "depth": ".png", "ir": ".png"}
+_INTRINSIC_FIELDS = ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4", "k5", "k6", "p1", "p2", "ImageSizeX",
+                     "ImageSizeY", "DepthToColor")
 
 
 class RawSessionError(ValueError):
@@ -118,8 +128,16 @@ class RawCameraStream:
         return len(self.frame)
 
 
+def recording_path(seq_dir: Path, token: str) -> Path:
+    """The MKV of camera `token` in a sequence folder of an "mkv" session."""
+    return seq_dir / f"cam-{token}.mkv"
+
+
 @dataclass(frozen=True)
 class RawSequence:
+    """One sequence. `cameras` (frame-folder layout) or `recordings` (MKV
+    layout, headers read) holds its cameras, keyed by token; the other is empty."""
+
     name: str
     dir: Path
     meta: SequenceMeta
@@ -127,6 +145,11 @@ class RawSequence:
     cameras: dict[str, RawCameraStream]
     pressure_timestamp_us: np.ndarray
     """(M,) int64 OS arrival time of each pad frame."""
+    recordings: dict[str, K4aRecording] = field(default_factory=dict)
+
+    @property
+    def layout(self) -> str:
+        return "mkv" if self.recordings else "frames"
 
     @property
     def pressure_path(self) -> Path:
@@ -151,6 +174,7 @@ class RawSession:
     timing: RigTiming
     sequences: dict[str, RawSequence]
     complete: bool
+    layout: str = "frames"
 
     @property
     def markers(self):
@@ -180,9 +204,33 @@ def read_raw_session(root: str | os.PathLike, require_complete: bool = True) -> 
     sess = _read_json(root / "session.json")
     if sess.get("format") != FORMAT:
         raise RawSessionError(f"{root / 'session.json'}: format must be {FORMAT!r}, got {sess.get('format')!r}")
+    layout = sess.get("layout", "frames")
+    if layout not in LAYOUTS:
+        raise RawSessionError(f"{root / 'session.json'}: layout must be one of {LAYOUTS}, got {layout!r}")
     calib_json = _read_json(root / "rig" / "calibration.json")
     if "camera_calibrations" not in calib_json:
         raise RawSessionError(f"{root / 'rig' / 'calibration.json'}: field 'camera_calibrations' is missing")
+    markers_json = _read_json(root / "rig" / "markers.json")
+    rig_json = _read_json(root / "rig" / "rig.json")
+    names = sess.get("sequences")
+    if not isinstance(names, list) or not names:
+        raise RawSessionError(f"{root / 'session.json'}: 'sequences' must be a non-empty list")
+    sequences = {n: _read_sequence(root / n, n, layout) for n in names}
+    if layout == "frames":
+        calibration = _frames_calibration(root, calib_json)
+    else:
+        calibration, rig_json = _mkv_rig(root, calib_json, rig_json, sequences)
+        if complete:
+            _check_complete_listing(root, sequences)
+    try:
+        timing = RigTiming.from_json(rig_json)
+    except ValueError as exc:
+        raise RawSessionError(f"{root / 'rig' / 'rig.json'}: {exc}") from None
+    return RawSession(root, str(sess.get("session", root.name)), str(sess.get("rig", "")), calibration,
+                      markers_json, timing, sequences, complete, layout)
+
+
+def _frames_calibration(root: Path, calib_json: dict) -> RigCalibration:
     k4a = {}
     for t in CAMERA_TOKENS:
         p = root / "rig" / "k4a" / f"cam-{t}.k4a_calibration.json"
@@ -190,52 +238,154 @@ def read_raw_session(root: str | os.PathLike, require_complete: bool = True) -> 
             raise RawSessionError(f"{p}: k4a calibration of camera {t!r} is missing")
         k4a[t] = _read_json(p)
     try:
-        calibration = RigCalibration.from_release_json(calib_json["camera_calibrations"], k4a)
+        return RigCalibration.from_release_json(calib_json["camera_calibrations"], k4a)
     except ValueError as exc:
         raise RawSessionError(f"{root / 'rig' / 'calibration.json'}: {exc}") from None
-    markers_json = _read_json(root / "rig" / "markers.json")
-    try:
-        timing = RigTiming.from_json(_read_json(root / "rig" / "rig.json"))
-    except ValueError as exc:
-        raise RawSessionError(f"{root / 'rig' / 'rig.json'}: {exc}") from None
-    names = sess.get("sequences")
-    if not isinstance(names, list) or not names:
-        raise RawSessionError(f"{root / 'session.json'}: 'sequences' must be a non-empty list")
-    sequences = {n: _read_sequence(root / n, n) for n in names}
-    return RawSession(root, str(sess.get("session", root.name)), str(sess.get("rig", "")), calibration,
-                      markers_json, timing, sequences, complete)
 
 
-def _read_sequence(d: Path, name: str) -> RawSequence:
+def _mkv_rig(root: Path, calib_json: dict, rig_json: dict, sequences: dict[str, "RawSequence"]
+             ) -> tuple[RigCalibration, dict]:
+    """The rig of an MKV session: each device's intrinsics and DepthToColor from
+    its recordings' factory calibration (the same in every sequence), its pose
+    from rig/calibration.json, its exposure delay from the wired-sync tags."""
+    cal_path = root / "rig" / "calibration.json"
+    rig_path = root / "rig" / "rig.json"
+    blocks = calib_json["camera_calibrations"]
+    first_seq = next(iter(sequences.values()))
+    cams, delays = {}, {}
+    for t in CAMERA_TOKENS:
+        rec = first_seq.recordings[t]
+        for seq in sequences.values():
+            other = seq.recordings[t]
+            if other.device != rec.device or other.calibration_json != rec.calibration_json:
+                raise RawSessionError(f"{other.path}: device settings or factory calibration differ from those of "
+                                      f"{rec.path}: a session records each camera with one device and one mode")
+        key = token_to_key(t)
+        block = blocks.get(key)
+        if not isinstance(block, dict):
+            raise RawSessionError(f"{cal_path}: camera {key!r} is missing from camera_calibrations")
+        extra = [f for f in _INTRINSIC_FIELDS if f in block]
+        if extra:
+            raise RawSessionError(f"{cal_path}: camera {key!r} holds {extra[0]!r}: in an MKV session intrinsics and "
+                                  f"DepthToColor come from the recordings' factory calibration")
+        serial = str(block.get("SerialNo", ""))
+        if serial and rec.device.serial and serial != rec.device.serial:
+            raise RawSessionError(f"{rec.path}: recorded by device {rec.device.serial!r}, but {cal_path} gives camera "
+                                  f"{key!r} SerialNo {serial!r}")
+        w2c = None
+        if "ModelViewMatrix" in block:
+            w2c = np.array(block["ModelViewMatrix"], dtype=np.float64)
+            if w2c.shape != (4, 4):
+                raise RawSessionError(f"{cal_path}: camera {key!r}: ModelViewMatrix must be 4 x 4, got {w2c.shape}")
+            w2c[:3, 3] /= 1000.0
+        elif t != EGO_TOKEN:
+            raise RawSessionError(f"{cal_path}: static camera {key!r}: field 'ModelViewMatrix' is missing")
+        cams[t] = CameraCalibration(t, rec.color_intrinsics, rec.depth_intrinsics, rec.depth_to_color, w2c,
+                                    serial or rec.device.serial)
+        delay = rec.device.ir_exposure_delay_us
+        if delay is None:
+            raise RawSessionError(f"{rec.path}: K4A_WIRED_SYNC_MODE is STANDALONE: the camera is not on the rig's "
+                                  f"trigger, so its frames cannot be placed on the trigger grid")
+        delays[t] = delay
+    rig_json = dict(rig_json)
+    given = rig_json.get("exposure_delay_us")
+    if given is not None:
+        for t in CAMERA_TOKENS:
+            if t in given and int(given[t]) != delays[t]:
+                rec = first_seq.recordings[t]
+                raise RawSessionError(
+                    f"{rig_path}: exposure_delay_us[{t!r}] is {given[t]}, but {rec.path} records wired-sync mode "
+                    f"{rec.device.wired_sync_mode} (subordinate delay {rec.device.subordinate_delay_us} µs) and depth "
+                    f"delay {rec.device.depth_delay_us} µs: its IR exposes {delays[t]} µs after the trigger")
+    rig_json["exposure_delay_us"] = delays
+    return RigCalibration(cams), rig_json
+
+
+def _check_complete_listing(root: Path, sequences: dict[str, "RawSequence"]) -> None:
+    """COMPLETE of an MKV session lists every recording with its size: a file
+    still being copied, or cut short, does not match."""
+    path = root / COMPLETE_MARKER
+    listing = _read_json(path).get("recordings")
+    if not isinstance(listing, dict):
+        raise RawSessionError(f"{path}: field 'recordings' (each MKV with its size in bytes) is missing")
+    present = {}
+    for seq in sequences.values():
+        for rec in seq.recordings.values():
+            present[rec.path.relative_to(root).as_posix()] = rec.path.stat().st_size
+    for rel, size in present.items():
+        if rel not in listing:
+            raise RawSessionError(f"{root / rel}: recording not listed in {path}")
+        if int(listing[rel]) != size:
+            raise RawSessionError(f"{root / rel}: {size} bytes, but {path} lists {listing[rel]}: truncated or still "
+                                  f"being copied")
+    for rel in listing:
+        if rel not in present:
+            raise RawSessionError(f"{root / rel}: listed in {path} but not part of the session")
+
+
+def _read_sequence(d: Path, name: str, layout: str = "frames") -> RawSequence:
     if not d.is_dir():
         raise RawSessionError(f"{d}: sequence folder listed in session.json is missing")
     meta = SequenceMeta.from_json(name, _read_json(d / "sequence.json"), d / "sequence.json")
     log = MarkerLog.from_json(_read_json(d / "marker_log.json"), d / "marker_log.json")
-    cameras = {}
+    cameras, recordings = {}, {}
+    if layout == "mkv":
+        recordings = _read_recordings(d, name)
+    else:
+        cameras = {t: _read_camera_folder(d, name, t) for t in CAMERA_TOKENS}
+    pts = _read_pad_log(d)
+    return RawSequence(name, d, meta, log, cameras, pts, recordings)
+
+
+def _read_recordings(d: Path, name: str) -> dict[str, K4aRecording]:
+    out = {}
+    known = {recording_path(d, t).name for t in CAMERA_TOKENS}
+    stray = sorted(p.name for p in d.glob("cam-*.mkv") if p.name not in known)
+    if stray:
+        raise RawSessionError(f"{d / stray[0]}: not a camera of the rig (cameras: {', '.join(CAMERA_TOKENS)})")
     for t in CAMERA_TOKENS:
-        cdir = d / f"cam-{t}"
-        if not cdir.is_dir():
-            raise RawSessionError(f"{cdir}: camera {t!r} is missing from sequence {name!r}")
-        table = cdir / "frames.csv"
-        frame, ts = _read_table(table, ("frame", "device_timestamp_us"))
-        if len(frame) == 0:
-            raise RawSessionError(f"{table}: camera {t!r} recorded no frames")
-        if not np.array_equal(frame, np.arange(len(frame))):
-            raise RawSessionError(f"{table}: column 'frame' must be 0, 1, 2, ... (contiguous file numbers)")
-        _check_monotonic(ts, table, "device_timestamp_us")
-        stream = RawCameraStream(t, cdir, frame, ts)
-        for s in STREAMS:
-            sdir = cdir / s
-            present = {p.name for p in sdir.iterdir()} if sdir.is_dir() else set()
-            expected = {stream.path(s, f).name for f in frame}
-            missing = sorted(expected - present)
-            extra = sorted(present - expected)
-            if missing:
-                raise RawSessionError(f"{sdir}: {len(missing)} frame file(s) listed in {table.name} are missing, "
-                                      f"first {missing[0]}")
-            if extra:
-                raise RawSessionError(f"{sdir}: {len(extra)} file(s) not listed in {table.name}, first {extra[0]}")
-        cameras[t] = stream
+        p = recording_path(d, t)
+        if (d / f"cam-{t}").is_dir():
+            raise RawSessionError(f"{d / f'cam-{t}'}: a frame folder in an MKV session (camera {t!r} is {p.name})")
+        if not p.is_file():
+            raise RawSessionError(f"{p}: recording of camera {t!r} is missing from sequence {name!r}")
+        try:
+            out[t] = K4aRecording(p)
+        except K4aError as exc:
+            raise RawSessionError(str(exc)) from None
+    return out
+
+
+def _read_camera_folder(d: Path, name: str, t: str) -> RawCameraStream:
+    cdir = d / f"cam-{t}"
+    if not cdir.is_dir():
+        raise RawSessionError(f"{cdir}: camera {t!r} is missing from sequence {name!r}")
+    table = cdir / "frames.csv"
+    frame, ts = _read_table(table, ("frame", "device_timestamp_us"))
+    if len(frame) == 0:
+        raise RawSessionError(f"{table}: camera {t!r} recorded no frames")
+    if not np.array_equal(frame, np.arange(len(frame))):
+        raise RawSessionError(f"{table}: column 'frame' must be 0, 1, 2, ... (contiguous file numbers)")
+    _check_monotonic(ts, table, "device_timestamp_us")
+    stream = RawCameraStream(t, cdir, frame, ts)
+    for s in STREAMS:
+        sdir = cdir / s
+        present = {p.name for p in sdir.iterdir()} if sdir.is_dir() else set()
+        expected = {stream.path(s, f).name for f in frame}
+        missing = sorted(expected - present)
+        extra = sorted(present - expected)
+        if missing:
+            raise RawSessionError(f"{sdir}: {len(missing)} frame file(s) listed in {table.name} are missing, "
+                                  f"first {missing[0]}")
+        if extra:
+            raise RawSessionError(f"{sdir}: {len(extra)} file(s) not listed in {table.name}, first {extra[0]}")
+    return stream
+
+
+def _read_pad_log(d: Path) -> np.ndarray:
+    """The Sensel pad log of a sequence (docs/raw-session.md, "The pad log"):
+    validates pressure/timestamps.csv and pressure/force.npy's header; returns
+    the (M,) int64 OS timestamps."""
     ptable = d / "pressure" / "timestamps.csv"
     pframe, pts = _read_table(ptable, ("frame", "os_timestamp_us"))
     if not np.array_equal(pframe, np.arange(len(pframe))):
@@ -244,12 +394,13 @@ def _read_sequence(d: Path, name: str) -> RawSequence:
     fpath = d / "pressure" / "force.npy"
     shape, dtype = _npy_header(fpath)
     if len(shape) != 3 or shape[1:] != (GRID_ROWS, GRID_COLS):
-        raise RawSessionError(f"{fpath}: pad grid must be (N, {GRID_ROWS}, {GRID_COLS}), got {shape}")
+        raise RawSessionError(f"{fpath}: pad grid must be (N, {GRID_ROWS}, {GRID_COLS}), got {shape} (the Sensel "
+                              f"Morph's {GRID_ROWS} rows x {GRID_COLS} columns, row-major)")
     if dtype != np.float32:
         raise RawSessionError(f"{fpath}: pad grid must be float32 counts, got {dtype}")
     if shape[0] != len(pts):
         raise RawSessionError(f"{fpath}: {shape[0]} pad frames but {ptable.name} has {len(pts)} rows")
-    return RawSequence(name, d, meta, log, cameras, pts)
+    return pts
 
 
 def _read_json(path: Path) -> dict:
@@ -291,8 +442,9 @@ def _check_monotonic(ts: np.ndarray, path: Path, column: str) -> None:
         bad = np.flatnonzero(np.diff(ts) <= 0)
         if len(bad):
             i = int(bad[0])
+            how = "runs backwards" if ts[i + 1] < ts[i] else "repeats a timestamp"
             raise RawSessionError(f"{path}: {column} not strictly increasing at frame {i + 1} "
-                                  f"({ts[i]} -> {ts[i + 1]})")
+                                  f"({ts[i]} -> {ts[i + 1]}: {how})")
 
 
 def _npy_header(path: Path) -> tuple[tuple[int, ...], np.dtype]:
@@ -324,54 +476,95 @@ def hash_files(files: list[Path], root: Path) -> str:
 # -- writer ------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class RecordingDevice:
+    """How one camera records in an "mkv" session: its k4arecorder settings
+    (modes, wired sync, delays, serial) and its factory calibration JSON."""
+
+    config: K4aDeviceConfig
+    calibration_json: dict
+
+
 class RawSessionWriter:
     """Writes a session in the raw layout. Call `write_rig`, then per sequence
-    `sequence(...)` and its methods, then `finish()` (writes COMPLETE last)."""
+    `sequence(...)` and its methods, then `finish()` (writes COMPLETE last).
+
+    `layout`: "frames" (frame folders) or "mkv" (one k4arecorder MKV per
+    camera; `write_rig` then needs each camera's `RecordingDevice`)."""
 
     def __init__(self, root: str | os.PathLike, session_id: str, rig_name: str = "egopressure-rig",
-                 jpeg_quality: int = 92, created_utc: str | None = None):
+                 jpeg_quality: int = 92, created_utc: str | None = None, layout: str = "frames"):
         """`created_utc` fixes the timestamps written into session.json and
         COMPLETE (ISO 8601); None uses the current time. A simulator passes a
         fixed value so the same seed gives byte-identical output."""
+        if layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
         self.root = Path(root)
         self.created_utc = created_utc
         self.session_id = session_id
         self.rig_name = rig_name
         self.jpeg_quality = int(jpeg_quality)
+        self.layout = layout
+        self.devices: dict[str, RecordingDevice] = {}
         self._sequences: list[str] = []
         if (self.root / COMPLETE_MARKER).exists():
             raise RawSessionError(f"{self.root}: already holds a complete session; refusing to overwrite")
         self.root.mkdir(parents=True, exist_ok=True)
 
-    def write_rig(self, calibration: RigCalibration, markers_json: dict, timing: RigTiming) -> None:
+    def write_rig(self, calibration: RigCalibration, markers_json: dict, timing: RigTiming,
+                  devices: dict[str, RecordingDevice] | None = None) -> None:
         rig = self.root / "rig"
-        (rig / "k4a").mkdir(parents=True, exist_ok=True)
-        _write_json(rig / "calibration.json", {"camera_calibrations": calibration.to_release_json()})
-        for t in CAMERA_TOKENS:
-            _write_json(rig / "k4a" / f"cam-{t}.k4a_calibration.json", calibration[t].to_k4a_json())
+        rig.mkdir(parents=True, exist_ok=True)
+        if self.layout == "frames":
+            (rig / "k4a").mkdir(exist_ok=True)
+            _write_json(rig / "calibration.json", {"camera_calibrations": calibration.to_release_json()})
+            for t in CAMERA_TOKENS:
+                _write_json(rig / "k4a" / f"cam-{t}.k4a_calibration.json", calibration[t].to_k4a_json())
+        else:
+            missing = [t for t in CAMERA_TOKENS if t not in (devices or {})]
+            if missing:
+                raise ValueError(f"an mkv session needs every camera's RecordingDevice; missing {missing}")
+            self.devices = dict(devices)
+            # Only the poses: intrinsics and DepthToColor travel in each recording's factory calibration.
+            blocks = {}
+            for t in CAMERA_TOKENS:
+                full = calibration[t].to_release_json()
+                blocks[token_to_key(t)] = {k: full[k] for k in ("ModelViewMatrix", "SerialNo") if k in full}
+            _write_json(rig / "calibration.json", {"camera_calibrations": blocks})
         _write_json(rig / "markers.json", markers_json)
         _write_json(rig / "rig.json", timing.to_json())
 
     def sequence(self, meta: SequenceMeta) -> "RawSequenceWriter":
         self._sequences.append(meta.name)
-        return RawSequenceWriter(self.root / meta.name, meta, self.jpeg_quality)
+        return RawSequenceWriter(self.root / meta.name, meta, self.jpeg_quality, self.devices if self.layout == "mkv"
+                                 else None)
 
     def finish(self) -> Path:
         now = self.created_utc or _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-        _write_json(self.root / "session.json", {
-            "format": FORMAT, "session": self.session_id, "rig": self.rig_name,
-            "created_utc": now, "sequences": list(self._sequences)})
+        sess = {"format": FORMAT, "session": self.session_id, "rig": self.rig_name, "created_utc": now,
+                "sequences": list(self._sequences)}
+        if self.layout != "frames":
+            sess["layout"] = self.layout
+        _write_json(self.root / "session.json", sess)
         n = sum(1 for p in self.root.rglob("*") if p.is_file())
-        _write_json(self.root / COMPLETE_MARKER, {"written_utc": now, "files": n})
+        complete: dict[str, Any] = {"written_utc": now, "files": n}
+        if self.layout == "mkv":
+            complete["recordings"] = {p.relative_to(self.root).as_posix(): p.stat().st_size
+                                      for name in self._sequences for p in sorted((self.root / name).glob("cam-*.mkv"))}
+        _write_json(self.root / COMPLETE_MARKER, complete)
         return self.root
 
 
 @dataclass
 class RawSequenceWriter:
+    """Writes one sequence; `devices` set: the cameras go into MKVs (mkv layout)."""
+
     dir: Path
     meta: SequenceMeta
     jpeg_quality: int = 92
+    devices: dict[str, RecordingDevice] | None = None
     _timestamps: dict[str, list[int]] = field(default_factory=dict)
+    _recorders: dict[str, K4aRecordingWriter] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -381,13 +574,15 @@ class RawSequenceWriter:
         _write_json(self.dir / "marker_log.json", log.to_json())
 
     def write_pressure(self, force_counts: np.ndarray, os_timestamp_us: np.ndarray) -> None:
-        """`force_counts` (M, 105, 185) float32 counts, `os_timestamp_us` (M,) int."""
+        """`force_counts` (M, 105, 185) float32 counts, `os_timestamp_us` (M,) int, increasing."""
         force = np.ascontiguousarray(force_counts, dtype=np.float32)
         if force.ndim != 3 or force.shape[1:] != (GRID_ROWS, GRID_COLS):
             raise ValueError(f"pressure: force grid must be (M, {GRID_ROWS}, {GRID_COLS}), got {force.shape}")
         ts = np.asarray(os_timestamp_us, dtype=np.int64)
         if len(ts) != len(force):
             raise ValueError(f"pressure: {len(force)} grids but {len(ts)} timestamps")
+        if len(ts) > 1 and np.any(np.diff(ts) <= 0):
+            raise ValueError("pressure: os_timestamp_us must be strictly increasing")
         d = self.dir / "pressure"
         d.mkdir(exist_ok=True)
         np.save(d / "force.npy", force)
@@ -398,14 +593,12 @@ class RawSequenceWriter:
         """Append one received frame of camera `token`; returns its file number.
 
         `color`: (H, W, 3) uint8 BGR (JPEG-encoded here) or already-encoded JPEG
-        bytes; `depth_mm`, `ir`: (Hd, Wd) uint16."""
+        bytes; `depth_mm`, `ir`: (Hd, Wd) uint16; `device_timestamp_us`: the
+        device clock at the frame's exposure (in an MKV: the depth/IR image's)."""
         if token not in CAMERA_TOKENS:
             raise ValueError(f"unknown camera token {token!r}")
         ts = self._timestamps.setdefault(token, [])
         frame = len(ts)
-        cdir = self.dir / f"cam-{token}"
-        for s in STREAMS:
-            (cdir / s).mkdir(parents=True, exist_ok=True)
         if isinstance(color, (bytes, bytearray)):
             jpg = bytes(color)
         else:
@@ -413,23 +606,68 @@ class RawSequenceWriter:
             if not ok:
                 raise ValueError(f"camera {token!r}: could not JPEG-encode frame {frame}")
             jpg = buf.tobytes()
-        (cdir / "color" / f"{frame:06d}.jpg").write_bytes(jpg)
         for s, img in (("depth", depth_mm), ("ir", ir)):
             img = np.asarray(img)
             if img.dtype != np.uint16 or img.ndim != 2:
                 raise ValueError(f"camera {token!r}: {s} frame must be a 2-D uint16 image, got {img.dtype} {img.shape}")
-            ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if self.devices is not None:
+            self._recorder(token, jpg, np.asarray(depth_mm)).write_capture(jpg, np.asarray(depth_mm), np.asarray(ir),
+                                                                          int(device_timestamp_us))
+            ts.append(int(device_timestamp_us))
+            return frame
+        cdir = self.dir / f"cam-{token}"
+        for s in STREAMS:
+            (cdir / s).mkdir(parents=True, exist_ok=True)
+        (cdir / "color" / f"{frame:06d}.jpg").write_bytes(jpg)
+        for s, img in (("depth", depth_mm), ("ir", ir)):
+            ok, buf = cv2.imencode(".png", np.asarray(img), [cv2.IMWRITE_PNG_COMPRESSION, 1])
             if not ok:
                 raise ValueError(f"camera {token!r}: could not PNG-encode {s} frame {frame}")
             (cdir / s / f"{frame:06d}.png").write_bytes(buf.tobytes())
         ts.append(int(device_timestamp_us))
         return frame
 
+    def _recorder(self, token: str, jpg: bytes, depth: np.ndarray) -> K4aRecordingWriter:
+        if token not in self._recorders:
+            h, w = jpeg_size(jpg, f"camera {token!r}")
+            dev = self.devices[token]
+            self._recorders[token] = K4aRecordingWriter(recording_path(self.dir, token), dev.config, (w, h),
+                                                        (depth.shape[1], depth.shape[0]), dev.calibration_json)
+        return self._recorders[token]
+
     def close(self) -> None:
-        """Write every camera's frames.csv (call after the last frame)."""
+        """Write every camera's frames.csv, or close its MKV (call after the last frame)."""
+        for rec in self._recorders.values():
+            rec.close()
+        self._recorders.clear()
+        if self.devices is not None:
+            return
         for token, ts in self._timestamps.items():
             _write_table(self.dir / f"cam-{token}" / "frames.csv", ("frame", "device_timestamp_us"),
                          np.arange(len(ts)), np.asarray(ts))
+
+
+def jpeg_size(data: bytes, where: str) -> tuple[int, int]:
+    """(H, W) from a JPEG's SOF marker segment, without decoding."""
+    i = 2
+    if data[:2] != b"\xff\xd8":
+        raise ValueError(f"{where}: not a JPEG (no SOI marker)")
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            raise ValueError(f"{where}: malformed JPEG marker segment at byte {i}")
+        marker = data[i + 1]
+        if marker == 0xFF:
+            i += 1
+            continue
+        length = (data[i + 2] << 8) | data[i + 3]
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            if i + 9 > len(data):
+                break
+            return (data[i + 5] << 8) | data[i + 6], (data[i + 7] << 8) | data[i + 8]
+        if marker == 0xDA:
+            break
+        i += 2 + length
+    raise ValueError(f"{where}: JPEG has no frame header (SOF) before its scan")
 
 
 def _write_json(path: Path, obj: Any) -> None:
@@ -445,7 +683,7 @@ def _write_table(path: Path, header: tuple[str, str], a: np.ndarray, b: np.ndarr
 
 
 __all__ = [
-    "COMPLETE_MARKER", "FORMAT", "MarkerLog", "RawCameraStream", "RawSequence", "RawSession",
-    "RawSessionError", "RawSessionWriter", "RawSequenceWriter", "SequenceMeta", "hash_files",
-    "read_raw_session",
+    "COMPLETE_MARKER", "FORMAT", "LAYOUTS", "MarkerLog", "RawCameraStream", "RawSequence", "RawSession",
+    "RawSessionError", "RawSessionWriter", "RawSequenceWriter", "RecordingDevice", "SequenceMeta", "hash_files",
+    "jpeg_size", "read_raw_session", "recording_path",
 ]

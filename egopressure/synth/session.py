@@ -242,9 +242,14 @@ class _Renderer:
 
 
 def simulate_session(out_dir: str | os.PathLike, cfg: SimConfig | None = None,
-                     progress: Progress | None = None) -> Path:
+                     progress: Progress | None = None, layout: str = "frames") -> Path:
     """Write a simulated raw session to `out_dir` (docs/raw-session.md) and its
     ground truth to `<out_dir>.groundtruth/`; returns `out_dir`.
+
+    `layout`: "frames" (frame folders) or "mkv" (one k4arecorder MKV per camera
+    and sequence, `egopressure.synth.mkv`). Both hold the same frames (the
+    colour JPEG bytes unchanged), device timestamps and calibration; the
+    ground truth does not depend on it.
 
     Refuses to write into a non-empty `out_dir` or ground-truth folder (a
     half-written earlier run would mix with the new one)."""
@@ -260,8 +265,13 @@ def simulate_session(out_dir: str | os.PathLike, cfg: SimConfig | None = None,
     calib = make_rig_calibration(cfg.seed, cfg.color_scale, cfg.depth_scale, cfg.distortion)
     markers = default_marker_layout()
     writer = RawSessionWriter(out, cfg.session_id, rig_name=RIG_NAME, jpeg_quality=cfg.jpeg_quality,
-                              created_utc=cfg.created_utc)
-    writer.write_rig(calib, markers.to_json(), timing)
+                              created_utc=cfg.created_utc, layout=layout)
+    devices = None
+    if layout == "mkv":
+        from egopressure.synth.mkv import synthetic_devices
+
+        devices = synthetic_devices(calib, timing)
+    writer.write_rig(calib, markers.to_json(), timing, devices)
     noise = NoiseParams(cfg.color_noise, cfg.depth_noise, cfg.depth_holes, cfg.ir_noise, cfg.blur_sigma_px)
     ctx = RenderContext(calib, markers.positions.copy(), cfg.seed, noise, cfg.jpeg_quality, scene_seed=cfg.seed)
     specs = plan_sequences(cfg)

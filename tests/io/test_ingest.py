@@ -15,9 +15,14 @@ from egopressure.io.store import Workspace
 SEQ = "p_001_press_palm_low_right"
 
 
+def _store(session_dir, ws_dir, seq=SEQ):
+    """The sequence's slot in the workspace: store/<session>/<sequence>/."""
+    return Workspace(ws_dir).sequence(f"{read_raw_session(session_dir).session_id}/{seq}")
+
+
 def _ingest(session_dir, ws_dir, seq=SEQ):
     s = read_raw_session(session_dir)
-    return run_ingest(Workspace(ws_dir).sequence(seq), raw_ref(s, seq), IngestConfig(), s)
+    return run_ingest(_store(session_dir, ws_dir, seq), raw_ref(s, seq), IngestConfig(), s)
 
 
 def test_ingest_stores_every_stream_unchanged(tiny_session, tmp_path):
@@ -34,7 +39,7 @@ def test_ingest_stores_every_stream_unchanged(tiny_session, tmp_path):
         np.testing.assert_array_equal(ing.force(), s.sequences[SEQ].load_force())
         assert ing.meta.gesture == "press_palm_low"
         assert ing.calibration["4"].to_release_json() == s.calibration["4"].to_release_json()
-        assert ing.h5["cameras/2/depth"].chunks[0] == 1 and ing.h5["cameras/2/depth"].compression == "lzf"
+        assert ing.h5["cameras/2/depth"].chunks[0] == 1 and ing.h5["cameras/2/depth"].compression is None
     # same content -> same key, nothing recomputed
     again = _ingest(tiny_session, tmp_path / "ws")
     assert not again.computed and again.key == res.key
@@ -61,7 +66,7 @@ def test_truncated_jpeg_names_the_file(tiny_session, tmp_path):
     p.write_bytes(p.read_bytes()[: len(p.read_bytes()) // 2])
     with pytest.raises(RawSessionError, match=r"cam-1/color/000003.jpg: unreadable or truncated colour image"):
         _ingest(tiny_session, tmp_path / "ws")
-    assert not Workspace(tmp_path / "ws").sequence(SEQ).has("ingest")
+    assert not _store(tiny_session, tmp_path / "ws").has("ingest")
 
 
 def test_unreadable_depth_names_the_file(tiny_session, tmp_path):
@@ -89,7 +94,7 @@ from egopressure.io.ingest import IngestConfig, raw_ref, run_ingest
 from egopressure.io.raw import read_raw_session
 from egopressure.io.store import Workspace
 s = read_raw_session({session!r})
-run_ingest(Workspace({ws!r}).sequence({seq!r}), raw_ref(s, {seq!r}), IngestConfig(compression="gzip"), s)
+run_ingest(Workspace({ws!r}).sequence(s.session_id + "/" + {seq!r}), raw_ref(s, {seq!r}), IngestConfig(compression="gzip"), s)
 """
 
 
@@ -105,7 +110,7 @@ def test_killed_mid_write_leaves_nothing_trusted(tmp_path):
     finally:
         ts.COLOR_HW, ts.DEPTH_HW = (36, 64), (24, 32)
     ws = tmp_path / "ws"
-    store = Workspace(ws).sequence(SEQ)
+    store = _store(session, ws)
     with store.publish("ingest", "an-older-key") as out:  # an earlier, different output
         out.h5["marker"] = np.arange(3)
     script = _KILL_SCRIPT.format(tests=os.path.dirname(__file__) + "/..", session=str(session), ws=str(ws), seq=SEQ)
