@@ -19,7 +19,7 @@ variants that only touch the shape stage reuse the full objective's pose):
 - no_pressure: shape `weight_pressure` and `weight_contact` 0.
 
 Per variant it reports the 3D tips error (mm) against tips triangulated from
-simulated manual clicks (`egopressure.qa.manual`: visible nail tips of the
+simulated manual clicks (`egopressure.qa.clicks`: visible nail tips of the
 static views, click noise 1.5 px and the 2 px reprojection filter, both
 scaled from the rig's 2560-px-wide colour images to the simulated ones so
 that they mean what they mean on the real rig), the same error against the
@@ -187,10 +187,11 @@ def main(argv=None) -> int:
     from egopressure.fit.pose_stage import run_pose
     from egopressure.fit.shape_refinement import run_shape
     from egopressure.io.store import SequenceStore
+    from egopressure.qa.clicks import simulate_clicks
     from egopressure.qa.config import QaConfig
-    from egopressure.qa.manual import (MAX_REPROJECTION_PX, _init_keypoints, evaluate_against_clicks,
-                                       pool_evaluations, simulate_clicks)
+    from egopressure.qa.manual import evaluate_against_clicks, pool_evaluations, read_init_keypoints
     from egopressure.qa.stage import groundtruth_for, run_qa
+    from egopressure.qa.tip_triangulation import MAX_REPROJECTION_PX
 
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     variants = ["full"] + [v for v in variants if v != "full"]
@@ -258,7 +259,7 @@ def main(argv=None) -> int:
     # init row: the init stand-in against the same clicks and truth
     init_tips_gt, init_mpjpe = [], []
     for s in ann:
-        ik = _init_keypoints(s.init.path, "synthetic")
+        ik = read_init_keypoints(s.init.path, "synthetic")
         tg, mp = _tips_vs_truth(session, s.name, ik, np.isfinite(ik).all((1, 2)))
         init_tips_gt.append(tg)
         init_mpjpe.append(mp)

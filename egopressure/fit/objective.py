@@ -31,7 +31,7 @@ from egopressure.fit.observations import FrameViews
 from egopressure.render.facebox import FaceBoxRasterizer
 from egopressure.hand.model import HandModel
 from egopressure.render.obstacles import cull_fragments
-from egopressure.render.rasterize import RasterSettings
+from egopressure.render.face_setup import RasterSettings
 from egopressure.render.shaders import DepthShader, HardSilhouetteShader, SoftSilhouetteShader, TextureShader
 
 

@@ -21,7 +21,7 @@ Cameras (`cameras.py`)
         The one conversion between OpenCV pixels (centres at integers) and the
         rasterizer's coordinates (centres at + 0.5).
 
-Rasterization (`rasterize.py`, `brute_force.py`, `fragments.py`)
+Rasterization (`rasterize.py`, `face_setup.py`, `face_selection.py`, `brute_force.py`, `fragments.py`)
     RasterSettings(faces_per_pixel=1, blur_sigma=0.0, blur_eps=1e-4,
                    tile_size=8, cull_backfaces=False, znear=None,
                    max_pairs_per_chunk=2**20, ...)
@@ -82,9 +82,10 @@ from egopressure.render.cameras import (
     opencv_to_raster,
     raster_to_opencv,
 )
+from egopressure.render.face_setup import RasterSettings
 from egopressure.render.fragments import Fragments
 from egopressure.render.obstacles import box_mesh, cull_fragments, depth_culling_mask, render_obstacle_depth
-from egopressure.render.rasterize import MeshRasterizer, RasterSettings
+from egopressure.render.rasterize import MeshRasterizer
 from egopressure.render.renderer import Renderer
 from egopressure.render.shaders import (
     DepthShader,

@@ -14,16 +14,9 @@ from torch import Tensor
 
 from egopressure.render.cameras import Cameras
 from egopressure.render.fragments import Fragments
-from egopressure.render.rasterize import (
-    FaceSetup,
-    RasterSettings,
-    _PAD_EDGE,
-    Selection,
-    _empty_selection,
-    evaluate_fragments,
-    pick_slots,
-    setup_faces,
-)
+from egopressure.render.face_selection import Selection, empty_selection, pick_slots
+from egopressure.render.face_setup import PAD_EDGE, FaceSetup, RasterSettings, setup_faces
+from egopressure.render.rasterize import evaluate_fragments
 
 
 def select_brute_force(setup: FaceSetup, settings: RasterSettings) -> Selection:
@@ -31,7 +24,7 @@ def select_brute_force(setup: FaceSetup, settings: RasterSettings) -> Selection:
     h, w = setup.image_size
     k, r = settings.faces_per_pixel, settings.blur_radius
     device = setup.coef.device
-    out = _empty_selection(setup, k, device)
+    out = empty_selection(setup, k, device)
     f_count = setup.num_faces
     if f_count == 0:
         return out
@@ -54,7 +47,7 @@ def select_brute_force(setup: FaceSetup, settings: RasterSettings) -> Selection:
             val = cf[:, 0, None, :] * x + cf[:, 1, None, :] * y + cf[:, 2, None, :]  # (4, P, F)
             col, row = (p % w)[:, None], (p // w)[:, None]
             in_box = (col >= box[:, 0]) & (col <= box[:, 1]) & (row >= box[:, 2]) & (row <= box[:, 3])
-            val[0] = torch.where(in_box, val[0], torch.full_like(val[0], _PAD_EDGE))
+            val[0] = torch.where(in_box, val[0], torch.full_like(val[0], PAD_EDGE))
             face, inside = pick_slots(val, offset, local[None, :], k, r)
             out.face[img * pixels + p] = face
             out.inside[img * pixels + p] = inside

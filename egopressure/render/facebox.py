@@ -34,9 +34,10 @@ import torch
 from torch import Tensor
 
 from egopressure.render.cameras import Cameras
+from egopressure.render.face_selection import Selection, select_tiled
+from egopressure.render.face_setup import FaceSetup, RasterSettings, setup_faces
 from egopressure.render.fragments import Fragments
-from egopressure.render.rasterize import (FaceSetup, MeshRasterizer, RasterSettings, Selection, evaluate_fragments,
-                                          select_tiled, setup_faces)
+from egopressure.render.rasterize import MeshRasterizer, evaluate_fragments
 
 _ADJ_CACHE: dict[tuple, np.ndarray] = {}
 

@@ -17,8 +17,9 @@ import torch
 from torch import Tensor
 
 from egopressure.render.cameras import Cameras
+from egopressure.render.face_setup import RasterSettings
 from egopressure.render.fragments import Fragments
-from egopressure.render.rasterize import MeshRasterizer, RasterSettings
+from egopressure.render.rasterize import MeshRasterizer
 from egopressure.render.shaders import DepthShader
 
 # Corner c of a box is (x, y, z) = (max if bit 0 else min, bit 1, bit 2).

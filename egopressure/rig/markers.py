@@ -17,7 +17,7 @@ slightly negative z). `markers.json` of a raw session (docs/raw-session.md):
 
 `default_marker_layout()` is the layout the rig simulator renders; it is
 designed for the paper's Algorithm "Identify Marker" (see its docstring and
-`egopressure.tracking.identify`).
+`egopressure.tracking.marker_rules`).
 """
 
 from __future__ import annotations

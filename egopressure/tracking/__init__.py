@@ -8,9 +8,9 @@ Entry point: `track_head(ir_frames, calibration, layout, frame_index, cfg) -> He
 from egopressure.tracking.blobs import BlobDetection, detect_blobs
 from egopressure.tracking.config import (BlobDetectionConfig, IdentificationConfig, InterpolationConfig, PoseConfig,
                                          TrackingConfig)
-from egopressure.tracking.identify import (MarkerIdentification, MarkerRules, derive_marker_rules, identify_markers,
-                                           marker_rules)
+from egopressure.tracking.identify import MarkerIdentification, identify_markers
 from egopressure.tracking.interpolate import interpolate_poses
+from egopressure.tracking.marker_rules import MarkerRules, derive_marker_rules, marker_rules
 from egopressure.tracking.pose import PoseEstimate, estimate_pose, solve_pnp
 from egopressure.tracking.track import HeadTrack, TrackStatus, track_frame, track_head
 

@@ -1,4 +1,6 @@
-"""Evaluation against manual nail-tip clicks (egopressure.qa.manual)."""
+"""Evaluation against manual nail-tip clicks (egopressure.qa.manual), with
+the click files and the simulated annotator (egopressure.qa.clicks) and the
+triangulation of the clicked tips (egopressure.qa.tip_triangulation)."""
 
 from __future__ import annotations
 
@@ -12,8 +14,10 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "fit"))
 
-from egopressure.qa.manual import (FINGERS, TIP_KEYPOINTS, ClickFileError, ManualClicks, evaluate_against_clicks,  # noqa: E402
-                                   pool_evaluations, read_clicks, simulate_clicks, triangulate_clicks, write_clicks)
+from egopressure.qa.clicks import (FINGERS, TIP_KEYPOINTS, ClickFileError, ManualClicks, read_clicks,  # noqa: E402
+                                   simulate_clicks, write_clicks)
+from egopressure.qa.manual import evaluate_against_clicks, pool_evaluations  # noqa: E402
+from egopressure.qa.tip_triangulation import triangulate_clicks  # noqa: E402
 
 HEADER = "sequence,frame,camera,finger,u,v,annotator\n"
 
@@ -115,7 +119,7 @@ def _triangulate(seq, clicks, **kw):
 
 
 def test_simulated_clicks_respect_visibility(sim_session_dir, sim_seq, exact_clicks):
-    from egopressure.qa.manual import tip_visibility
+    from egopressure.qa.clicks import tip_visibility
 
     vis = tip_visibility(sim_session_dir, sim_seq.name)
     assert len(exact_clicks) == int(vis["visible"].sum()) > 20

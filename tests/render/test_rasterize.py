@@ -363,14 +363,16 @@ def test_fragments_and_gradients_match_plain_autograd(hand_trimesh, settings, ou
     skipped): fragments and vertex gradients equal plain autograd through
     the textbook formulas, for every subset of differentiated outputs."""
     from egopressure.render import rasterize
+    from egopressure.render.face_selection import select_tiled
+    from egopressure.render.face_setup import setup_faces
 
     monkeypatch.setattr(rasterize, "_EVAL_CHUNK", 499)  # several chunks, one of them partial
     verts, faces = mesh_tensors(hand_trimesh)
     cams = seven_views((40, 40))
     verts = verts.clone().requires_grad_()
-    setup = rasterize.setup_faces(verts, faces, cams, settings)
+    setup = setup_faces(verts, faces, cams, settings)
     with torch.no_grad():
-        sel = rasterize.select_tiled(setup, settings)
+        sel = select_tiled(setup, settings)
     frags = rasterize.evaluate_fragments(setup, sel, settings.blur_sigma)
     k = settings.faces_per_pixel
     flat = sel.face.reshape(-1)

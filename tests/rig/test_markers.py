@@ -7,7 +7,7 @@ import pytest
 
 from egopressure.rig.markers import PAPER_MARKER_IDS, MarkerLayout, MarkerLayoutError, default_marker_layout
 from egopressure.rig.pad import PAD_HEIGHT_M, PAD_WIDTH_M
-from egopressure.tracking.identify import PAPER_ROLES, derive_marker_rules
+from egopressure.tracking.marker_rules import PAPER_ROLES, derive_marker_rules
 
 
 def test_default_layout_sits_on_the_frame_outside_the_sensing_area():

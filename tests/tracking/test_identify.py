@@ -1,5 +1,6 @@
-"""egopressure.tracking.identify: the paper's "Identify Marker" program and the
-verified hypothesis search, on synthetic point sets."""
+"""egopressure.tracking.identify: the paper's "Identify Marker" program
+(egopressure.tracking.marker_rules) and the verified hypothesis search (with
+egopressure.tracking.homography), on synthetic point sets."""
 
 import numpy as np
 import pytest
@@ -7,8 +8,10 @@ import pytest
 from egopressure.rig.camera import project_points
 from egopressure.rig.markers import MarkerLayout, default_marker_layout
 from egopressure.tracking.config import IdentificationConfig
-from egopressure.tracking.identify import (PAPER_ROLES, RuleFailure, derive_marker_rules, fit_homography,
-                                           identify_markers, marker_rules, run_rule_program)
+from egopressure.tracking.homography import fit_homography
+from egopressure.tracking.identify import identify_markers
+from egopressure.tracking.marker_rules import (PAPER_ROLES, RuleFailure, derive_marker_rules, marker_rules,
+                                               run_rule_program)
 from tracking.marker_synth import EGO_IR, view_pose
 
 GRID = [(az, el, roll) for az in range(0, 360, 30) for el in (30, 45, 60, 75, 90) for roll in (0, 120, 240)]
