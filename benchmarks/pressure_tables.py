@@ -161,7 +161,7 @@ def main() -> None:
         predictor = predictor_from(path)
         pose_src = f"InitNet pretrained on {args.pose_views} generic simulated views, {args.pose_steps} steps"
     for s in seqs:
-        run_pose_prediction(ws.sequence(s.name), s.ingest, s.sync, s.tracking, s.shape, predictor)
+        run_pose_prediction(s.shape.store, s.ingest, s.sync, s.tracking, s.shape, predictor)
     seqs = annotated_sequences(ws, need_predictions=True)
     timings["pose_prediction_s"] = time.perf_counter() - t0
     print(f"predicted poses: {pose_src} ({timings['pose_prediction_s']:.0f} s)", flush=True)

@@ -15,7 +15,8 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from deployments.cli_common import ConfigOpt, PresetOpt, SetOpt, _env_defaults, _load, console, print_run_table
+from deployments.cli_common import (ConfigOpt, PresetOpt, SetOpt, console, load_cli_config, print_run_table,
+                                    set_env_defaults)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="EgoPressure: raw capture sessions -> annotated hand-pressure datasets.")
@@ -26,8 +27,8 @@ def process(session: Path = typer.Argument(..., help="Raw session folder."),
             workspace: Path = typer.Option(Path("workspace"), "--workspace", "-w", help="Workspace folder."),
             config: Optional[Path] = ConfigOpt, set_: list[str] = SetOpt, preset: Optional[str] = PresetOpt):
     """Process every sequence of a raw session (cached: only what changed runs)."""
-    _env_defaults()
-    cfg = _load(config, set_, preset)
+    set_env_defaults()
+    cfg = load_cli_config(config, set_, preset)
     from flows.process_session import run_process_session
 
     t0 = time.perf_counter()
@@ -37,18 +38,23 @@ def process(session: Path = typer.Argument(..., help="Raw session folder."),
 
 @app.command()
 def status(workspace: Path = typer.Argument(Path("workspace"), help="Workspace folder."),
+           session: list[str] = typer.Option([], "--session", help="Only these sessions (repeatable)."),
            config: Optional[Path] = ConfigOpt, set_: list[str] = SetOpt, preset: Optional[str] = PresetOpt):
     """Which stages are done for which sequences, with their keys; a stage is
     'stale' when its config or code differs from the current one, or an upstream
     stage is stale or changed. Compared against the config the workspace runs
     (its service's, else its last run's) unless --config / --set / --preset say otherwise."""
-    from egopressure.io.store import Workspace
+    from egopressure.io.store import StoreError, Workspace
     from egopressure.status import workspace_config_path, workspace_status
 
     ws = Workspace(workspace)
     against = config if (config or set_ or preset) else workspace_config_path(ws)
-    cfg = _load(against, set_, preset)
-    rows = workspace_status(ws, cfg)
+    cfg = load_cli_config(against, set_, preset)
+    try:
+        rows = workspace_status(ws, cfg, list(session) or None)
+    except StoreError as exc:  # e.g. a store of the flat pre-session layout
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from None
     if not rows:
         console.print(f"no sequences in {ws.store_root}")
         shown = print_prefect_runs(console)  # run states from the Prefect API, if a server is configured
@@ -67,16 +73,23 @@ def status(workspace: Path = typer.Argument(Path("workspace"), help="Workspace f
 @app.command()
 def report(workspace: Path = typer.Argument(Path("workspace"), help="Workspace folder."),
            out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output folder (default: WORKSPACE/reports)."),
-           sequence: list[str] = typer.Option([], "--sequence", help="Only these sequences (repeatable).")):
+           sequence: list[str] = typer.Option([], "--sequence",
+                                              help="Only these sequences (<session>/<sequence>, or a unique bare name)."),
+           session: list[str] = typer.Option([], "--session", help="Only the sequences of these sessions.")):
     """Write the static QA report (HTML + Markdown + PNGs) of every sequence with a QA stage."""
-    from egopressure.io.store import Workspace
+    from egopressure.io.store import StoreError, Workspace
     from egopressure.qa.report import write_report
 
     ws = Workspace(workspace)
     if not ws.store_root.is_dir():
         console.print(f"[red]no store at {ws.store_root}[/red]")
         raise typer.Exit(1)
-    page = write_report(ws, out or ws.reports_dir, sequence or None)
+    try:
+        wanted = list(sequence) + [i for s in session for i in ws.sequences(s)]
+        page = write_report(ws, out or ws.reports_dir, wanted or None)
+    except StoreError as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from None
     console.print(f"QA report: {page}")
 
 
@@ -89,21 +102,26 @@ def evaluate_clicks(clicks: Path = typer.Argument(..., help="Manual fingertip cl
     triangulated from manual clicks, per sequence of the click file."""
     import json
 
-    from egopressure.io.store import Workspace
-    from egopressure.qa.manual import evaluate_against_clicks, pool_evaluations, read_clicks
+    from egopressure.io.store import StoreError, Workspace
+    from egopressure.qa.clicks import read_clicks
+    from egopressure.qa.manual import evaluate_against_clicks, pool_evaluations
 
     ws = Workspace(workspace)
     all_clicks = read_clicks(clicks)
-    names = sorted(set(all_clicks.sequence.tolist()))
+    stores = {}
+    for name in sorted(set(all_clicks.sequence.tolist())):  # bare names where unique, or <session>/<sequence>
+        try:
+            store = ws.sequence(name)
+        except StoreError as exc:
+            console.print(f"[red]{clicks}: {exc}[/red]")
+            raise typer.Exit(1) from None
+        stores[store.id] = store
     results = []
     t = Table(title=f"fingertips vs manual clicks ({clicks.name})")
     for col in ("sequence", "tips kept", "dropped", "annotation mean mm", "init mean mm"):
         t.add_column(col)
-    for name in names:
-        if name not in ws.sequences():
-            console.print(f"[red]{clicks}: sequence {name!r} is not in {ws.store_root}[/red]")
-            raise typer.Exit(1)
-        r = evaluate_against_clicks(ws.sequence(name), all_clicks, max_reprojection_px=max_px)
+    for name, store in stores.items():
+        r = evaluate_against_clicks(store, all_clicks, max_reprojection_px=max_px)
         results.append(r)
         t.add_row(name, str(r["tips_kept"]), str(r["tips_dropped_single_view"] + r["tips_dropped_reprojection"]),
                   f"{r['annotation']['mean_mm']:.2f}" if r["annotation"]["n"] else "-",
@@ -111,6 +129,24 @@ def evaluate_clicks(clicks: Path = typer.Argument(..., help="Manual fingertip cl
     console.print(t)
     pooled = pool_evaluations(results)
     console.print(json.dumps({k: v for k, v in pooled.items() if k != "per_tip"}, default=float))
+
+
+@app.command()
+def migrate(workspace: Path = typer.Argument(..., help="Workspace folder.")):
+    """Move a store of the flat pre-session layout (store/<sequence>/) to
+    store/<session>/<sequence>/, the session read from each sequence's ingest
+    stage. Nothing is recomputed; stage keys are unchanged."""
+    from egopressure.io.store import StoreError, Workspace, migrate_workspace
+
+    ws = Workspace(workspace)
+    try:
+        moved = migrate_workspace(ws)
+    except StoreError as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from None
+    for old, new in moved:
+        console.print(f"store/{old} -> store/{new}")
+    console.print(f"{len(moved)} sequence(s) moved" if moved else f"{ws.store_root}: nothing to migrate")
 
 
 @app.command("config")
@@ -122,7 +158,7 @@ def show_config(defaults: bool = typer.Option(False, "--defaults", help="Print t
     if defaults:
         sys.stdout.write(default_config_yaml())
     else:
-        sys.stdout.write(config_to_yaml(_load(config, set_, preset)))
+        sys.stdout.write(config_to_yaml(load_cli_config(config, set_, preset)))
 
 
 from deployments.learn_commands import register as _register_learn_commands  # noqa: E402

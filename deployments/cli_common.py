@@ -20,14 +20,16 @@ SetOpt = typer.Option([], "--set", "-s", help="Override a config key: --set pose
 PresetOpt = typer.Option(None, "--preset", help="Named preset from configs/presets/.")
 
 
-def _env_defaults() -> None:
+def set_env_defaults() -> None:
+    """Quiet, analytics-free Prefect and Dask for a command's in-process runs (an explicit setting wins)."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "90")
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
     os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")  # the local cluster's start/stop chatter
 
 
-def _load(config: Optional[Path], overrides: list[str], preset: Optional[str]):
+def load_cli_config(config: Optional[Path], overrides: list[str], preset: Optional[str]):
+    """`load_config`, a config error printed and the command ended with exit code 2."""
     from egopressure.config import ConfigError, load_config
 
     try:

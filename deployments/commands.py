@@ -94,10 +94,11 @@ def register(app: typer.Typer) -> None:
                                                     help="Base config (default: the service's)."),
               set_: list[str] = typer.Option([], "--set", "-s", help="Override key.path=value (repeatable)."),
               local: bool = typer.Option(False, "--local", help="Run here instead of on the served deployment."),
+              save: bool = typer.Option(False, "--save", help=SAVE_HELP),
               timeout: float = typer.Option(3600.0, help="Seconds to wait for the run.")):
         """Re-process a session with config overrides: only the stages whose
         key changed execute; prints which ran and which were cached."""
-        from deployments.cli_common import _env_defaults, _load, print_run_table
+        from deployments.cli_common import load_cli_config, print_run_table, set_env_defaults
         from egopressure.config import ConfigError, load_config
 
         try:
@@ -105,11 +106,13 @@ def register(app: typer.Typer) -> None:
         except ConfigError as exc:
             console.print(f"[red]config error:[/red] {exc}")
             raise typer.Exit(2) from None
+        if save:
+            _save(console, workspace, config, set_)
         if local:
-            _env_defaults()
+            set_env_defaults()
             from deployments.service_flows import rerun_session, resolve_session
 
-            cfg = _load(config, [], None)
+            cfg = load_cli_config(config, [], None)
             rows = rerun_session(str(resolve_session(session, workspace)), str(workspace.resolve()), list(set_),
                                  cfg.model_dump(mode="json"))
             print_run_table(rows, f"rerun {session}")
@@ -121,7 +124,7 @@ def register(app: typer.Typer) -> None:
 
         params = {"session": session, "workspace": str(workspace.resolve()), "overrides": list(set_)}
         if config is not None:
-            params["config"] = _load(config, [], None).model_dump(mode="json")
+            params["config"] = load_cli_config(config, [], None).model_dump(mode="json")
         fr = run_deployment(RERUN_DEPLOYMENT, parameters=params, timeout=0, as_subflow=False)
         console.print(f"started {RERUN_DEPLOYMENT} run {fr.name}; waiting ...")
         fr = api.wait_for_flow_runs([fr.id], timeout=timeout)[0]
@@ -137,10 +140,20 @@ def register(app: typer.Typer) -> None:
                  session: list[str] = typer.Option([], "--session",
                                                    help="Only these sessions (default: all in the ledger)."),
                  max_concurrent: int = typer.Option(2, "--max-concurrent", "-j", help="Runs at once."),
+                 save: bool = typer.Option(False, "--save", help=SAVE_HELP),
                  timeout: float = typer.Option(24 * 3600.0, help="Seconds to wait.")):
         """Re-process every session of the workspace with a new config version,
         in parallel (at most --max-concurrent runs), on the served deployments."""
-        from deployments.cli_common import _load
+        from deployments.cli_common import load_cli_config
+        from egopressure.config import ConfigError, load_config
+
+        try:
+            load_config(config, list(set_))
+        except ConfigError as exc:
+            console.print(f"[red]config error:[/red] {exc}")
+            raise typer.Exit(2) from None
+        if save:
+            _save(console, workspace, config, set_)
 
         _api_or_exit(console, "backfill", BACKFILL_DEPLOYMENT)
         from prefect.deployments import run_deployment
@@ -151,7 +164,7 @@ def register(app: typer.Typer) -> None:
         if session:
             params["sessions"] = list(session)
         if config is not None:
-            params["config"] = _load(config, [], None).model_dump(mode="json")
+            params["config"] = load_cli_config(config, [], None).model_dump(mode="json")
         fr = run_deployment(BACKFILL_DEPLOYMENT, parameters=params, timeout=0, as_subflow=False)
         console.print(f"started {BACKFILL_DEPLOYMENT} run {fr.name}; waiting ...")
         fr = api.wait_for_flow_runs([fr.id], timeout=timeout)[0]
@@ -166,6 +179,19 @@ def register(app: typer.Typer) -> None:
         if fr.state.name != "Completed":
             console.print(f"[red]{fr.state.message}[/red]")
             raise typer.Exit(1)
+
+
+SAVE_HELP = ("Also keep the overrides in WORKSPACE/service-config.yaml: the service's later inbox sessions, "
+             "re-runs and backfills run with them.")
+
+
+def _save(console: Console, workspace: Path, config: Path | None, overrides: list[str]) -> None:
+    """`--save`: persist the overrides (on `--config`, else on the workspace's service config)."""
+    from egopressure.io.store import Workspace
+    from egopressure.status import save_service_overrides
+
+    path = save_service_overrides(Workspace(workspace), list(overrides), base=config)
+    console.print(f"saved {' '.join(overrides) or 'the config'} to {path}")
 
 
 def _print_task_table(console: Console, fr, api) -> None:

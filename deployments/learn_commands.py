@@ -6,14 +6,13 @@ Examples::
 
     egopressure train pressure_vision_net -w ws --preset cpu --set train.max_steps=200 --set data.crop_size=64
     egopressure evaluate ws/training/<key> -w ws
-    egopressure export-release -w ws            # -> ws/release/
-    egopressure import-release slice/ -w ws2    # a downloaded release slice -> a store
+    egopressure export-release -w ws            # -> ws/release/<session>/, a release root per session
+    egopressure import-release slice/ -w ws2    # a downloaded release slice -> ws2/store/slice/<sequence>/
 """
 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Optional
 
@@ -21,11 +20,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-
-def _env_defaults() -> None:
-    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "90")
-    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+from deployments.cli_common import set_env_defaults
 
 
 def _overrides(items: list[str]) -> dict:
@@ -66,7 +61,7 @@ def register(app: typer.Typer) -> None:
                                                                      "train.max_steps=200, split.train_cameras=[d] ..."),
               weights: Optional[Path] = typer.Option(None, help="A user's checkpoint to start from (never downloaded).")):
         """Train a pressure model (cached: data + config + code; a killed run resumes in the same MLflow run)."""
-        _env_defaults()
+        set_env_defaults()
         from flows.train import run_train
 
         ov = _overrides(set_)
@@ -85,7 +80,7 @@ def register(app: typer.Typer) -> None:
                  workspace: Path = typer.Option(Path("workspace"), "--workspace", "-w"),
                  set_: list[str] = typer.Option([], "--set", "-s", help="Override: split.eval_cameras=[1,6,7] ...")):
         """Evaluate a checkpoint on the test participants (contact IoU, volumetric IoU, MAE, temporal accuracy, UV)."""
-        _env_defaults()
+        set_env_defaults()
         from flows.evaluate import run_evaluate
 
         ov = _overrides(set_)
@@ -97,13 +92,17 @@ def register(app: typer.Typer) -> None:
 
     @app.command("export-release")
     def export_release(workspace: Path = typer.Option(Path("workspace"), "--workspace", "-w"),
-                       sequence: list[str] = typer.Option([], "--sequence"),
+                       sequence: list[str] = typer.Option([], "--sequence",
+                                                          help="Only these (<session>/<sequence>, or a unique bare name)."),
+                       session: list[str] = typer.Option([], "--session", help="Only these sessions."),
                        set_: list[str] = typer.Option([], "--set", "-s", help="Export config: release_dir=/data/release")):
-        """Export annotated sequences to the public release layout."""
-        _env_defaults()
+        """Export annotated sequences to the public release layout, one release
+        root per session: <release_dir>/<session>/."""
+        set_env_defaults()
         from flows.export import run_export_release
 
-        rows = run_export_release(str(workspace), list(sequence) or None, {"export": _overrides(set_)})
+        rows = run_export_release(str(workspace), list(sequence) or None, {"export": _overrides(set_)},
+                                  list(session) or None)
         for r in rows:
             console.print(f"{r['sequence']}: {'exported' if r['computed'] else 'up to date'} "
                           f"-> {r['summary'].get('release_root', '')}")
@@ -111,12 +110,15 @@ def register(app: typer.Typer) -> None:
     @app.command("import-release")
     def import_release(release_root: Path = typer.Argument(..., help="A release slice (configs/ and data/)."),
                        workspace: Path = typer.Option(Path("workspace"), "--workspace", "-w"),
-                       sequence: list[str] = typer.Option([], "--sequence")):
-        """Import release sequences as stores (ingest, sync, tracking, shape from the release's data)."""
-        _env_defaults()
+                       sequence: list[str] = typer.Option([], "--sequence"),
+                       session: Optional[str] = typer.Option(None, "--session",
+                                                             help="Session to import as (default: the root's folder name).")):
+        """Import release sequences as stores (ingest, sync, tracking, shape from
+        the release's data) under store/<session>/."""
+        set_env_defaults()
         from flows.export import import_release as flow
 
-        rows = flow(str(release_root.resolve()), str(workspace.resolve()), list(sequence) or None)
+        rows = flow(str(release_root.resolve()), str(workspace.resolve()), list(sequence) or None, None, session)
         for r in rows:
             done = [k for k, v in r["stages"].items() if v["computed"]]
             console.print(f"{r['sequence']}: {'imported ' + ', '.join(done) if done else 'up to date'}")
@@ -125,7 +127,7 @@ def register(app: typer.Typer) -> None:
     def dataset_report(workspace: Path = typer.Option(Path("workspace"), "--workspace", "-w"),
                        out: Optional[Path] = typer.Option(None, help="Output folder (default <workspace>/reports/statistics).")):
         """Dataset statistics: contact share, per-vertex contact and pressure, lengths, betas, pose t-SNE."""
-        _env_defaults()
+        set_env_defaults()
         from flows.evaluate import dataset_report as flow
 
         res = flow({"workspace": str(workspace)}, str(out) if out else None)

@@ -47,9 +47,11 @@ class ServiceSettings:
 def resolved_config_path(s: ServiceSettings) -> Path:
     """Write the resolved service config into the workspace (so every flow
     run subprocess, and a later `egopressure rerun`, reads the same one) and
-    return its path."""
-    cfg = load_config(s.config, s.overrides)
+    return its path. Without `--config`, the workspace's own service config
+    (with the overrides `rerun --save` / `backfill --save` kept there) is the
+    base, not the defaults."""
     path = Path(s.workspace).resolve() / "service-config.yaml"
+    cfg = load_config(s.config if s.config is not None or not path.is_file() else path, s.overrides)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(config_to_yaml(cfg), encoding="utf-8")
@@ -73,9 +75,10 @@ def build_deployments(s: ServiceSettings) -> tuple[list, list]:
     and the three that process sessions."""
     from prefect.deployments.runner import RunnerDeployment
 
-    cfg_json = load_config(os.environ.get(CONFIG_ENV) or s.config, s.overrides).model_dump(mode="json")
     inbox, ws = str(Path(s.inbox).resolve()), str(Path(s.workspace).resolve())
-    common = {"workspace": ws, "config": cfg_json}
+    # No config parameter: every run reads the service config file ($EGOPRESSURE_CONFIG, the workspace's
+    # service-config.yaml) when it starts, so what `--save` persists there reaches the next inbox session.
+    common = {"workspace": ws}
     spec = {
         "inbox-watcher": dict(interval=s.interval_s, paused=False,
                               parameters={"inbox": inbox, **common, "settle_seconds": s.settle_s},

@@ -11,6 +11,13 @@ a named preset (`configs/presets/<name>.yaml`), a YAML file, `--set
 key.path=value` overrides (values parsed as YAML). Unknown keys and wrong types
 are errors that name the dotted key. `runtime` holds how to run (workers,
 tracking URI, device): it is never part of a stage key.
+
+`assets` (the hand model, the rig's obstacle boxes, the model files) is set
+once, at the top level: every stage that reads it gets it as its section's
+`assets` field (`SHARED_SECTIONS`), so it is part of each of their stage
+keys; and β-calibration fits with the `pose` section. Those fields are
+derived: they are not written in the YAML, and setting them under a stage is
+an error that names the top-level key.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import Field, ValidationError, model_validator
 
+from egopressure.assets import AssetsConfig
 from egopressure.configbase import ConfigBase, canonical_json, content_hash
 from egopressure.fit.config import CalibrationConfig, PoseConfig, ShapeConfig
 from egopressure.init.config import InitConfig
@@ -64,6 +72,13 @@ class RuntimeConfig(ConfigBase):
     """Prefect retries per stage task (a lost worker is retried)."""
 
 
+SHARED_SECTIONS: dict[str, tuple[str, ...]] = {
+    "init": ("assets",), "pose": ("assets",), "calibration": ("pose",), "shape": ("assets",),
+    "qa": ("assets",), "export": ("assets",),
+}
+"""Stage section -> its fields that are pipeline sections (derived, never set under the stage)."""
+
+
 class PipelineConfig(ConfigBase):
     """Every stage's config."""
 
@@ -76,7 +91,20 @@ class PipelineConfig(ConfigBase):
     shape: ShapeConfig = Field(default_factory=ShapeConfig)
     qa: QaConfig = Field(default_factory=QaConfig)
     export: ExportConfig = Field(default_factory=ExportConfig)
+    assets: AssetsConfig = Field(default_factory=AssetsConfig)
+    """The hand model, the rig's obstacle boxes and the model files, shared by the stages that read them."""
     runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)
+
+    @model_validator(mode="after")
+    def _share_sections(self) -> "PipelineConfig":
+        """Hand each stage section the pipeline's sections it reads (`SHARED_SECTIONS`, in that order:
+        pose gets its assets before calibration gets pose)."""
+        for name, fields in SHARED_SECTIONS.items():
+            section = getattr(self, name)
+            shared = {f: getattr(self, f) for f in fields}
+            if any(getattr(section, f) != v for f, v in shared.items()):
+                object.__setattr__(self, name, section.model_copy(update=shared))  # frozen: set once, here
+        return self
 
     @model_validator(mode="after")
     def _calibration_frames_initialized(self) -> "PipelineConfig":
@@ -139,8 +167,17 @@ def _merge(base: dict, update: Mapping) -> dict:
     return out
 
 
+def _check_shared(path: list[str], source: str) -> None:
+    """A user may not set a derived field (`SHARED_SECTIONS`): it would be overwritten."""
+    if len(path) >= 2 and path[1] in SHARED_SECTIONS.get(path[0], ()):
+        rest = ".".join(path[2:])
+        raise ConfigError(f"{source}: config key {'.'.join(path)!r} is the pipeline's {path[1]!r} section, shared by "
+                          f"every stage that reads it: set {path[1] + ('.' + rest if rest else '')!r} instead")
+
+
 def _check_keys(data: Mapping, model: type[ConfigBase], prefix: str, source: str) -> None:
     for k, v in data.items():
+        _check_shared(f"{prefix}{k}".split("."), source)
         if k not in model.model_fields:
             full = f"{prefix}{k}"
             raise ConfigError(f"{source}: unknown config key {full!r} "
@@ -180,6 +217,7 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = (), p
         data = _merge(data, layer)
     for item in overrides:
         keys, value = parse_override(item)
+        _check_shared(keys, "--set")
         _set_path(data, PipelineConfig, keys, value, ".".join(keys))
     return validate_config(data)
 
@@ -200,8 +238,9 @@ def validate_config(data: Mapping) -> PipelineConfig:
 
 
 def config_to_yaml(cfg: PipelineConfig) -> str:
-    """The resolved config as YAML (saved next to every run)."""
-    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+    """The resolved config as YAML (saved next to every run), without the derived fields."""
+    return yaml.safe_dump(cfg.model_dump(mode="json", exclude={k: set(v) for k, v in SHARED_SECTIONS.items()}),
+                          sort_keys=False)
 
 
 def default_config_yaml() -> str:
@@ -210,5 +249,5 @@ def default_config_yaml() -> str:
     return header + config_to_yaml(PipelineConfig())
 
 
-__all__ = ["ConfigError", "PipelineConfig", "RuntimeConfig", "canonical_json", "config_to_yaml", "content_hash",
+__all__ = ["ConfigError", "PipelineConfig", "RuntimeConfig", "SHARED_SECTIONS", "canonical_json", "config_to_yaml", "content_hash",
            "default_config_yaml", "load_config", "parse_override", "validate_config"]

@@ -11,7 +11,8 @@ The stage key hashes the upstream stage keys, the stage's own config
 never listed by hand: the source of every `egopressure` module that the
 stage's module reaches through its imports (module-level and inside
 functions, transitively: `egopressure.codeversion`), plus an explicit
-version string (and, for init, the sha256 of its model files). So a config
+version string and the sha256 of the files it loads (`StageDef.files`: init's
+model files, the hand model's MANO files). So a config
 change re-runs that stage and everything downstream, and nothing upstream;
 an edit of any library file a stage can run re-runs it too (Prefect's
 TASK_SOURCE would not see that), and an edit of a file it cannot reach does
@@ -27,26 +28,42 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from egopressure.assets import file_digest
 from egopressure.codeversion import closure_hash, import_closure
 from egopressure.configbase import ConfigBase, canonical_json, content_hash
-from egopressure.io.store import SequenceStore, StageWriter, StoreError, read_stage_info
+from egopressure.io.store import SequenceStore, StageWriter, StoreError, read_stage_info, sequence_id
 
 
 @dataclass(frozen=True)
 class StageRef:
     """Where a stage's output lives and what it is: `path` is the stage file,
-    `key` its stage key (a content key: equal keys, equal outputs)."""
+    `key` its stage key (a content key: equal keys, equal outputs);
+    `sequence` the bare sequence name, `session` its session ("" for a store
+    outside a workspace)."""
 
     sequence: str
     stage: str
     key: str
     path: str
+    session: str = ""
+
+    @classmethod
+    def of(cls, store: SequenceStore, stage: str, key: str | None = None) -> "StageRef":
+        """The reference of `stage` in `store`: with `key`, or the published output's."""
+        return cls(store.sequence, stage, store.info(stage).key if key is None else key,
+                   str(store.stage_path(stage)), store.session)
+
+    @property
+    def id(self) -> str:
+        """`<session>/<sequence>` (see `egopressure.io.store.sequence_id`)."""
+        return sequence_id(self.session, self.sequence)
 
     @property
     def store(self) -> SequenceStore:
         """The sequence store that holds this output."""
-        p = Path(self.path)
-        return SequenceStore(p.parent.parent, p.parent.name)
+        seq_dir = Path(self.path).parent
+        root = seq_dir.parent.parent if self.session else seq_dir.parent
+        return SequenceStore(root, self.sequence, self.session)
 
 
 @dataclass(frozen=True)
@@ -92,24 +109,33 @@ def stage_key(stage: str, upstream_keys: Sequence[str], config: ConfigBase | Map
 class StageDef:
     """A stage's identity: its name, the module that runs it (`code`: the
     adapter's module, `__name__` where the stage is declared; its import
-    closure is the stage's code), and an explicit version string to bump on
-    behaviour changes that live outside the code (an external tool)."""
+    closure is the stage's code), an explicit version string to bump on
+    behaviour changes that live outside the code (an external tool), and
+    `files`: the files the stage loads for a config (model weights, a MANO
+    hand), by role, whose sha256 is part of its code version."""
 
     name: str
     code: str
     version: str = "1"
+    files: Callable[[Any], Mapping[str, Path]] | None = None
 
     @property
     def modules(self) -> tuple[str, ...]:
         """Every `egopressure` module the stage can run (`import_closure`)."""
         return import_closure(self.code)
 
-    @property
-    def code_version(self) -> str:
-        return content_hash(f"{self.version}|{closure_hash((self.code,))}")
+    def code_version(self, config: ConfigBase | None = None) -> str:
+        """The stage's code version when it runs `config` (None: the defaults):
+        its import closure's source, `version`, and the sha256 of its `files`."""
+        code = f"{self.version}|{closure_hash((self.code,))}"
+        if self.files is not None:
+            files = self.files(config)
+            code += "|" + "|".join(f"{role}={file_digest(p)}" for role, p in sorted(files.items()))
+        return content_hash(code)
 
     def key(self, upstream: Sequence[Upstream], config: ConfigBase | Mapping | None) -> str:
-        return stage_key(self.name, [u.key for u in upstream], config, self.code_version)
+        cfg = config if isinstance(config, ConfigBase) else None
+        return stage_key(self.name, [u.key for u in upstream], config, self.code_version(cfg))
 
     def run(
         self,
@@ -121,12 +147,14 @@ class StageDef:
         """Return the stage's current output, computing and publishing it if
         the store has none with this key. `compute(writer)` fills the
         temporary file and the writer's metrics; it runs at most once per key:
-        one writer per (sequence, stage) at a time (`writer_lock`), and a run
+        one writer per (session, sequence, stage) at a time (`writer_lock`), and a run
         that waited for another writer of the same key takes its output.
-        Before computing, every upstream stage file must still carry the key
-        this run was handed (`check_upstream`)."""
+        Before computing, and again before publishing, every upstream stage
+        file must still carry the key this run was handed (`check_upstream`):
+        a concurrent run with another config that replaced one meanwhile
+        makes this one fail, publishing nothing, rather than mix the two."""
         key = self.key(list(upstream.values()), config)
-        ref = StageRef(store.sequence, self.name, key, str(store.stage_path(self.name)))
+        ref = StageRef.of(store, self.name, key)
         if store.has(self.name, key):
             return _published(ref, store)
         with store.writer_lock(self.name):
@@ -134,9 +162,12 @@ class StageDef:
                 return _published(ref, store)
             check_upstream(self.name, upstream)
             cfg_json = config.model_dump(mode="json") if config is not None else {}
-            with store.publish(self.name, key, cfg_json, self.code_version,
-                               {name: u.key for name, u in upstream.items()}, clean=True) as out:
+            raw = {name: {"kind": u.kind, "path": u.path, "key": u.key, "sequence": u.sequence}
+                   for name, u in upstream.items() if isinstance(u, RawRef)}
+            with store.publish(self.name, key, cfg_json, self.code_version(config),
+                               {name: u.key for name, u in upstream.items()}, clean=True, inputs=raw) as out:
                 compute(out)
+                check_upstream(self.name, upstream)  # and still, before it publishes: none replaced meanwhile
                 metrics, summary = dict(out.metrics), dict(out.summary)
         return StageResult(ref, metrics, summary, computed=True)
 

@@ -20,9 +20,10 @@ from egopressure.config import PipelineConfig, config_to_yaml, validate_config
 from egopressure.fit.calibration import calibration_plan
 from egopressure.io.ingest import raw_ref
 from egopressure.io.raw import read_raw_session
+from egopressure.io.store import sequence_id
 from egopressure.qa.stage import groundtruth_for
 from egopressure.stages import STAGES
-from egopressure.status import save_run_config
+from egopressure.status import save_run_config, workspace_config
 from flows.failures import ORCHESTRATION_LOST, failed_on_its_own
 from flows.monitoring import publish_run_views, session_tags, tag_current_flow_run
 from flows.qa_publish import publish_qa
@@ -35,12 +36,14 @@ from tasks.mlflow_records import MlflowProgress, create_run, end_run
 @flow(name="process-session", log_prints=True)
 def process_session(session_dir: str, workspace: str, config: dict[str, Any] | None = None) -> list[dict]:
     """Process every sequence of the raw session at `session_dir` into the
-    workspace's store. `config` is a (partial) pipeline config mapping.
+    workspace's store. `config` is a (partial) pipeline config mapping; None:
+    the config the workspace runs (`egopressure.status.workspace_config`: its
+    service's, else its latest run's).
     Returns one row per stage task: sequence, stage, status (ran / cached /
     failed), stage key and metrics."""
     logger = get_run_logger()
-    cfg = validate_config(config or {})
     ws = workspace_dirs(workspace)
+    cfg = validate_config(config) if config is not None else workspace_config(ws)
     tag_current_flow_run(session_tags(session_dir))  # session, participant, sequence tags in the UI
     session = read_raw_session(session_dir)
     uri = tracking_uri(cfg.runtime, ws)
@@ -65,7 +68,8 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
         seq_runs[name] = create_run(uri, cfg.runtime.mlflow_experiment, name, parent_run_id=parent.run_id, tags={
             "session": session.session_id, "sequence": name, "participant": seq.meta.participant_id,
             "hand_side": seq.meta.hand_side, "gesture": seq.meta.gesture})
-        common = dict(store_root=str(ws.store_root), sequence=name, mlflow=seq_runs[name], torch_threads=threads)
+        common = dict(store_root=str(ws.store_root), sequence=sequence_id(session.session_id, name),
+                      mlflow=seq_runs[name], torch_threads=threads)
         raw = raw_ref(session, name)
         inputs = {"raw": raw, "groundtruth": groundtruth_for(raw=raw)}  # what no stage of the sequence produces
         calibration_chain = chains.get(plan[name], {}) if plan[name] not in (None, name) else {}

@@ -20,7 +20,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from egopressure.io.store import Workspace
+from egopressure.io.store import Workspace, sequence_id
 from tasks.mlflow_records import MlflowProgress, MlflowTarget
 
 
@@ -40,10 +40,11 @@ def table_metrics(table: Mapping) -> dict[str, float]:
 
 def peak_frame_mesh(ws: Workspace, sequence: str, out_dir: Path) -> Path | None:
     """The shape stage's mesh at the annotated frame with the most measured
-    pressure, as `<sequence>_t<frame>.ply` in `out_dir`; None if nothing is annotated."""
+    pressure, as `<session>--<sequence>_t<frame>.ply` in `out_dir` (`sequence`:
+    its id or a unique bare name); None if nothing is annotated."""
     import trimesh
 
-    from egopressure.fit.inputs import load_hand_model
+    from egopressure.hand.loader import load_hand_model
 
     store = ws.sequence(sequence)
     with h5py.File(store.stage_path("shape"), "r") as f:
@@ -54,7 +55,7 @@ def peak_frame_mesh(ws: Workspace, sequence: str, out_dir: Path) -> Path | None:
         t = int(np.flatnonzero(ann)[np.argmax(np.nan_to_num(rng[ann, 1]))])
         verts = f["vertices"][t]
         model = load_hand_model(str(f.attrs.get("hand_model", "synthetic")), str(f.attrs.get("hand_side", "right")))
-    path = out_dir / f"{sequence}_t{t:05d}.ply"
+    path = out_dir / f"{store.file_stem}_t{t:05d}.ply"
     trimesh.Trimesh(verts, np.asarray(model.faces), process=False).export(path)
     return path
 
@@ -63,14 +64,15 @@ def publish_qa(workspace: str | Path, session_id: str, sequences: list[str], qa_
                parent: MlflowTarget | None, seq_runs: Mapping[str, MlflowTarget]) -> Path | None:
     """Write the session's QA report and log it (see module docstring).
     `sequences`: the session's sequences with a QA stage; `qa_computed`: those
-    whose QA ran in this flow run. Returns the report page, None if no sequence has QA."""
+    whose QA ran in this flow run (bare names of the session). Returns the
+    report page, None if no sequence has QA."""
     from egopressure.qa.report import write_report
 
     ws = Workspace(workspace)
     if not sequences:
         return None
     out = ws.reports_dir / f"{session_id}-qa"
-    page = write_report(ws, out, sequences)
+    page = write_report(ws, out, [sequence_id(session_id, s) for s in sequences])
     if parent is not None:
         MlflowProgress(parent).artifact(str(out), "qa_report")
     for seq in qa_computed:
@@ -78,7 +80,8 @@ def publish_qa(workspace: str | Path, session_id: str, sequences: list[str], qa_
         if target is None:
             continue
         progress = MlflowProgress(target)
-        with h5py.File(ws.sequence(seq).stage_path("qa"), "r") as f:
+        store = ws.sequence(sequence_id(session_id, seq))
+        with h5py.File(store.stage_path("qa"), "r") as f:
             table = json.loads(f.attrs["table_json"])
         for k, v in table_metrics(table).items():
             progress.metric(k, v)
@@ -87,10 +90,10 @@ def publish_qa(workspace: str | Path, session_id: str, sequences: list[str], qa_
             p = Path(d) / "table.json"
             p.write_text(json.dumps(table, indent=1, sort_keys=True))
             progress.artifact(str(p), "qa")
-            mesh = peak_frame_mesh(ws, seq, Path(d))
+            mesh = peak_frame_mesh(ws, store.id, Path(d))
             if mesh is not None:
                 progress.artifact(str(mesh), "meshes")
-        for img in sorted(out.glob(f"{seq}_*.png")):
+        for img in sorted(out.glob(f"{store.file_stem}_*.png")):
             progress.artifact(str(img), "qa")
     return page
 

@@ -76,7 +76,10 @@ class RunRecord:
 
 
 def workspace_dirs(workspace: str | Path) -> Workspace:
+    """The workspace, its folders made; a store of the flat pre-session layout is refused
+    (`LegacyLayoutError`, saying how to migrate) before anything is written."""
     ws = Workspace(workspace)
+    ws.check_layout()
     for d in (ws.root, ws.store_root, ws.results_dir):
         d.mkdir(parents=True, exist_ok=True)
     return ws

@@ -348,66 +348,20 @@ def dataset_statistics_task(workspace: str, sequences: list[str] | None, out_dir
 # -- release ----------------------------------------------------------------------------------------------
 
 
-def _export_refs(store):
-    from egopressure.pipeline import StageRef
-
-    def ref(stage):
-        return StageRef(store.sequence, stage, store.info(stage).key, str(store.stage_path(stage)))
-
-    return {s: ref(s) for s in ("ingest", "sync", "tracking", "shape")}, (ref("init") if store.has("init") else None)
-
-
-@dataclass
-class ExportCachePolicy(CachePolicy):
-    """Cache on the export stage key; a key the store does not hold is not a hit."""
-
-    kind: str = "export"
-
-    def compute_key(self, task_ctx, inputs: dict[str, Any], flow_parameters: dict[str, Any], **kwargs: Any) -> str:
-        from egopressure.io.release import STAGE, ExportConfig
-        from egopressure.io.store import SequenceStore
-
-        store = SequenceStore(inputs["store_root"], inputs["sequence"])
-        refs, init = _export_refs(store)
-        ups = list(refs.values()) + ([init] if init is not None else [])
-        key = STAGE.key(ups, ExportConfig.model_validate(inputs["cfg"]))
-        if not store.has(STAGE.name, key):
-            return f"{self.kind}-{key}-{uuid.uuid4().hex}"
-        return f"{self.kind}-{key}"
-
-
-@task(name="export", task_run_name="export-{sequence}", cache_policy=ExportCachePolicy(), persist_result=True,
-      retries=1)
-def export_sequence_task(store_root: str, sequence: str, cfg: dict, mlflow: MlflowTarget | None = None):
-    """The export stage of one sequence (reads ingest, sync, tracking, shape and init when present)."""
-    from egopressure.io.release import ExportConfig, run_export
-    from egopressure.io.store import SequenceStore
-
-    logger = get_run_logger()
-    store = SequenceStore(store_root, sequence)
-    refs, init = _export_refs(store)
-    progress = MlflowProgress(mlflow, logger)
-    res = run_export(store, refs["ingest"], refs["sync"], refs["tracking"], init, refs["shape"],
-                     ExportConfig.model_validate(cfg), progress.child("export"))
-    if res.computed:
-        for k, v in res.metrics.items():
-            progress.metric(f"export/{k}", v)
-    progress.flush()
-    logger.info(f"export {sequence}: {'computed' if res.computed else 'up to date'} -> {res.summary.get('release_root')}")
-    return res
-
-
 @task(name="import-release", task_run_name="import-{sequence}", persist_result=False, retries=0)
-def import_release_task(release_root: str, sequence: str, workspace: str, cfg: dict | None = None) -> dict:
-    """Import one release sequence into the workspace's store (content-keyed: unchanged files publish nothing)."""
+def import_release_task(release_root: str, sequence: str, workspace: str, cfg: dict | None = None,
+                        session: str | None = None) -> dict:
+    """Import one release sequence into the workspace's store as `<session>/<sequence>`
+    (content-keyed: unchanged files publish nothing)."""
     from egopressure.io.release_import import ImportConfig, import_release_sequence
     from egopressure.io.store import Workspace
 
-    res = import_release_sequence(release_root, sequence, Workspace(workspace), ImportConfig.model_validate(cfg or {}))
+    res = import_release_sequence(release_root, sequence, Workspace(workspace), ImportConfig.model_validate(cfg or {}),
+                                  session=session)
     return {k: {"key": v.key, "computed": v.computed} for k, v in res.items()}
 
 
-__all__ = ["CheckpointedMlflowProgress", "EvalCachePolicy", "ExportCachePolicy", "TrainCachePolicy", "TrainManifest",
-           "dataset_statistics_task", "evaluate_model", "evaluation_key", "export_sequence_task", "find_run",
+__all__ = ["CheckpointedMlflowProgress", "EvalCachePolicy", "TrainCachePolicy", "TrainManifest",
+           "dataset_statistics_task", "evaluate_model", "evaluation_key", "find_run",
            "import_release_task", "learn_code_version", "restore_checkpoints_from_mlflow", "results_table",
            "train_model", "training_dir", "training_key"]

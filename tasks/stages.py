@@ -1,11 +1,13 @@
 """Prefect tasks: one thin wrapper per stage of `egopressure.stages`.
 
 Each task's cache key is the stage key (upstream keys + its config + its
-code version, see `egopressure.pipeline`), so changing `pose.lr` re-runs pose
-and what follows, and nothing upstream; the result it persists is the small
-`StageResult` manifest, never arrays. A key whose output is gone from the
-store is not trusted: the policy then returns a fresh key and the stage
-recomputes. No algorithm lives here.
+code version, see `egopressure.pipeline`) in its store slot, so changing
+`pose.lr` re-runs pose and what follows, and nothing upstream; the result it
+persists is the small `StageResult` manifest, never arrays. The slot is part
+of the cache key because stage keys are content keys: two sessions with equal
+inputs have equal keys, but each cached manifest references its own slot's
+file. A key whose output is gone from the store is not trusted: the policy
+then returns a fresh key and the stage recomputes. No algorithm lives here.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from prefect import get_run_logger, task
 from prefect.cache_policies import CachePolicy
 
 from egopressure.config import PipelineConfig
+from egopressure.configbase import content_hash
 from egopressure.io.store import SequenceStore
 from egopressure.pipeline import RawRef, StageRef, StageResult
 from egopressure.stages import STAGES
@@ -59,16 +62,22 @@ def expected_key(name: str, upstream: dict[str, Any], cfg: dict) -> str:
     return stage_entry(name).definition().key(refs, stage_config(name, cfg))
 
 
+def cache_key(stage: str, stage_key: str, sequence_id: str) -> str:
+    """Prefect's cache key of `stage` with `stage_key` in the slot of `sequence_id`
+    (`<session>/<sequence>`, hashed: result storage names files by the key)."""
+    return f"{stage}-{stage_key}-{content_hash(sequence_id)[:12]}"
+
+
 @dataclass
 class StageCachePolicy(CachePolicy):
-    """Cache on the stage key; a key the store does not hold is never a hit."""
+    """Cache on the stage key in its slot; a key the store does not hold is never a hit."""
 
     stage: str = ""
 
     def compute_key(self, task_ctx, inputs: dict[str, Any], flow_parameters: dict[str, Any], **kwargs: Any) -> str:
         stage_key = expected_key(self.stage, inputs["upstream"], inputs["cfg"])
-        key = f"{self.stage}-{stage_key}"
-        store = SequenceStore(inputs["store_root"], inputs["sequence"])
+        store = SequenceStore.at(inputs["store_root"], inputs["sequence"])
+        key = cache_key(self.stage, stage_key, store.id)
         if not store.has(self.stage, stage_key) and _record_exists(task_ctx, key):
             # A cached manifest whose output is gone from the store: recompute.
             return f"{key}-stale-{uuid.uuid4().hex}"
@@ -111,7 +120,7 @@ def make_stage_task(name: str, retries: int = 1, timeout_seconds: float | None =
                    device: str = "auto") -> StageResult:
         logger = get_run_logger()
         _set_torch_threads(torch_threads)
-        store = SequenceStore(store_root, sequence)
+        store = SequenceStore.at(store_root, sequence)  # sequence: its id <session>/<sequence>
         progress = MlflowProgress(mlflow, logger)
         refs = as_refs(name, upstream)
         extra = {"device": None if device == "auto" else device} if entry.device else {}

@@ -86,7 +86,7 @@ def processed_tiny(session_dir: Path, tmp_path_factory) -> ProcessedTiny:
                 kwargs = {"device": "cpu"} if entry.device else {}
                 run, section = entry.load(), cfg.section(entry.section)
                 with Tracer() as tracer:
-                    done[name] = run(ws.sequence(seq), **refs, cfg=section, **kwargs)
+                    done[name] = run(ws.sequence(f"{session.session_id}/{seq}"), **refs, cfg=section, **kwargs)
                 assert done[name].computed, f"{seq}/{name} was not computed"
                 out.executed[name] |= tracer.files
     finally:

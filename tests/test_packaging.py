@@ -27,7 +27,7 @@ quick = load_config(preset="quick")
 models = resolved_models(InitConfig())
 print(json.dumps({"package": str(pkg), "configs": str(CONFIG_DIR), "quick_init": quick.init.mask_refine,
                   "models": {k: str(p) for k, p in models.items()},
-                  "code": STAGES["init"].definition().code_version}))
+                  "code": STAGES["init"].definition().code_version()}))
 """
 
 
@@ -58,7 +58,7 @@ def test_the_wheel_installed_without_the_checkout_finds_its_configs_and_models(t
     # the same code version as the checkout's: the shipped sources and models are the checkout's
     from egopressure.stages import STAGES
 
-    assert got["code"] == STAGES["init"].definition().code_version
+    assert got["code"] == STAGES["init"].definition().code_version()
     cli = subprocess.run([sys.executable, "-m", "deployments.cli", "config", "--defaults"], cwd=tmp_path, env=env,
                          capture_output=True, text=True)
     assert cli.returncode == 0, cli.stderr[-2000:]

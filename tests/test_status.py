@@ -44,3 +44,34 @@ def test_the_workspace_config_is_its_services_else_its_last_runs(tmp_path):
     service = load_config(overrides=["pose.lr_pose=0.004"])
     (ws.root / "service-config.yaml").write_text(config_to_yaml(service))
     assert workspace_config_path(ws).name == "service-config.yaml" and workspace_config(ws) == service
+
+
+def test_a_changed_raw_input_makes_ingest_stale(tiny_session, tmp_path):
+    """(What follows a stale stage is stale too: the test above.)"""
+    import cv2
+    import numpy as np
+
+    from egopressure.config import load_config
+    from egopressure.io.ingest import raw_ref, run_ingest
+    from egopressure.io.raw import read_raw_session
+
+    cfg = load_config()
+    session = read_raw_session(tiny_session)
+    seq = sorted(session.sequences)[0]
+    ws = Workspace(tmp_path / "ws")
+    store = ws.sequence(f"{session.session_id}/{seq}")
+    run_ingest(store, raw_ref(session, seq), cfg.ingest, session)
+
+    def states():
+        return {r["stage"]: (r["state"], r["why"]) for r in workspace_status(ws, cfg) if r["stage"] == "ingest"}
+
+    assert states() == {"ingest": ("current", "")}
+    assert (ws.root / ".cache" / "raw-keys.json").is_file()  # the key is hashed once per change on disk
+    ir = tiny_session / seq / "cam-3" / "ir" / "000002.png"
+    img = cv2.imread(str(ir), cv2.IMREAD_UNCHANGED)
+    before = ir.read_bytes()
+    ir.touch()  # a newer mtime, the same bytes: the content key has not changed
+    assert states() == {"ingest": ("current", "")}
+    cv2.imwrite(str(ir), (img.astype(np.int32) + 1).clip(0, 65535).astype(np.uint16))
+    assert ir.read_bytes() != before
+    assert states() == {"ingest": ("stale", "raw input changed")}

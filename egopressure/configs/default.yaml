@@ -1,7 +1,7 @@
 # Default pipeline config. Generated from egopressure/config.py (`egopressure config --defaults > configs/default.yaml`); a test keeps them equal.
 ingest:
   workers: 2
-  compression: lzf
+  compression: none
   gap_factor: 1.5
 sync:
   marker_window_px: 3
@@ -50,15 +50,9 @@ tracking:
     max_gap_frames: 30
 init:
   backend: builtin
-  segmenter_encoder: null
-  segmenter_decoder: null
   segmenter_input_size: null
-  regressor: null
   regressor_outputs: {}
-  landmarks: null
-  detector: null
   detector_min_score: 0.3
-  hand_model: null
   crop_scale: 1.3
   segment_in_crop: true
   refine_box_from_mask: true
@@ -99,82 +93,6 @@ init:
   threads: 1
   calibration_frame_stride: 2
 calibration:
-  pose:
-    hand_model: synthetic
-    render:
-      weight_mask: 3.0
-      weight_appearance: 1.0
-      weight_depth: 1.0
-      crop_margin: 1.3
-      crop_schedule:
-      - - 32
-        - 12
-      - - 64
-        - 20
-      blur_sigma: 0.02
-      blur_eps: 0.001
-      texture_size: 32
-      depth_culling: true
-      obstacle_boxes:
-      - - - -0.125
-          - -0.08475
-          - 0.0
-        - - 0.125
-          - 0.08475
-          - 0.0065
-      - - - -0.175
-          - -0.115
-          - 0.0065
-        - - 0.175
-          - 0.102
-          - 0.0125
-      - - - -0.05
-          - -0.05
-          - 0.0125
-        - - 0.05
-          - 0.05
-          - 0.0375
-      - - - -0.022
-          - -0.022
-          - 0.0375
-        - - 0.022
-          - 0.022
-          - 0.28
-      min_mask_pixels: 40
-      views: masked
-      min_views: 2
-    batch_size: 8
-    first_batch_iterations_factor: 2.0
-    warm_start: true
-    revert_diverged: true
-    backward_pass: true
-    backward_pass_ratio: 1.5
-    align_translation: true
-    lr_orient: 0.005
-    lr_pose: 0.015
-    lr_transl: 0.0005
-    lr_texture: 0.05
-    lr_decay: 1.0
-    intersection:
-      sigma_mm: 0.5
-      cone_height_factor: 2.0
-      ignore_adjacent_parts: true
-      pad_box:
-      - - -0.125
-        - -0.08475
-        - 0.0
-      - - 0.125
-        - 0.08475
-        - 0.0065
-      pad_tolerance_mm: 4.0
-    weight_intersection: 0.002
-    weight_pad_collision: 0.01
-    weight_temporal: 0.0003
-    temporal_max_gap_frames: 1
-    weight_pose_prior: 0.0
-    intersection_every: 6
-    n_pca: 25
-    betas_fallback: error
   frame_stride: 2
   lr_betas: 0.1
   weight_betas: 0.2
@@ -182,7 +100,6 @@ calibration:
   max_abs_beta: 3.0
   betas_step_by_effect: true
 pose:
-  hand_model: synthetic
   render:
     weight_mask: 3.0
     weight_appearance: 1.0
@@ -197,31 +114,6 @@ pose:
     blur_eps: 0.001
     texture_size: 32
     depth_culling: true
-    obstacle_boxes:
-    - - - -0.125
-        - -0.08475
-        - 0.0
-      - - 0.125
-        - 0.08475
-        - 0.0065
-    - - - -0.175
-        - -0.115
-        - 0.0065
-      - - 0.175
-        - 0.102
-        - 0.0125
-    - - - -0.05
-        - -0.05
-        - 0.0125
-      - - 0.05
-        - 0.05
-        - 0.0375
-    - - - -0.022
-        - -0.022
-        - 0.0375
-      - - 0.022
-        - 0.022
-        - 0.28
     min_mask_pixels: 40
     views: masked
     min_views: 2
@@ -241,13 +133,6 @@ pose:
     sigma_mm: 0.5
     cone_height_factor: 2.0
     ignore_adjacent_parts: true
-    pad_box:
-    - - -0.125
-      - -0.08475
-      - 0.0
-    - - 0.125
-      - 0.08475
-      - 0.0065
     pad_tolerance_mm: 4.0
   weight_intersection: 0.002
   weight_pad_collision: 0.01
@@ -270,31 +155,6 @@ shape:
     blur_eps: 0.001
     texture_size: 32
     depth_culling: true
-    obstacle_boxes:
-    - - - -0.125
-        - -0.08475
-        - 0.0
-      - - 0.125
-        - 0.08475
-        - 0.0065
-    - - - -0.175
-        - -0.115
-        - 0.0065
-      - - 0.175
-        - 0.102
-        - 0.0125
-    - - - -0.05
-        - -0.05
-        - 0.0125
-      - - 0.05
-        - 0.05
-        - 0.0375
-    - - - -0.022
-        - -0.022
-        - 0.0375
-      - - 0.022
-        - 0.022
-        - 0.28
     min_mask_pixels: 40
     views: masked
     min_views: 2
@@ -307,13 +167,6 @@ shape:
     sigma_mm: 0.5
     cone_height_factor: 2.0
     ignore_adjacent_parts: true
-    pad_box:
-    - - -0.125
-      - -0.08475
-      - 0.0
-    - - 0.125
-      - 0.08475
-      - 0.0065
     pad_tolerance_mm: 0.5
   weight_intersection: 0.1
   weight_arap: 1.0
@@ -336,6 +189,23 @@ qa:
   crop_size: 64
   crop_margin: 1.3
   depth_culling: true
+  min_mask_pixels: 40
+  views: masked
+  contact_threshold_kpa: 1.0
+  pad_supersample: 2
+  max_mask_loss: 0.4
+  max_depth_loss: 0.5
+  min_pressure_contact_iou: 0.3
+  max_mpjpe_mm: 20.0
+  groundtruth_max_dt_us: 16000
+export:
+  release_dir: release
+  row_group_frames: 8
+  compression: zstd
+  mask_source: init
+  png_compression: 3
+assets:
+  hand_model: synthetic
   obstacle_boxes:
   - - - -0.125
       - -0.08475
@@ -361,23 +231,19 @@ qa:
     - - 0.022
       - 0.022
       - 0.28
-  min_mask_pixels: 40
-  views: masked
-  hand_model: null
-  contact_threshold_kpa: 1.0
-  pad_supersample: 2
-  max_mask_loss: 0.4
-  max_depth_loss: 0.5
-  min_pressure_contact_iou: 0.3
-  max_mpjpe_mm: 20.0
-  groundtruth_max_dt_us: 16000
-export:
-  release_dir: release
-  row_group_frames: 8
-  compression: zstd
-  mask_source: init
-  mano_dir: null
-  png_compression: 3
+  pad_box:
+  - - -0.125
+    - -0.08475
+    - 0.0
+  - - 0.125
+    - 0.08475
+    - 0.0065
+  models:
+    segmenter_encoder: null
+    segmenter_decoder: null
+    regressor: null
+    landmarks: null
+    detector: null
 runtime:
   dask_address: null
   n_workers: 2

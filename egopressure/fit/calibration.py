@@ -33,6 +33,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from egopressure.assets import hand_model_files
 from egopressure.fit.config import CalibrationConfig
 from egopressure.fit.inputs import InitEstimate
 from egopressure.fit.observations import ObservationSource
@@ -43,7 +44,7 @@ from egopressure.io.store import SequenceStore, StageWriter
 from egopressure.pipeline import StageDef, StageRef, StageResult
 from egopressure.progress import NULL_PROGRESS, Progress
 
-STAGE = StageDef("calibration", code=__name__, version="1")
+STAGE = StageDef("calibration", code=__name__, version="1", files=hand_model_files)
 
 
 class CalibrationMissingError(RuntimeError):
@@ -104,8 +105,8 @@ def _calibrate(out: StageWriter, ingest, sync, init, cfg: CalibrationConfig, pro
                                    f"(sequence.json is_calibration is false)")
         est = InitEstimate.load(init)
         pcfg = cfg.pose
-        fitter = Fitter(pcfg.hand_model, meta.hand_side, pcfg.render, device)
-        src = ObservationSource(frames, est, pcfg.render, fitter.device)
+        fitter = Fitter(pcfg.assets, meta.hand_side, pcfg.render, device)
+        src = ObservationSource(frames, est, pcfg.render, fitter.device, pcfg.assets.obstacle_boxes)
         ok, _ = annotatable_frames(src, est, pcfg.render.min_views)
         usable = np.flatnonzero(ok)
         if len(usable) == 0:
@@ -139,7 +140,7 @@ def _calibrate(out: StageWriter, ingest, sync, init, cfg: CalibrationConfig, pro
     f["losses"].attrs["loss_names"] = list(LOSS_NAMES)
     f.attrs["participant"] = meta.participant_id
     f.attrs["hand_side"] = meta.hand_side
-    f.attrs["hand_model"] = pcfg.hand_model
+    f.attrs["hand_model"] = pcfg.assets.hand_model
     f.attrs["fallback"] = False
     f.attrs["betas_start"] = start.astype(np.float32)
     seconds = time.perf_counter() - t0

@@ -14,20 +14,8 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
+from egopressure.assets import AssetsConfig
 from egopressure.configbase import ConfigBase
-
-# Scene obstacles of the rig (world metres, +z down through the pad): the
-# Sensel Morph body, the marker frame plate under it, the tripod head and the
-# pedestal column (paper, supplementary "Depth Culling").
-DEFAULT_OBSTACLE_BOXES: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = (
-    ((-0.125, -0.08475, 0.0), (0.125, 0.08475, 0.0065)),
-    ((-0.175, -0.115, 0.0065), (0.175, 0.102, 0.0125)),
-    ((-0.05, -0.05, 0.0125), (0.05, 0.05, 0.0375)),
-    ((-0.022, -0.022, 0.0375), (0.022, 0.022, 0.28)),
-)
-
-Box = tuple[tuple[float, float, float], tuple[float, float, float]]
-
 
 class RenderObjectiveConfig(ConfigBase):
     """The render objective L_R (paper, supplementary eq. render_loss) and the
@@ -62,9 +50,8 @@ class RenderObjectiveConfig(ConfigBase):
     texture_size: int = Field(32, ge=4)
     """Side (texels) of the appearance texture shared by all views and frames of a batch."""
     depth_culling: bool = True
-    """Cut the rendered mask, depth and appearance where the scene obstacles are in front (M_dc = 1[D_o > R_D])."""
-    obstacle_boxes: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = DEFAULT_OBSTACLE_BOXES
-    """Scene obstacles for depth culling: axis-aligned boxes [min corner, max corner], world metres."""
+    """Cut the rendered mask, depth and appearance where the scene obstacles (`assets.obstacle_boxes`) are in
+    front (M_dc = 1[D_o > R_D])."""
     min_mask_pixels: int = Field(40, ge=1)
     """A view is usable for a frame if its hand mask has at least this many pixels (full image)."""
     views: Literal["masked", "triangulated"] = "masked"
@@ -98,8 +85,6 @@ class IntersectionConfig(ConfigBase):
     """Height of each receiver triangle's cone into the mesh, in circumradii."""
     ignore_adjacent_parts: bool = True
     """Skip pairs of triangles on the same or on parent/child skinning parts (skin folds at joints)."""
-    pad_box: tuple[tuple[float, float, float], tuple[float, float, float]] = DEFAULT_OBSTACLE_BOXES[0]
-    """The pad's collision box [min corner, max corner], world metres: vertices inside are pushed out through its top."""
     pad_tolerance_mm: float = Field(4.0, ge=0)
     """Penetration of the collision box that costs nothing (soft tissue compresses; the pose
     stage's mesh has no displacement to flatten it), mm."""
@@ -110,8 +95,8 @@ class PoseConfig(ConfigBase):
     translation per frame, temporal batches of B frames over all static
     views; objective L_R + L_insec (+ pad collision box) + L_temp."""
 
-    hand_model: str = "synthetic"
-    """"synthetic" (the platform's MANO-format hand) or the path of an official MANO_{RIGHT,LEFT}.pkl folder."""
+    assets: AssetsConfig = Field(default_factory=AssetsConfig)
+    """The pipeline's `assets` section (hand model, obstacles, pad box): derived, set it at the top level."""
     render: RenderObjectiveConfig = Field(default_factory=lambda: RenderObjectiveConfig(weight_mask=3.0))
     """The render objective and crops. Measured on the demo session at blur_sigma 0.1 (pose stage
     alone, every masked view, QA L_M over those views / MPJPE / 3D tips, index press then palm
@@ -184,7 +169,8 @@ class CalibrationConfig(ConfigBase):
     with the pose-optimization objective."""
 
     pose: PoseConfig = Field(default_factory=PoseConfig)
-    """The pose objective, schedule and batches used during calibration."""
+    """The pipeline's `pose` section: the objective, schedule and batches calibration fits with (derived, with
+    its assets; set `pose.*`)."""
     frame_stride: int = Field(2, ge=1)
     """Optimize the usable timeline frames t % k == 0 of the calibration sequence (betas need a subset;
     a multiple of `InitConfig.calibration_frame_stride`, the frames init initializes there)."""
@@ -204,12 +190,19 @@ class CalibrationConfig(ConfigBase):
     relative to the largest): Adam's step ignores the gradient's size, so otherwise a beta the
     silhouettes barely see drifts (under the l2 pull and noise) as fast as one they see."""
 
+    @property
+    def assets(self) -> AssetsConfig:
+        """The assets of the pose section it fits with."""
+        return self.pose.assets
+
 
 class ShapeConfig(ConfigBase):
     """Shape refinement: pose and translation fixed; per-vertex displacement
     along the normals of the pose-stage mesh and the pressure UV map T_P;
     objective L_R + L_G + the virtual pressure render."""
 
+    assets: AssetsConfig = Field(default_factory=AssetsConfig)
+    """The pipeline's `assets` section (hand model, obstacles, pad box): derived, set it at the top level."""
     render: RenderObjectiveConfig = Field(default_factory=lambda: RenderObjectiveConfig(
         crop_schedule=((64, 10),), blur_sigma=0.02, weight_mask=20.0, weight_depth=6.0))
     """The render objective and crops. lambda_M 20, lambda_D 6 so that L_R holds its own against the
@@ -278,4 +271,4 @@ class ShapeConfig(ConfigBase):
     """visible_vertices: a vertex is visible in a view if within this of the hard render's depth, metres."""
 
 
-__all__ = ["Box", "CalibrationConfig", "DEFAULT_OBSTACLE_BOXES", "IntersectionConfig", "PoseConfig", "RenderObjectiveConfig", "ShapeConfig"]
+__all__ = ["CalibrationConfig", "IntersectionConfig", "PoseConfig", "RenderObjectiveConfig", "ShapeConfig"]

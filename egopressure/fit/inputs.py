@@ -1,18 +1,15 @@
 """Reading the fitting stages' inputs: the `init` stage (SAM-style masks,
-HaMeR-style pose, triangulated root), the hand model, and the outputs of
+HaMeR-style pose, triangulated root) and the outputs of
 the calibration and pose stages (layouts: docs/store-layout.md).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
-from pathlib import Path
 
 import h5py
 import numpy as np
 
-from egopressure.hand.model import HandModel
 from egopressure.hand.pca import articulation_to_pca
 from egopressure.pipeline import StageRef
 from egopressure.rig.camera import STATIC_TOKENS
@@ -26,25 +23,6 @@ def _read(f: h5py.File, name: str, path: str) -> np.ndarray:
     if name not in f:
         raise FitInputError(f"{path}: field {name!r} is missing")
     return f[name][()]
-
-
-@lru_cache(maxsize=4)
-def load_hand_model(spec: str, side: str) -> HandModel:
-    """The hand model: "synthetic" (the platform's MANO-format hand) or a
-    folder / file of the official MANO model (MANO_RIGHT.pkl, MANO_LEFT.pkl,
-    optionally MANO_UV_*.obj beside them)."""
-    if spec == "synthetic":
-        from egopressure.hand.synthetic import synthetic_hand
-
-        return synthetic_hand(side)
-    from egopressure.hand import mano_io
-
-    p = Path(spec)
-    if p.is_dir():
-        p = p / f"MANO_{side.upper()}.pkl"
-    if not p.is_file():
-        raise FitInputError(f"hand_model {spec!r}: no MANO file {p}")
-    return mano_io.load_mano(p)
 
 
 @dataclass
@@ -182,4 +160,4 @@ class PoseResult:
             return PoseResult(**g, hand_side=str(f.attrs["hand_side"]), hand_model=str(f.attrs["hand_model"]))
 
 
-__all__ = ["Calibration", "FitInputError", "InitEstimate", "PoseResult", "load_hand_model"]
+__all__ = ["Calibration", "FitInputError", "InitEstimate", "PoseResult"]

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from egopressure.assets import DEFAULT_OBSTACLE_BOXES, Box
 from egopressure.fit.config import RenderObjectiveConfig
 from egopressure.fit.inputs import InitEstimate
 from egopressure.io.frames import SequenceFrames
@@ -172,11 +173,14 @@ def obstacle_depth_raycast(boxes: np.ndarray, K: np.ndarray, R: np.ndarray, T: n
 class ObservationSource:
     """Builds `FrameViews` for batches of timeline frames from the
     synchronised frames and the init stage (see the module docstring).
-    Per-frame crops at native scale are cached for the lifetime of the object."""
+    Per-frame crops at native scale are cached for the lifetime of the object.
+    `obstacle_boxes`: the scene obstacles of depth culling (`assets.obstacle_boxes`), world metres."""
 
     def __init__(self, frames: SequenceFrames, init: InitEstimate, cfg: RenderObjectiveConfig,
-                 device: torch.device | str = "cpu", dtype=torch.float32, cache_frames: int = 64):
+                 device: torch.device | str = "cpu", obstacle_boxes: tuple[Box, ...] = DEFAULT_OBSTACLE_BOXES,
+                 dtype=torch.float32, cache_frames: int = 64):
         self.frames, self.init, self.cfg = frames, init, cfg
+        self.obstacle_boxes = tuple(obstacle_boxes)
         self.device, self.dtype = torch.device(device), dtype
         self.tokens = STATIC_TOKENS
         calib = frames.calibration
@@ -332,8 +336,8 @@ class ObservationSource:
         views = FrameViews(frames, tt(K), tt(R), tt(T), torch.as_tensor(valid, device=dev), tt(mask), tt(image),
                            tt(depth), torch.as_tensor(dvalid, device=dev), None)
         use_obstacles = self.cfg.depth_culling if obstacles is None else obstacles
-        if use_obstacles and self.cfg.obstacle_boxes:
-            views.obstacle = tt(obstacle_depth_raycast(np.array(self.cfg.obstacle_boxes), K, R, T, S))
+        if use_obstacles and self.obstacle_boxes:
+            views.obstacle = tt(obstacle_depth_raycast(np.array(self.obstacle_boxes), K, R, T, S))
         return views
 
 

@@ -56,7 +56,9 @@ import torch
 from torch import Tensor
 
 from egopressure.fit.config import PoseConfig
-from egopressure.fit.inputs import InitEstimate, load_hand_model
+from egopressure.assets import AssetsConfig
+from egopressure.fit.inputs import InitEstimate
+from egopressure.hand.loader import load_hand_model
 from egopressure.fit.intersection import PartFilter, detect_collisions, mesh_intersection_loss, pad_collision_loss
 from egopressure.fit.losses import temporal_continuity_loss
 from egopressure.fit.objective import RenderObjective
@@ -98,10 +100,11 @@ class Fitter:
     """What the fitting stages share for one hand: the hand layer, the render
     objective, the part filter of the intersection loss, the device."""
 
-    def __init__(self, hand_model: str, side: str, render_cfg, device=None, dtype=torch.float32):
+    def __init__(self, assets: AssetsConfig, side: str, render_cfg, device=None, dtype=torch.float32):
         self.device = resolve_device(device)
         self.dtype = dtype
-        self.model = load_hand_model(hand_model, side)
+        self.assets = assets
+        self.model = load_hand_model(assets.hand_model, side)
         self.layer = HandLayer(self.model)
         self.objective = RenderObjective(render_cfg, self.model, self.device, dtype)
         self.faces_np = np.asarray(self.model.faces)
@@ -223,7 +226,7 @@ def _frame_objective(fitter: Fitter, betas: Tensor, orient, pca, transl, views: 
             loss = loss + cfg.weight_intersection * mesh_intersection_loss(out.vertices, fitter.faces, col,
                                                                            icfg.sigma_mm, icfg.cone_height_factor)
         if cfg.weight_pad_collision > 0:
-            loss = loss + cfg.weight_pad_collision * pad_collision_loss(out.vertices, icfg.pad_box,
+            loss = loss + cfg.weight_pad_collision * pad_collision_loss(out.vertices, fitter.assets.pad_box,
                                                                         icfg.pad_tolerance_mm)
         return loss
 
@@ -327,7 +330,7 @@ def pose_optimization(fitter: Fitter, source: ObservationSource, frames: np.ndar
                                                  icfg.cone_height_factor)
             else:
                 l_insec = l_r.new_zeros(l_r.shape)
-            l_pad = (pad_collision_loss(out.vertices, icfg.pad_box, icfg.pad_tolerance_mm) if cfg.weight_pad_collision > 0
+            l_pad = (pad_collision_loss(out.vertices, fitter.assets.pad_box, icfg.pad_tolerance_mm) if cfg.weight_pad_collision > 0
                      else l_r.new_zeros(l_r.shape))
             l_temp = (temporal_continuity_loss(out.keypoints, context, frames, context_frames, cfg.temporal_max_gap_frames)
                       if cfg.weight_temporal > 0 else l_r.new_zeros(()))
@@ -373,7 +376,7 @@ def pose_optimization(fitter: Fitter, source: ObservationSource, frames: np.ndar
         collisions = detect_collisions(out.vertices, fitter.faces_np,
                                        fitter.part_filter if icfg.ignore_adjacent_parts else None)
         l_insec = mesh_intersection_loss(out.vertices, fitter.faces, collisions, icfg.sigma_mm, icfg.cone_height_factor)
-        l_pad = pad_collision_loss(out.vertices, icfg.pad_box, icfg.pad_tolerance_mm)
+        l_pad = pad_collision_loss(out.vertices, fitter.assets.pad_box, icfg.pad_tolerance_mm)
         l_temp = temporal_continuity_loss(out.keypoints, context, frames, context_frames, cfg.temporal_max_gap_frames)
         nv = views.valid.sum(-1).clamp_min(1)
         last = {

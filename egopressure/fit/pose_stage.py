@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 
+from egopressure.assets import hand_model_files
 from egopressure.fit.config import PoseConfig
 from egopressure.fit.inputs import InitEstimate
 from egopressure.fit.observations import ObservationSource
@@ -16,7 +17,7 @@ from egopressure.fit.pose_optimization import FLAG_BETAS_FALLBACK, LOSS_NAMES, F
 from egopressure.pipeline import StageDef
 from egopressure.progress import NULL_PROGRESS, Progress
 
-STAGE = StageDef("pose", code=__name__, version="1")
+STAGE = StageDef("pose", code=__name__, version="1", files=hand_model_files)
 
 
 def resolve_betas(meta, calibration, init: InitEstimate, cfg: PoseConfig) -> tuple[np.ndarray, str, int]:
@@ -66,14 +67,14 @@ def _pose_stage(out, store, ingest, sync, init, calibration, cfg: PoseConfig, pr
         meta = frames.meta
         est = InitEstimate.load(init)
         betas, source_name, extra = resolve_betas(meta, calibration, est, cfg)
-        fitter = Fitter(cfg.hand_model, meta.hand_side, cfg.render, device)
-        src = ObservationSource(frames, est, cfg.render, fitter.device)
+        fitter = Fitter(cfg.assets, meta.hand_side, cfg.render, device)
+        src = ObservationSource(frames, est, cfg.render, fitter.device, cfg.assets.obstacle_boxes)
         res = optimize_sequence(fitter, src, est, betas, cfg, progress=progress, prefix="pose")
         est.close()
     write_pose_result(out, res, fitter, betas, cfg.n_pca, extra)
     f = out.h5
     f.attrs["hand_side"] = meta.hand_side
-    f.attrs["hand_model"] = cfg.hand_model
+    f.attrs["hand_model"] = cfg.assets.hand_model
     f.attrs["participant"] = meta.participant_id
     f.attrs["betas_source"] = source_name
     seconds = time.perf_counter() - t0

@@ -44,6 +44,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from egopressure.assets import hand_model_files
 from egopressure.fit.config import ShapeConfig
 from egopressure.fit.inputs import InitEstimate, PoseResult
 from egopressure.fit.intersection import detect_collisions, mesh_intersection_loss, pad_collision_loss
@@ -61,7 +62,7 @@ LOSS_NAMES = ("loss_total", "L_R", "L_M", "L_A", "L_D", "L_insec", "L_pad", "L_a
 """Per-frame losses the shape stage records: render terms (dimensionless), L_insec / L_pad (mm^2),
 L_arap / L_lap (mm), L_n (dimensionless), L_offset (mm^2), L_P (MSE in pressure_scale_kpa^2), L_contact (mm)."""
 
-STAGE = StageDef("shape", code=__name__, version="1")
+STAGE = StageDef("shape", code=__name__, version="1", files=hand_model_files)
 
 
 @dataclass
@@ -107,7 +108,7 @@ class ShapeRefiner:
         return {
             "L_insec": (mesh_intersection_loss(verts, f.faces, collisions, icfg.sigma_mm, icfg.cone_height_factor)
                         if cfg.weight_intersection > 0 else zero),
-            "L_pad": pad_collision_loss(verts, icfg.pad_box, icfg.pad_tolerance_mm) if cfg.weight_intersection > 0 else zero,
+            "L_pad": pad_collision_loss(verts, f.assets.pad_box, icfg.pad_tolerance_mm) if cfg.weight_intersection > 0 else zero,
             "L_arap": arap_loss(verts, ref, self.topo.edges),
             "L_n": normal_consistency_loss(verts, self.topo.faces, self.topo.face_pairs),
             "L_lap": laplacian_loss(verts, self.topo, ref),
@@ -338,9 +339,12 @@ def _shape_stage(out, ingest, sync, init, pose_ref, cfg: ShapeConfig, progress: 
         meta = frames.meta
         kpa = np.asarray(frames.pressure_kpa(), np.float32)
         est = InitEstimate.load(init)
-        fitter = Fitter(pose.hand_model, pose.hand_side, cfg.render, device)
+        if pose.hand_model != cfg.assets.hand_model:
+            raise ValueError(f"shape of {pose_ref.path}: the pose was fitted with hand model {pose.hand_model!r}, "
+                             f"assets.hand_model is {cfg.assets.hand_model!r}: run pose with the same assets")
+        fitter = Fitter(cfg.assets, pose.hand_side, cfg.render, device)
         refiner = ShapeRefiner(fitter, cfg)
-        src = ObservationSource(frames, est, cfg.render, fitter.device)
+        src = ObservationSource(frames, est, cfg.render, fitter.device, cfg.assets.obstacle_boxes)
         res = refine_sequence(refiner, src, pose, kpa, progress=progress)
         est.close()
     ann = res.has_annotation

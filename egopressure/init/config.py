@@ -1,18 +1,19 @@
-"""The init stage's config (`InitConfig`) and the model files it resolves to:
-their sha256 is part of the stage key (`models_digest`), so pointing the
-config at other ONNX files, or replacing a file in place, re-runs init and
-everything after it. The algorithm is `egopressure.init.initializer`, the
+"""The init stage's config (`InitConfig`) and the model files it resolves to
+(`resolved_models`, from the shared `assets` section): their sha256 is part
+of the stage's code version (`StageDef.files`), so pointing the config at
+other ONNX files, or replacing a file in place, re-runs init and everything
+after it. The algorithm is `egopressure.init.initializer`, the
 stage `egopressure.init.stage`."""
 
 from __future__ import annotations
 
-from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
 from pydantic import Field
 
-from egopressure.configbase import ConfigBase, content_hash
+from egopressure.assets import AssetsConfig
+from egopressure.configbase import ConfigBase
 
 BUILTIN_DIR = Path(__file__).resolve().parents[1] / "models"
 """The versioned built-in models (`egopressure.init.training.build.BUILTIN_MODEL_DIR`)."""
@@ -26,23 +27,15 @@ class InitConfig(ConfigBase):
     backend: Literal["builtin", "sam+hamer", "mediapipe"] = "builtin"
     """builtin: the platform's models in models/; sam+hamer: the ONNX files below (required);
     mediapipe: MediaPipe hand landmarks (+ the segmenter below or the built-in one)."""
-    segmenter_encoder: str | None = None
-    """SAM-format image encoder ONNX (None: models/segmenter_encoder.onnx)."""
-    segmenter_decoder: str | None = None
-    """SAM-format prompt decoder ONNX (None: models/segmenter_decoder.onnx)."""
+    assets: AssetsConfig = Field(default_factory=AssetsConfig)
+    """The pipeline's `assets` section (model files under `assets.models`, the hand model the regressor's
+    parameters refer to): derived, set it at the top level."""
     segmenter_input_size: int | None = None
     """Encoder input side L when the ONNX shape is dynamic (SAM: 1024)."""
-    regressor: str | None = None
-    """HaMeR-format regressor ONNX (None: models/pose_regressor.onnx)."""
     regressor_outputs: dict[str, str] = Field(default_factory=dict)
     """Output names of a user's regressor export, e.g. {"pred_cam": "cam"} (HaMeR names by default)."""
-    landmarks: str | None = None
-    """MediaPipe hand_landmark_full ONNX (None: models/hand_landmark_full.onnx, from `make models`)."""
-    detector: str | None = None
-    """Hand detector ONNX (boxes, scores); None: boxes from the rig keying."""
     detector_min_score: float = 0.3
-    hand_model: str | None = None
-    """MANO_RIGHT.pkl (or MANO_LEFT.pkl) the regressor's parameters refer to; None: the synthetic hand."""
+    """Detections below this score are dropped (with `assets.models.detector`)."""
     crop_scale: float = Field(1.3, gt=1.0, le=3.0)
     """Crop side / the box's longer side."""
     segment_in_crop: bool = True
@@ -140,47 +133,26 @@ class InitConfig(ConfigBase):
 # -- model files and the stage key --------------------------------------------------
 
 
-def resolved_models(cfg: InitConfig) -> dict[str, Path]:
-    """The model files `cfg` runs, by role (what the stage key hashes)."""
-    d = BUILTIN_DIR
+def resolved_models(cfg: InitConfig | None) -> dict[str, Path]:
+    """The model files `cfg` runs, by role (their sha256 is in the stage's code
+    version), the hand model's files included."""
+    cfg = cfg or InitConfig()
+    m, d = cfg.assets.models, BUILTIN_DIR
     files: dict[str, Path] = {}
     if cfg.backend == "sam+hamer":
-        missing = [n for n in ("segmenter_encoder", "segmenter_decoder", "regressor") if getattr(cfg, n) is None]
+        missing = [n for n in ("segmenter_encoder", "segmenter_decoder", "regressor") if getattr(m, n) is None]
         if missing:
-            raise ValueError(f"init.backend 'sam+hamer' needs init.{', init.'.join(missing)} (ONNX paths)")
-    files["segmenter_encoder"] = Path(cfg.segmenter_encoder or d / "segmenter_encoder.onnx")
-    files["segmenter_decoder"] = Path(cfg.segmenter_decoder or d / "segmenter_decoder.onnx")
+            raise ValueError(f"init.backend 'sam+hamer' needs assets.models.{', assets.models.'.join(missing)} "
+                             f"(ONNX paths)")
+    files["segmenter_encoder"] = Path(m.segmenter_encoder or d / "segmenter_encoder.onnx")
+    files["segmenter_decoder"] = Path(m.segmenter_decoder or d / "segmenter_decoder.onnx")
     if cfg.backend == "mediapipe":
-        files["landmarks"] = Path(cfg.landmarks or d / MEDIAPIPE_ONNX)
+        files["landmarks"] = Path(m.landmarks or d / MEDIAPIPE_ONNX)
     else:
-        files["regressor"] = Path(cfg.regressor or d / "pose_regressor.onnx")
-    if cfg.detector is not None:
-        files["detector"] = Path(cfg.detector)
-    if cfg.hand_model is not None:
-        files["hand_model"] = Path(cfg.hand_model)
-    return files
+        files["regressor"] = Path(m.regressor or d / "pose_regressor.onnx")
+    if m.detector is not None:
+        files["detector"] = Path(m.detector)
+    return {**files, **cfg.assets.hand_model_files()}
 
 
-@lru_cache(maxsize=64)
-def _sha256_cached(path: str, size: int, mtime_ns: int) -> str:
-    from egopressure.init.sam import sha256_file
-
-    return sha256_file(path)
-
-
-def file_digest(path: Path) -> str:
-    """sha256 of a file ("missing:<path>" when it does not exist), cached on size and mtime."""
-    p = Path(path)
-    if not p.is_file():
-        return f"missing:{p}"
-    st = p.stat()
-    return _sha256_cached(str(p.resolve()), st.st_size, st.st_mtime_ns)
-
-
-def models_digest(cfg: InitConfig | None) -> str:
-    """One digest of every resolved model file's sha256 (by role)."""
-    files = resolved_models(cfg or InitConfig())
-    return content_hash("|".join(f"{k}={file_digest(p)}" for k, p in sorted(files.items())))
-
-
-__all__ = ["BUILTIN_DIR", "MEDIAPIPE_ONNX", "InitConfig", "file_digest", "models_digest", "resolved_models"]
+__all__ = ["BUILTIN_DIR", "MEDIAPIPE_ONNX", "InitConfig", "resolved_models"]

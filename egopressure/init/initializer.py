@@ -82,7 +82,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from egopressure.init.config import InitConfig, file_digest, resolved_models
+from egopressure.assets import file_digest
+from egopressure.init.config import InitConfig, resolved_models
 from egopressure.io.store import StageWriter
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import STATIC_TOKENS, project_points, undistort_pixels
@@ -115,9 +116,9 @@ class Initializer:
         self.cfg = cfg
         files = resolved_models(cfg)
         for role, p in files.items():
-            if not p.is_file():
+            if not p.is_file() and not role.startswith("hand_model"):  # the hand loader names a missing MANO file
                 hint = " (run `make models`)" if role == "landmarks" else ""
-                raise FileNotFoundError(f"init.{role}: model file {p} not found{hint}")
+                raise FileNotFoundError(f"assets.models.{role}: model file {p} not found{hint}")
         self.segmenter = SamSegmenter(files["segmenter_encoder"], files["segmenter_decoder"],
                                       cfg.segmenter_input_size, cfg.threads)
         self.regressor = None
@@ -139,15 +140,9 @@ class Initializer:
     def hand_model(self, side: str):
         """The MANO-format HandModel the parameters refer to."""
         if side not in self._models:
-            if self.cfg.hand_model is None:
-                from egopressure.hand.synthetic import synthetic_hand
+            from egopressure.hand.loader import load_hand_model
 
-                self._models[side] = synthetic_hand(side)
-            else:
-                from egopressure.hand.mano_io import load_mano
-
-                m = load_mano(self.cfg.hand_model)
-                self._models[side] = m if m.side == side else m.mirrored()
+            self._models[side] = load_hand_model(self.cfg.assets.hand_model, side)
         return self._models[side]
 
     # -- one view ---------------------------------------------------------------------

@@ -91,17 +91,6 @@ def encode_prompts(orig_hw: tuple[int, int], long_side: int, box: np.ndarray | N
     return coords[None].astype(np.float32), lab[None].astype(np.float32)
 
 
-def sha256_file(path: str | Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def ort_session(path: str | Path, threads: int = 1):
     """An onnxruntime CPU session of the model at `path` (error names the file)."""
     import onnxruntime as ort
@@ -185,5 +174,5 @@ class SamSegmenter:
 
 __all__ = [
     "MaskResult", "SAM_PIXEL_MEAN", "SAM_PIXEL_STD", "SamSegmenter", "apply_coords", "encode_prompts",
-    "ort_session", "preprocess_shape", "sam_preprocess", "sha256_file",
+    "ort_session", "preprocess_shape", "sam_preprocess",
 ]

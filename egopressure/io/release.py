@@ -2,7 +2,8 @@
 (FORMATS.md; field shapes in `egopressure.io.release_schema`).
 
 The export stage `run_export(store, ingest, sync, tracking, init, shape, cfg)`
-writes one sequence under `<workspace>/<cfg.release_dir>/`:
+writes one sequence under its session's release root
+`<workspace>/<cfg.release_dir>/<session>/` (`release_root_for`):
 
 ```
 configs/<participant>/<sequence>.json           camera_calibrations "0".."7" + participant block
@@ -56,7 +57,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pydantic import Field
+
+from egopressure.assets import AssetsConfig, hand_model_files
 from egopressure.configbase import ConfigBase
+from egopressure.hand.loader import load_hand_model
 from egopressure.io.frames import SequenceFrames
 from egopressure.io.release_schema import (
     ANNOTATION_FIELDS,
@@ -74,7 +79,7 @@ from egopressure.pipeline import StageDef, StageRef, StageResult
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN, STATIC_TOKENS, CameraCalibration, project_points
 
-STAGE = StageDef("export", code=__name__, version="1")
+STAGE = StageDef("export", code=__name__, version="1", files=hand_model_files)
 
 STAGING_DIRNAME = ".staging"
 
@@ -95,9 +100,9 @@ class ExportConfig(ConfigBase):
     """Parquet compression of the numeric shards (image shards hold JPEG/PNG bytes and are stored uncompressed)."""
     mask_source: Literal["init", "rendered"] = "init"
     """Static-view masks: the init stage's (when given) or the annotated mesh's silhouette."""
-    mano_dir: str | None = None
-    """Folder with MANO_RIGHT.pkl / MANO_LEFT.pkl for the mesh topology of rendered masks; None: the
-    synthetic hand (same 778 / 1538 topology as the simulator's)."""
+    assets: AssetsConfig = Field(default_factory=AssetsConfig)
+    """The pipeline's `assets` section (its hand model's mesh topology draws the rendered masks): derived,
+    set it at the top level."""
     png_compression: int = 3
     """PNG compression level (0-9) of depth and mask images (lossless either way)."""
 
@@ -132,18 +137,6 @@ class ReleasePaths:
         return ReleasePaths(Path(root), self.participant, self.sequence)
 
 
-def hand_model_for(side: str, mano_dir: str | os.PathLike | None = None):
-    """The hand model whose topology the annotation uses: MANO from `mano_dir`
-    (MANO_RIGHT.pkl / MANO_LEFT.pkl) or the synthetic hand."""
-    if mano_dir:
-        from egopressure.hand.mano_io import load_mano, mano_file_name
-
-        return load_mano(Path(mano_dir) / mano_file_name(side), side=side)
-    from egopressure.hand.synthetic import synthetic_hand
-
-    return synthetic_hand(side)
-
-
 def hand_silhouette(vertices_world: np.ndarray, faces: np.ndarray, R: np.ndarray, T: np.ndarray,
                     calib: CameraCalibration) -> np.ndarray:
     """The mesh's silhouette in a colour camera, (H, W) uint8 0 / 255.
@@ -165,9 +158,15 @@ def hand_silhouette(vertices_world: np.ndarray, faces: np.ndarray, R: np.ndarray
 
 
 def release_root_for(store: SequenceStore, cfg: ExportConfig) -> Path:
-    """`cfg.release_dir` resolved against the workspace (the store root's parent)."""
+    """The release root of the store's session: `<release_dir>/<session>/`,
+    `cfg.release_dir` resolved against the workspace (the store root's
+    parent). A release root per session, because two sessions may hold
+    sequences of the same release name `<participant>_<gesture>_<hand>` (a
+    gesture recorded again): each root is a complete release layout, and
+    `import-release` of it gets the session back by the root's name."""
     p = Path(cfg.release_dir)
-    return p if p.is_absolute() else store.root.parent / p
+    base = p if p.is_absolute() else store.root.parent / p
+    return base / store.session if store.session else base
 
 
 # -- stage ---------------------------------------------------------------------------------------
@@ -184,7 +183,7 @@ def run_export(store: SequenceStore, ingest: StageRef, sync: StageRef, tracking:
         upstream["init"] = init
     key = STAGE.key(list(upstream.values()), cfg)
     if store.has(STAGE.name, key) and not _manifest_intact(store):
-        progress.message(f"export {store.sequence}: release files changed or missing; exporting again")
+        progress.message(f"export {store.id}: release files changed or missing; exporting again")
         store.delete(STAGE.name)
     root = release_root_for(store, cfg)
 
@@ -367,7 +366,7 @@ def _write_sequence(frames: SequenceFrames, ann: ShapeAnnotation, paths: Release
     name = paths.sequence
     has = np.asarray(ann.has_annotation, bool)
     png = [cv2.IMWRITE_PNG_COMPRESSION, int(cfg.png_compression)]
-    faces = np.asarray(hand_model_for(ann.hand_side or frames.meta.hand_side, cfg.mano_dir).faces, np.int64)
+    faces = np.asarray(load_hand_model(cfg.assets.hand_model, ann.hand_side or frames.meta.hand_side).faces, np.int64)
     mask_sources: dict[str, str] = {}
 
     def rel(p: Path) -> str:
@@ -433,5 +432,5 @@ def _write_sequence(frames: SequenceFrames, ann: ShapeAnnotation, paths: Release
     return mask_sources
 
 
-__all__ = ["ExportConfig", "ReleaseFormatError", "ReleasePaths", "STAGE", "export_sequence", "hand_model_for",
+__all__ = ["ExportConfig", "ReleaseFormatError", "ReleasePaths", "STAGE", "export_sequence",
            "hand_silhouette", "read_export_manifest", "release_root_for", "run_export"]

@@ -58,7 +58,8 @@ from egopressure.io.release_schema import (
     split_sequence_name,
     write_shape_annotation,
 )
-from egopressure.io.store import SequenceStore, StageWriter, Workspace, write_array, write_bytes_list
+from egopressure.io.store import (SequenceStore, StageWriter, Workspace, check_name, sequence_id, write_array,
+                                  write_bytes_list)
 from egopressure.pipeline import RawRef, StageDef, StageResult
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import CAMERA_TOKENS, RigCalibration
@@ -368,16 +369,26 @@ def _read_pressure(path: Path, T: int, has: np.ndarray) -> dict[str, np.ndarray]
 # -- import into a store -----------------------------------------------------------------------------
 
 
+def release_session_name(root: str | os.PathLike) -> str:
+    """The session a release root imports as by default: its folder's name."""
+    return check_name("session", Path(root).resolve().name)
+
+
 def import_release_sequence(root: str | os.PathLike, sequence: str, target: Workspace | SequenceStore,
-                            cfg: ImportConfig | None = None, progress: Progress = NULL_PROGRESS
-                            ) -> dict[str, StageResult]:
+                            cfg: ImportConfig | None = None, progress: Progress = NULL_PROGRESS,
+                            session: str | None = None) -> dict[str, StageResult]:
     """Publish `ingest`, `sync`, `tracking` and `shape` of a release sequence
-    into a store (a `Workspace`'s store, or a given `SequenceStore`). Keys are
-    content keys of the release files, so importing unchanged files again
-    publishes nothing. Returns {stage: StageResult}."""
+    into a store (a `Workspace`'s store, as `<session>/<sequence>`, or a given
+    `SequenceStore`). `session` defaults to the release root's folder name (an
+    exported session's root is `release/<session>/`, so a round trip keeps its
+    name). Keys are content keys of the release files, so importing unchanged
+    files again publishes nothing. Returns {stage: StageResult}."""
     cfg = cfg or ImportConfig()
     rel = open_release_sequence(root, sequence, cfg)
-    store = target.sequence(sequence) if isinstance(target, Workspace) else target
+    if isinstance(target, Workspace):
+        store = target.sequence(sequence_id(session or release_session_name(root), sequence))
+    else:
+        store = target
     raw = RawRef("release-sequence", str(rel.paths.data_dir), rel.content_key(), sequence)
     timing = RigTiming()
     period = int(timing.trigger_period_us)

@@ -1,8 +1,8 @@
-"""The HDF5 store: one folder per sequence, one HDF5 file per stage, published
-atomically.
+"""The HDF5 store: one folder per (session, sequence), one HDF5 file per
+stage, published atomically.
 
 ```
-<workspace>/store/<sequence>/
+<workspace>/store/<session>/<sequence>/
     sequence.h5          the sequence's file: one group per stage (HDF5
                          external links to the stage files below), rebuilt on
                          every publish; open it with h5py to browse everything
@@ -18,6 +18,14 @@ left unreadable), and only a file rename is atomic. So a stage writes
 `<stage>.h5`; a killed run leaves at most a temporary file that no reader
 trusts and the next writer removes. The per-sequence `sequence.h5` keeps the
 "one file per sequence, a group per stage" view for people browsing with h5py.
+
+Sessions are namespaced because sequence names are `<participant>_<gesture>_<hand>`:
+a participant who records a gesture again in a later session gets the same
+name, and one slot per name would let the later session silently replace the
+earlier one's annotations. A sequence is addressed by its id
+`<session>/<sequence>`; `Workspace.sequence` also takes a bare sequence name
+where it is unique in the workspace. A store of the earlier flat layout
+(`store/<sequence>/`) is refused until `egopressure migrate` has moved it.
 """
 
 from __future__ import annotations
@@ -48,6 +56,28 @@ class StoreError(RuntimeError):
     """A stage output is missing, incomplete or cannot be written."""
 
 
+class LegacyLayoutError(StoreError):
+    """The workspace's store has the flat pre-session layout (`store/<sequence>/`)."""
+
+
+def check_name(what: str, name: str) -> str:
+    """A session or sequence name as a folder name: non-empty, no "/", no leading "."."""
+    if not name or "/" in name or "\\" in name or name.startswith(".") or name != name.strip():
+        raise ValueError(f"invalid {what} name {name!r} (a folder name: no '/', no leading '.')")
+    return name
+
+
+def sequence_id(session: str, sequence: str) -> str:
+    """The workspace-wide id of a sequence: `<session>/<sequence>` (bare `sequence` without a session)."""
+    return f"{session}/{sequence}" if session else sequence
+
+
+def split_sequence_id(seq_id: str) -> tuple[str, str]:
+    """`<session>/<sequence>` -> (session, sequence); a bare name -> ("", name)."""
+    session, _, sequence = seq_id.rpartition("/")
+    return session, sequence
+
+
 @dataclass(frozen=True)
 class StageInfo:
     """What a published stage file records about itself."""
@@ -63,6 +93,9 @@ class StageInfo:
     created_utc: str
     computed_by: str = ""
     """host:pid of the process that computed it (provenance)."""
+    inputs: dict[str, dict] = field(default_factory=dict)
+    """The inputs that are not stage outputs (a raw sequence): name -> {kind, path, key, sequence}, so that
+    `egopressure status` can tell when one has changed since."""
 
 
 @dataclass
@@ -76,14 +109,30 @@ class StageWriter:
 
 
 class SequenceStore:
-    """All stage outputs of one sequence, under `<root>/<sequence>/`."""
+    """All stage outputs of one sequence, under `<root>/<session>/<sequence>/`
+    (`<root>/<sequence>/` for a store outside a workspace, session "")."""
 
-    def __init__(self, root: str | os.PathLike, sequence: str):
-        if not sequence or "/" in sequence or sequence.startswith("."):
-            raise ValueError(f"invalid sequence name {sequence!r}")
+    def __init__(self, root: str | os.PathLike, sequence: str, session: str = ""):
         self.root = Path(root)
-        self.sequence = sequence
-        self.dir = self.root / sequence
+        self.sequence = check_name("sequence", sequence)
+        self.session = check_name("session", session) if session else ""
+        self.dir = self.root / self.session / sequence if session else self.root / sequence
+
+    @classmethod
+    def at(cls, root: str | os.PathLike, seq_id: str) -> "SequenceStore":
+        """The store of sequence id `<session>/<sequence>` (or a bare name) under `root`."""
+        session, sequence = split_sequence_id(seq_id)
+        return cls(root, sequence, session)
+
+    @property
+    def id(self) -> str:
+        """`<session>/<sequence>`: unique in a workspace (a bare name has no session)."""
+        return sequence_id(self.session, self.sequence)
+
+    @property
+    def file_stem(self) -> str:
+        """The id as one file-name component (`<session>--<sequence>`), for reports and plots."""
+        return self.id.replace("/", "--")
 
     def __repr__(self) -> str:
         return f"SequenceStore({str(self.dir)!r})"
@@ -114,7 +163,7 @@ class SequenceStore:
     def info(self, stage: str) -> StageInfo:
         info = self._read_info(self.stage_path(stage))
         if info is None:
-            raise StoreError(f"sequence {self.sequence!r}: stage {stage!r} has no complete output in {self.dir}")
+            raise StoreError(f"sequence {self.id!r}: stage {stage!r} has no complete output in {self.dir}")
         return info
 
     @contextlib.contextmanager
@@ -132,9 +181,9 @@ class SequenceStore:
     @property
     def lock_dir(self) -> Path:
         """Where the writer locks of this sequence live: beside the store, not
-        in it (`<root>/../.locks/<root name>/<sequence>/`), so that a store
-        holds stage files only, and a read-only or full store still locks."""
-        return self.root.parent / ".locks" / self.root.name / self.sequence
+        in it (`<root>/../.locks/<root name>/<session>/<sequence>/`), so that a
+        store holds stage files only, and a read-only or full store still locks."""
+        return self.root.parent / ".locks" / self.root.name / self.id
 
     @contextlib.contextmanager
     def writer_lock(self, stage: str) -> Iterator[None]:
@@ -151,7 +200,7 @@ class SequenceStore:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
             except OSError as exc:
-                raise StoreError(f"sequence {self.sequence!r}: stage {stage!r}: cannot create its writer lock "
+                raise StoreError(f"sequence {self.id!r}: stage {stage!r}: cannot create its writer lock "
                                  f"{path}: {exc}; nothing was published") from exc
             try:
                 fcntl.lockf(fd, fcntl.LOCK_EX)
@@ -168,6 +217,7 @@ class SequenceStore:
         code_version: str = "",
         upstream: dict[str, str] | None = None,
         clean: bool = False,
+        inputs: dict[str, dict] | None = None,
     ) -> Iterator[StageWriter]:
         """Write a stage's output atomically.
 
@@ -189,7 +239,7 @@ class SequenceStore:
         except OSError as exc:
             with contextlib.suppress(OSError):
                 tmp.unlink()  # a failed create can leave the empty file behind
-            raise StoreError(f"sequence {self.sequence!r}: cannot create stage file {tmp}: {exc}; "
+            raise StoreError(f"sequence {self.id!r}: cannot create stage file {tmp}: {exc}; "
                              f"nothing was published") from exc
         ok = False
         try:
@@ -201,6 +251,7 @@ class SequenceStore:
             a["config_json"] = json.dumps(config or {}, sort_keys=True)
             a["code_version"] = code_version
             a["upstream_json"] = json.dumps(upstream or {}, sort_keys=True)
+            a["inputs_json"] = json.dumps(inputs or {}, sort_keys=True)
             a["metrics_json"] = json.dumps({k: float(v) for k, v in w.metrics.items()}, sort_keys=True)
             a["summary_json"] = json.dumps(w.summary, sort_keys=True, default=_json_default)
             a["write_id"] = uuid.uuid4().hex
@@ -215,7 +266,7 @@ class SequenceStore:
             ok = True
         except OSError as exc:
             raise StoreError(
-                f"sequence {self.sequence!r}: writing stage {stage!r} to {tmp} failed: "
+                f"sequence {self.id!r}: writing stage {stage!r} to {tmp} failed: "
                 f"{os.strerror(exc.errno) if exc.errno else exc}; nothing was published"
             ) from exc
         finally:
@@ -236,10 +287,10 @@ class SequenceStore:
         try:
             self.dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise StoreError(f"sequence {self.sequence!r}: cannot create store folder {self.dir} for stage "
+            raise StoreError(f"sequence {self.id!r}: cannot create store folder {self.dir} for stage "
                              f"{stage!r}: {exc.strerror or exc}") from exc
         if not os.access(self.dir, os.W_OK):
-            raise StoreError(f"sequence {self.sequence!r}: store folder {self.dir} is not writable "
+            raise StoreError(f"sequence {self.id!r}: store folder {self.dir} is not writable "
                              f"(stage {stage!r}); nothing was published")
 
     def _remove_stale_tmp(self, stage: str) -> None:
@@ -253,6 +304,7 @@ class SequenceStore:
         try:
             with h5py.File(tmp, "w") as f:
                 f.attrs["sequence"] = self.sequence
+                f.attrs["session"] = self.session
                 for stage in self.stages():
                     f[stage] = h5py.ExternalLink(f"{stage}.h5", "/")
             os.replace(tmp, self.dir / INDEX_NAME)
@@ -283,6 +335,7 @@ def read_stage_info(path: str | os.PathLike) -> StageInfo | None:
                 write_id=str(a["write_id"]),
                 created_utc=str(a["created_utc"]),
                 computed_by=str(a.get("computed_by", "")),
+                inputs=json.loads(a.get("inputs_json", "{}")),
             )
     except (OSError, KeyError, ValueError):
         # Unreadable or foreign file: not a trusted stage output.
@@ -322,12 +375,98 @@ class Workspace:
         return f"sqlite:///{self.root / 'mlflow.db'}"
 
     def sequence(self, name: str) -> SequenceStore:
-        return SequenceStore(self.store_root, name)
+        """The store of sequence `<session>/<sequence>`, or of a bare sequence
+        name if exactly one session of the workspace has it (StoreError if
+        none or several do: the message lists them)."""
+        session, sequence = split_sequence_id(name)
+        if session:
+            self.check_layout()
+            return SequenceStore(self.store_root, sequence, session)
+        matches = [s for s in self.sequences() if split_sequence_id(s)[1] == sequence]
+        if len(matches) == 1:
+            return SequenceStore.at(self.store_root, matches[0])
+        if not matches:
+            raise StoreError(f"no sequence {sequence!r} in {self.store_root}; sequences: "
+                             f"{', '.join(self.sequences()) or 'none'}")
+        raise StoreError(f"sequence name {sequence!r} is in several sessions of {self.store_root}: "
+                         f"{', '.join(matches)}; name one as <session>/<sequence>")
 
-    def sequences(self) -> list[str]:
+    def sessions(self) -> list[str]:
+        """The sessions with a folder in the store, sorted."""
+        self.check_layout()
         if not self.store_root.is_dir():
             return []
         return sorted(p.name for p in self.store_root.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+    def sequences(self, session: str | None = None) -> list[str]:
+        """Sequence ids `<session>/<sequence>` (of one session, if given), sorted."""
+        out = []
+        for sess in self.sessions() if session is None else [session]:
+            d = self.store_root / sess
+            if d.is_dir():
+                out += [sequence_id(sess, p.name) for p in sorted(d.iterdir())
+                        if p.is_dir() and not p.name.startswith(".")]
+        return out
+
+    def legacy_sequences(self) -> list[Path]:
+        """Sequence folders of the flat pre-session layout (`store/<sequence>/*.h5`)."""
+        if not self.store_root.is_dir():
+            return []
+        return sorted(p for p in self.store_root.iterdir()
+                      if p.is_dir() and not p.name.startswith(".") and any(p.glob("*.h5")))
+
+    def check_layout(self) -> None:
+        """Raise `LegacyLayoutError` if the store has the flat pre-session layout."""
+        legacy = self.legacy_sequences()
+        if legacy:
+            raise LegacyLayoutError(
+                f"{self.store_root} has the flat layout of earlier versions (store/<sequence>/, e.g. "
+                f"{legacy[0].name}/), in which a later session overwrites an earlier one's sequence of the same "
+                f"name; move it to store/<session>/<sequence>/ with `egopressure migrate {self.root}`")
+
+
+def migrate_workspace(ws: Workspace) -> list[tuple[str, str]]:
+    """Move every sequence folder of the flat layout to `store/<session>/<sequence>/`,
+    the session read from the sequence's ingest stage (`session` of its sequence
+    meta). Returns (old folder name, new sequence id) pairs. Refuses (StoreError,
+    nothing moved) if a folder has no readable session or its target exists."""
+    moves = []
+    for d in ws.legacy_sequences():
+        session = _ingested_session(d)
+        target = ws.store_root / session / d.name
+        if target.exists():
+            raise StoreError(f"cannot migrate {d}: {target} exists already; nothing was moved")
+        moves.append((d, target))
+    done = []
+    for d, target in moves:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(d, target)
+        old_locks = ws.root / ".locks" / STORE_DIRNAME / d.name
+        if old_locks.is_dir():
+            import shutil
+
+            shutil.rmtree(old_locks, ignore_errors=True)  # lock files hold no data
+        done.append((d.name, sequence_id(target.parent.name, d.name)))
+    return done
+
+
+def _ingested_session(seq_dir: Path) -> str:
+    ingest = seq_dir / "ingest.h5"
+    if read_stage_info(ingest) is None:
+        raise StoreError(f"cannot migrate {seq_dir}: no complete ingest stage ({ingest}) to read its session from; "
+                         f"nothing was moved")
+    try:
+        with h5py.File(ingest, "r") as f:
+            session = str(f.attrs.get("session", "")).removeprefix("release:")  # imports: the release root's name
+    except OSError as exc:
+        raise StoreError(f"cannot migrate {seq_dir}: {ingest} is unreadable: {exc}; nothing was moved") from exc
+    if not session:
+        raise StoreError(f"cannot migrate {seq_dir}: {ingest} records no session (attribute 'session'); "
+                         f"nothing was moved")
+    try:
+        return check_name("session", session)
+    except ValueError as exc:
+        raise StoreError(f"cannot migrate {seq_dir}: {ingest}: {exc}; nothing was moved") from exc
 
 
 # -- dataset helpers ---------------------------------------------------------
@@ -352,8 +491,10 @@ def write_array(group: h5py.Group, name: str, data: np.ndarray, chunk_frames: in
 def write_bytes_list(group: h5py.Group, name: str, items: list[bytes]) -> h5py.Dataset:
     """Store a list of encoded blobs (one per frame) without decoding them."""
     ds = group.create_dataset(name, shape=(len(items),), dtype=BYTES_DTYPE)
-    for i, b in enumerate(items):
-        ds[i] = np.frombuffer(b, dtype=np.uint8)
+    if items:  # one write of all blobs (a write per item costs 3-6x more)
+        blobs = np.empty(len(items), dtype=object)
+        blobs[:] = [np.frombuffer(b, dtype=np.uint8) for b in items]
+        ds[...] = blobs
     return ds
 
 

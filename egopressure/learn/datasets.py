@@ -216,14 +216,13 @@ class AnnotatedSequence:
     @staticmethod
     def from_store(store: SequenceStore, need_predictions: bool = False) -> "AnnotatedSequence":
         def ref(stage: str) -> StageRef:
-            info = store.info(stage)
-            return StageRef(store.sequence, stage, info.key, str(store.stage_path(stage)))
+            return StageRef.of(store, stage)
 
         pred = None
         if store.has(POSE_PREDICTION_STAGE):
             pred = ref(POSE_PREDICTION_STAGE)
         elif need_predictions:
-            raise ValueError(f"sequence {store.sequence!r}: predicted poses need the {POSE_PREDICTION_STAGE!r} stage "
+            raise ValueError(f"sequence {store.id!r}: predicted poses need the {POSE_PREDICTION_STAGE!r} stage "
                              f"(egopressure.learn.pose_prediction.run_pose_prediction)")
         return AnnotatedSequence(ref("ingest"), ref("sync"), ref("tracking"), ref("shape"), pred)
 

@@ -52,13 +52,13 @@ from egopressure.render import (
 )
 
 
-def hand_uv_layout(side: str = "right", mano_dir: str | None = None) -> UVLayout:
+def hand_uv_layout(side: str = "right", hand_model: str = "synthetic") -> UVLayout:
     """The hand model's UV layout (the right hand's; the left model mirrors the
     right with the same vertices and UV coordinates, so one layout serves both
     - "left-hand UV maps in the right-hand format", as in the paper)."""
-    from egopressure.io.release import hand_model_for
+    from egopressure.hand.loader import load_hand_model
 
-    m = hand_model_for(side, mano_dir)
+    m = load_hand_model(hand_model, side)
     if not m.has_uv:
         raise ValueError(f"hand model {m.name!r} has no UV layout")
     return UVLayout(np.asarray(m.uv_coords), np.asarray(m.uv_faces), np.asarray(m.faces), m.num_vertices)

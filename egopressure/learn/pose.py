@@ -76,11 +76,11 @@ class RegressorSettings(ConfigBase):
 
 def _hand_layer(side: str):
     from egopressure.hand import HandLayer
-    from egopressure.io.release import hand_model_for
+    from egopressure.hand.loader import load_hand_model
 
     key = ("layer", side)
     if key not in _LAYERS:
-        _LAYERS[key] = HandLayer(hand_model_for(side))
+        _LAYERS[key] = HandLayer(load_hand_model("synthetic", side))
     return _LAYERS[key]
 
 
@@ -156,7 +156,7 @@ class OnnxPosePredictor:
 
     def __init__(self, path: str | os.PathLike, crop_scale: float = 1.3, threads: int = 1):
         from egopressure.init.hamer import HandRegressor
-        from egopressure.init.sam import sha256_file
+        from egopressure.assets import sha256_file
 
         self.regressor = HandRegressor(path, threads)
         self.crop_scale = float(crop_scale)
@@ -309,9 +309,9 @@ def camera_frame_mano(full_pose_world: np.ndarray, betas: np.ndarray, transl_wor
     """World-frame MANO (48,), (10,), (3,) -> the same hand in a camera frame:
     global orientation R R_g and transl' = R (J0 + t) + T - J0, with J0 the
     rest root joint of `betas` (LBS rotates about it)."""
-    from egopressure.io.release import hand_model_for
+    from egopressure.hand.loader import load_hand_model
 
-    J0 = hand_model_for(side).rest_joints(np.asarray(betas, np.float64))[0]
+    J0 = load_hand_model("synthetic", side).rest_joints(np.asarray(betas, np.float64))[0]
     Rg = Rotation.from_rotvec(np.asarray(full_pose_world[:3], np.float64)).as_matrix()
     go = Rotation.from_matrix(np.asarray(R) @ Rg).as_rotvec()
     t = np.asarray(R) @ (J0 + np.asarray(transl_world, np.float64)) + np.asarray(T) - J0
@@ -324,7 +324,8 @@ def annotated_pose_views(sequences, cameras=CAMERA_TOKENS, participants=None, fr
     full colour image, the annotated mesh's silhouette, its box, the projected
     joints, and the annotation's MANO parameters in the camera frame."""
     from egopressure.init.training.synthdata import TrainingView
-    from egopressure.io.release import hand_model_for, hand_silhouette
+    from egopressure.hand.loader import load_hand_model
+    from egopressure.io.release import hand_silhouette
 
     views = []
     for seq in sequences:
@@ -333,7 +334,7 @@ def annotated_pose_views(sequences, cameras=CAMERA_TOKENS, participants=None, fr
             if participants is not None and fr.meta.participant_id not in participants:
                 continue
             side = fr.meta.hand_side
-            faces = np.asarray(hand_model_for(side).faces)
+            faces = np.asarray(load_hand_model("synthetic", side).faces)
             for t in range(0, len(fr), frame_stride):
                 if not ann.has_annotation[t]:
                     continue

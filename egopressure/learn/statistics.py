@@ -87,7 +87,7 @@ def dataset_statistics(sequences, out_dir: str | os.PathLike, cfg: StatisticsCon
     import matplotlib.pyplot as plt
 
     from egopressure.io.frames import SequenceFrames
-    from egopressure.io.release import hand_model_for
+    from egopressure.hand.loader import load_hand_model
 
     cfg = cfg or StatisticsConfig()
     out = Path(out_dir)
@@ -146,7 +146,7 @@ def dataset_statistics(sequences, out_dir: str | os.PathLike, cfg: StatisticsCon
 
     # (b), (c) per-vertex contact ratio and maximum pressure on the rest hand, seen from the palm and the back:
     # the template's thin axis is the palm normal (MANO: the palm faces -y); the other two span the hand.
-    template = np.asarray(hand_model_for("right").v_template)
+    template = np.asarray(load_hand_model("synthetic", "right").v_template)
     ext = template.max(0) - template.min(0)
     normal = int(np.argmin(ext))
     a, b = [i for i in range(3) if i != normal]

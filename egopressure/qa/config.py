@@ -7,8 +7,9 @@ from typing import Literal
 
 from pydantic import Field
 
+from egopressure.assets import AssetsConfig
 from egopressure.configbase import ConfigBase
-from egopressure.fit.config import DEFAULT_OBSTACLE_BOXES, RenderObjectiveConfig
+from egopressure.fit.config import RenderObjectiveConfig
 
 
 class QaConfig(ConfigBase):
@@ -21,16 +22,14 @@ class QaConfig(ConfigBase):
     crop_margin: float = Field(1.3, ge=1.0)
     """Crop side as a multiple of the init box's longer side (as the fitting stages)."""
     depth_culling: bool = True
-    """Cut the rendered hand where the scene obstacles (pad, pedestal) are in front."""
-    obstacle_boxes: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = DEFAULT_OBSTACLE_BOXES
-    """Scene obstacles for depth culling, world metres."""
+    """Cut the rendered hand where the scene obstacles (`assets.obstacle_boxes`: pad, pedestal) are in front."""
     min_mask_pixels: int = Field(40, ge=1)
     """A view takes part if its hand mask has at least this many pixels (full image)."""
     views: Literal["masked", "triangulated"] = "masked"
     """The views each frame is scored on (`RenderObjectiveConfig.views`): every view with a kept mask
     (as the paper's table, frames x 7 views), or only init's triangulation inliers."""
-    hand_model: str | None = None
-    """Hand model of the init mesh; None: the pose stage's `hand_model` attribute."""
+    assets: AssetsConfig = Field(default_factory=AssetsConfig)
+    """The pipeline's `assets` section (hand model, obstacles): derived, set it at the top level."""
     contact_threshold_kpa: float = Field(1.0, ge=0)
     """Pressure above this is contact (PressureVision's 1.0 kPa): the with/without-contact split and contact IoU."""
     pad_supersample: int = Field(2, ge=1, le=8)
@@ -49,7 +48,7 @@ class QaConfig(ConfigBase):
     def render_config(self) -> RenderObjectiveConfig:
         """The crops and culling as the fitting stages' render config (no iterations)."""
         return RenderObjectiveConfig(crop_margin=self.crop_margin, crop_schedule=((self.crop_size, 0),),
-                                     depth_culling=self.depth_culling, obstacle_boxes=self.obstacle_boxes,
+                                     depth_culling=self.depth_culling,
                                      min_mask_pixels=self.min_mask_pixels, views=self.views, weight_appearance=0.0)
 
 

@@ -41,10 +41,6 @@ STAGE_TITLES = {"init": "Initial", "pose": "Pose.", "shape": "Pose. + Shape."}
 ROW_TITLES = {"overall": "Overall", "with_contact": "With Contact", "without_contact": "Without Contact"}
 
 
-def _ref(store: SequenceStore, stage: str) -> StageRef:
-    return StageRef(store.sequence, stage, store.info(stage).key, str(store.stage_path(stage)))
-
-
 def _fmt(v, digits: int = 4) -> str:
     return "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{digits}f}"
 
@@ -196,13 +192,13 @@ def _sequence_images(store: SequenceStore, out_dir: Path, shape: dict, qa_render
     if not ann.any():
         return {}
     out: dict = {}
-    with SequenceFrames(_ref(store, "ingest"), _ref(store, "sync")) as frames:
+    with SequenceFrames(StageRef.of(store, "ingest"), StageRef.of(store, "sync")) as frames:
         kpa = np.asarray(frames.pressure_kpa(), np.float32)
         peak = kpa.reshape(len(kpa), -1).max(1)
         cand = np.flatnonzero(ann)
         t = int(cand[np.argmax(peak[cand])]) if peak[cand].max() > 0 else int(cand[len(cand) // 2])
         out["frame"] = t
-        est = InitEstimate.load(_ref(store, "init"))
+        est = InitEstimate.load(StageRef.of(store, "init"))
         areas = est.mask_pixels[t].astype(float)
         present = np.array([frames.has(t, tok) for tok in STATIC_TOKENS])
         areas[~present] = -1
@@ -213,24 +209,24 @@ def _sequence_images(store: SequenceStore, out_dir: Path, shape: dict, qa_render
             R, T = frames.pose(t, tok)
             img = draw_mesh_overlay(frames.color(t, tok), shape["vertices"][t], shape["faces"], R, T, cal.color,
                                     est.mask(t, v))
-            name = f"{store.sequence}_overlay.png"
+            name = f"{store.file_stem}_overlay.png"
             cv2.imwrite(str(out_dir / name), _upscale(img))
             out["overlay"], out["view"] = name, tok
         sampled = sorted({int(cand[0]), t, int(cand[-1])})
         grid = view_grid(frames, est, shape["vertices"], shape["faces"], sampled)
-        name = f"{store.sequence}_views.png"
+        name = f"{store.file_stem}_views.png"
         cv2.imwrite(str(out_dir / name), grid)
         out["views"], out["sampled_frames"] = name, sampled
         est.close()
     uv = release_to_uv_pressure_kpa(shape["pressure_map"][t:t + 1], shape["pressure_map_range"][t:t + 1])[0]
     vmax = float(max(np.nanmax(kpa[t]), np.nanmax(np.nan_to_num(uv)), 1.0))
-    name = f"{store.sequence}_uv_pressure.png"
+    name = f"{store.file_stem}_uv_pressure.png"
     cv2.imwrite(str(out_dir / name), _upscale(colorize_kpa(uv, vmax, shape.get("uv_support")), 448))
     out["uv_pressure"], out["vmax_kpa"] = name, vmax
     if qa_rendered is not None:
         sep = np.full((kpa.shape[1], 3, 3), 255, np.uint8)
         pad = np.concatenate([colorize_kpa(kpa[t], vmax), sep, colorize_kpa(qa_rendered[t], vmax)], 1)
-        name = f"{store.sequence}_pad_pressure.png"
+        name = f"{store.file_stem}_pad_pressure.png"
         cv2.imwrite(str(out_dir / name), _upscale(pad[::-1], 560))  # rows flipped: +y up, as seen from above
         out["pad_pressure"] = name
     return out
@@ -250,7 +246,7 @@ def _sequence_section(store: SequenceStore, out_dir: Path) -> dict:
             shape[k] = f[k][()]
         hand_model = str(f.attrs.get("hand_model", "synthetic"))
         side = str(f.attrs.get("hand_side", "right"))
-    from egopressure.fit.inputs import load_hand_model
+    from egopressure.hand.loader import load_hand_model
 
     model = load_hand_model(hand_model, side)
     shape["faces"] = np.asarray(model.faces)
@@ -266,12 +262,12 @@ def _sequence_section(store: SequenceStore, out_dir: Path) -> dict:
         images = {"error": f"{type(exc).__name__}: {exc}"}
     try:
         if "frame" in images:
-            images["losses"] = loss_curves(store, out_dir / f"{store.sequence}_losses.png", names, fm).name
+            images["losses"] = loss_curves(store, out_dir / f"{store.file_stem}_losses.png", names, fm).name
     except Exception as exc:  # noqa: BLE001 - as above
         images["losses_error"] = f"{type(exc).__name__}: {exc}"
     metrics = {s: store.info(s).metrics for s in ("pose", "shape", "qa") if store.has(s)}
     flagged = np.flatnonzero((flags & ~np.uint8(8)) != 0)
-    return {"name": store.sequence, "table": table, "rows": losses_table_rows(table), "metrics": metrics,
+    return {"name": store.id, "table": table, "rows": losses_table_rows(table), "metrics": metrics,
             "flags": flags, "flagged": flagged, "metric_names": names, "frame_metrics": fm, "images": images}
 
 
@@ -283,15 +279,17 @@ def _kv(d: dict, keys: list[str] | None = None) -> list[tuple[str, str]]:
 def write_report(workspace: Workspace | str | os.PathLike, out_dir: str | os.PathLike,
                  sequences: list[str] | None = None) -> Path:
     """Write `report.md`, `report.html` and the images into `out_dir` for
-    every sequence with a QA stage (or those of `sequences`); returns the
+    every sequence with a QA stage (or those of `sequences`: ids
+    `<session>/<sequence>`, or bare names unique in the workspace); returns the
     HTML page's path."""
     ws = workspace if isinstance(workspace, Workspace) else Workspace(workspace)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sections = []
+    wanted = None if sequences is None else {ws.sequence(n).id for n in sequences}  # bare names where unique
     for name in ws.sequences():
         store = ws.sequence(name)
-        if (sequences is None or name in sequences) and store.has("qa") and store.has("shape"):
+        if (wanted is None or name in wanted) and store.has("qa") and store.has("shape"):
             sections.append(_sequence_section(store, out))
     md = [f"# EgoPressure QA report\n\nWorkspace: `{ws.root}` — {len(sections)} sequence(s) with a QA stage.\n",
           "L_M = 1 − IoU of the hard-rendered silhouette and the mask; L_D = depth volumetric IoU loss; "

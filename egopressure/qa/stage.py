@@ -30,20 +30,22 @@ import h5py
 import numpy as np
 import torch
 
-from egopressure.fit.inputs import InitEstimate, PoseResult, load_hand_model
+from egopressure.assets import hand_model_files
+from egopressure.fit.inputs import InitEstimate, PoseResult
 from egopressure.fit.objective import RenderObjective
 from egopressure.fit.observations import ObservationSource
 from egopressure.fit.pose_optimization import resolve_device
 from egopressure.fit.pressure_render import VirtualPressureRenderer, pressure_reprojection_metrics
 from egopressure.hand.lbs import HandLayer
+from egopressure.hand.loader import load_hand_model
 from egopressure.pipeline import RawRef, StageDef
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.qa.config import QaConfig
-from egopressure.qa.manual import TIP_KEYPOINTS
+from egopressure.qa.clicks import TIP_KEYPOINTS
 from egopressure.qa.metrics import (FLAG_BITS, GROUNDTRUTH_METRICS, STAGES, hard_render_losses, losses_by_stages,
                                     match_timeline, mpjpe_mm, qa_flags, v2v_mm, view_mean)
 
-STAGE = StageDef("qa", code=__name__, version="1")
+STAGE = StageDef("qa", code=__name__, version="1", files=hand_model_files)
 
 
 def groundtruth_for(raw: RawRef | None = None, session_dir: str | Path | None = None,
@@ -111,14 +113,14 @@ def _qa_stage(out, ingest, sync, init, pose_ref, shape_ref, groundtruth, cfg: Qa
     dev = resolve_device(device)
     pose = PoseResult.load(pose_ref)
     shape = _read_shape(shape_ref.path)
-    model = load_hand_model(cfg.hand_model or pose.hand_model, pose.hand_side)
+    model = load_hand_model(cfg.assets.hand_model, pose.hand_side)
     rcfg = cfg.render_config()
     objective = RenderObjective(rcfg, model, dev)
     with SequenceFrames(ingest, sync) as frames:
         kpa = np.asarray(frames.pressure_kpa(), np.float32)
         timeline_us = np.asarray(frames.os_timestamp_us)
         est = InitEstimate.load(init)
-        src = ObservationSource(frames, est, rcfg, dev)
+        src = ObservationSource(frames, est, rcfg, dev, cfg.assets.obstacle_boxes)
         init_v, init_k = _init_mesh(est, HandLayer(model))
         T = len(frames)
         annotated = shape["has_annotation"].astype(bool)

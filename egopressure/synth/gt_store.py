@@ -39,7 +39,7 @@ import h5py
 import numpy as np
 from egopressure.configbase import ConfigBase, canonical_json, content_hash
 from egopressure.io.release_schema import ShapeAnnotation, write_shape_annotation
-from egopressure.io.store import SequenceStore, StageWriter, Workspace
+from egopressure.io.store import SequenceStore, StageWriter, Workspace, sequence_id
 from egopressure.pipeline import StageDef, StageRef, StageResult
 from egopressure.synth.groundtruth import groundtruth_ref
 from egopressure.progress import NULL_PROGRESS, Progress
@@ -152,7 +152,7 @@ def publish_groundtruth_annotation(store: SequenceStore, session_dir: str | os.P
         out.metrics["annotated_frames"] = int(ann.has_annotation.sum())
         out.metrics["contact_frames"] = int((ann.pressure_map_range[:, 1] > 0).sum())
         out.summary["annotation_source"] = GT_ANNOTATION_SOURCE
-        progress.message(f"{store.sequence}: shape stage from simulator ground truth ({len(ann)} frames)")
+        progress.message(f"{store.id}: shape stage from simulator ground truth ({len(ann)} frames)")
 
     return GT_SHAPE_STAGE.run(store, {"ingest": ingest, "sync": sync, "groundtruth": gt}, cfg, compute)
 
@@ -162,7 +162,8 @@ def build_groundtruth_workspace(session_dir: str | os.PathLike, workspace: str |
                                 progress: Progress = NULL_PROGRESS) -> list[str]:
     """Run ingest, sync and head tracking (the real stages, default configs)
     and the ground-truth `shape` stage for the sequences of a simulated
-    session; returns the sequence names. Stages whose output is current are
+    session (`sequences`: bare names), under `store/<session>/`; returns the
+    sequence ids `<session>/<sequence>`. Stages whose output is current are
     not recomputed."""
     from egopressure.io.ingest import IngestConfig, raw_ref, run_ingest
     from egopressure.io.raw import read_raw_session
@@ -179,13 +180,13 @@ def build_groundtruth_workspace(session_dir: str | os.PathLike, workspace: str |
             continue
         if seq.meta.is_calibration and not include_calibration:
             continue
-        store = ws.sequence(name)
+        store = ws.sequence(sequence_id(session.session_id, name))
         i = run_ingest(store, raw_ref(session, name), IngestConfig(), session)
         s = run_sync(store, i.ref, SyncConfig())
         run_tracking(store, i.ref, s.ref, TrackingConfig())
         publish_groundtruth_annotation(store, session_dir, i.ref, s.ref, progress=progress)
-        names.append(name)
-        progress.message(f"ground-truth store: {name}")
+        names.append(store.id)
+        progress.message(f"ground-truth store: {store.id}")
     return names
 
 

@@ -40,3 +40,22 @@ def test_local_rerun_of_an_unknown_session_names_it(tmp_path, no_server):
 def test_status_without_a_server_shows_the_store_only(tmp_path, no_server):
     r = CliRunner().invoke(app, ["status", str(tmp_path)])
     assert r.exit_code == 1 and "no sequences" in r.output and "Prefect API" not in r.output
+
+
+def test_save_keeps_the_overrides_for_the_service_and_status(tmp_path, no_server):
+    """`--save` writes the overrides into the workspace's service config (on top of what it held), which the
+    service's runs read when they start and `status` compares with; a bad key saves nothing."""
+    from egopressure.config import load_config
+    from egopressure.io.store import Workspace
+    from egopressure.status import workspace_config, workspace_config_path
+
+    ws = tmp_path / "ws"
+    r = CliRunner().invoke(app, ["backfill", "-w", str(ws), "--set", "pose.lr_pose=0.004", "--save"])
+    assert "saved pose.lr_pose=0.004" in " ".join(r.output.split())
+    assert r.exit_code == 2  # the run itself needs a server; the overrides are kept anyway
+    r = CliRunner().invoke(app, ["rerun", "s", "-w", str(ws), "--set", "shape.weight_normal=0.2", "--save"])
+    assert workspace_config_path(Workspace(ws)).name == "service-config.yaml"
+    assert workspace_config(Workspace(ws)) == load_config(overrides=["pose.lr_pose=0.004", "shape.weight_normal=0.2"])
+    before = (ws / "service-config.yaml").read_text()
+    r = CliRunner().invoke(app, ["rerun", "s", "-w", str(ws), "--set", "pose.no_such_key=1", "--save"])
+    assert r.exit_code == 2 and (ws / "service-config.yaml").read_text() == before

@@ -134,12 +134,12 @@ class Lab:
         names = json.loads((self.base_session() / "session.json").read_text())["sequences"]
         return [n.replace("p_001_", f"p_{participant:03d}_", 1) for n in names]
 
-    def session(self, folder: str, participant: int, into: Path | None = None) -> Path:
+    def session(self, folder: str, participant: int, into: Path | None = None, session_id: str | None = None) -> Path:
         """Deliver a simulated session of participant `participant` (session id
-        `lab-<participant>`) into the inbox (or `into`): files first, COMPLETE
-        last, as the rig's writer does."""
+        `session_id`, default `lab-<participant>`) into the inbox (or `into`):
+        files first, COMPLETE last, as the rig's writer does."""
         return relabel_session(self.base_session(), (into or self.inbox) / folder, participant,
-                               f"lab-{participant}")
+                               session_id or f"lab-{participant}")
 
     def base_session(self) -> Path:
         if isinstance(self.base, BaseException):
@@ -375,7 +375,7 @@ def integration(lab):
     runs = {sid: lab.wait_session_runs(sid, timeout=300) for sid in INTEGRATION_SESSIONS}
     lab.facts["integration_s"] = time.time() - t0
     # the undisturbed outputs of lab-102, before later tests re-run it with other configs
-    seqs = set(lab.sequences(INTEGRATION_SESSIONS["lab-102"]))
+    seqs = {f"lab-102/{n}" for n in lab.sequences(INTEGRATION_SESSIONS["lab-102"])}  # ids <session>/<sequence>
     lab.facts["lab-102 outputs"] = {k: v for k, v in fingerprint_store(lab.workspace).items() if k[0] in seqs}
     return {sid: r[0] for sid, r in runs.items()}
 

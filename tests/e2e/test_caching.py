@@ -111,7 +111,7 @@ def check_mlflow_records(uri: str, experiment: str, ws, calib: str, gesture: str
         assert child.data.tags["participant"] == f"p_{PARTICIPANT:03d}"
         assert child.data.metrics["ingest/frames_d"] > 0     # stage summary metrics
         assert child.data.metrics["tracking/tracked_share"] > 0.9
-        assert child.data.params["ingest.compression"] == "lzf"
+        assert child.data.params["ingest.compression"] == "none"
     by_seq = {c.data.tags["sequence"]: c for c in children}
     assert set(by_seq) == {calib, gesture}
     assert by_seq[calib].data.metrics["calibration/frames_fitted"] > 0
@@ -119,8 +119,9 @@ def check_mlflow_records(uri: str, experiment: str, ws, calib: str, gesture: str
     g = by_seq[gesture]
     assert {"qa/L_M/overall/init", "qa/L_M/overall/shape", "qa/L_D/with_contact/pose"} <= set(g.data.metrics)
     arts = {a.path for d in ("qa", "meshes") for a in client.list_artifacts(g.info.run_id, d)}
-    assert "qa/table.json" in arts and f"qa/{gesture}_views.png" in arts
-    assert any(a.startswith(f"meshes/{gesture}_t") and a.endswith(".ply") for a in arts)
+    stem = f"{SESSION}--{gesture}"  # files of a sequence are named by its id: two sessions never collide
+    assert "qa/table.json" in arts and f"qa/{stem}_views.png" in arts
+    assert any(a.startswith(f"meshes/{stem}_t") and a.endswith(".ply") for a in arts)
     report = {a.path for a in client.list_artifacts(parent.info.run_id, "qa_report")}
     assert "qa_report/report.html" in report
     import trimesh

@@ -185,7 +185,7 @@ def test_corrupt_session_fails_clearly_and_touches_nothing_published(lab):
     runs = lab.wait_session_runs("lab-212", timeout=300)
     assert len(runs) == 1 and runs[0].state.name == "Completed"
     before = _published(lab.workspace)
-    assert any(seq.startswith("p_212_") for seq, _ in before)
+    assert any(seq.startswith("lab-212/p_212_") for seq, _ in before)
 
     staging = lab.root / "staging"
     broken = lab.session("s212-redelivered", 212, into=staging)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from egopressure.config import PipelineConfig
+from egopressure.config import SHARED_SECTIONS, PipelineConfig
 from egopressure.stages import STAGES, is_calibration_sequence, stages_for
 
 pytestmark = [pytest.mark.services, pytest.mark.slow]
@@ -38,8 +38,10 @@ def _first_float(stage: str) -> tuple[str, float] | None:
     (depth first through nested sections)."""
     from egopressure.configbase import ConfigBase
 
-    def walk(model, prefix):
+    def walk(model, prefix, skip=()):
         for name, f in model.model_fields.items():
+            if name in skip:  # a pipeline section the stage reads (assets, calibration's pose): set elsewhere
+                continue
             ann = f.annotation
             if ann is float:
                 return f"{prefix}{name}", float(f.default)
@@ -50,7 +52,7 @@ def _first_float(stage: str) -> tuple[str, float] | None:
         return None
 
     section = STAGES[stage].section
-    return walk(PipelineConfig.model_fields[section].annotation, f"{section}.")
+    return walk(PipelineConfig.model_fields[section].annotation, f"{section}.", SHARED_SECTIONS.get(section, ()))
 
 
 def harmless_override(stage: str, factor: float = 1.01) -> str:
@@ -71,13 +73,17 @@ def seq_stages(workspace, sequence: str) -> list[str]:
 
 
 def downstream(stage: str) -> set[str]:
-    """`stage` and every stage that depends on it, directly or not."""
+    """`stage` and every stage that depends on it, directly or not: on its
+    output, or on its config section (calibration fits with the pose section)."""
     out = {stage}
     grew = True
     while grew:
         grew = False
         for name, entry in STAGES.items():
-            if name not in out and any(u in out for u in entry.upstream):
+            if name in out:
+                continue
+            reads_the_changed_section = STAGES[stage].section in SHARED_SECTIONS.get(entry.section, ())
+            if reads_the_changed_section or any(u in out for u in entry.upstream):
                 out.add(name)
                 grew = True
     return out
@@ -142,10 +148,10 @@ def test_inbox_sessions_processed_once_with_tags_tasks_and_mlflow(lab, integrati
 
         # one task run per stage and sequence, each Completed, tagged with its sequence
         tasks = {t.name: t for t in api.task_states(fr.id)}
-        assert set(tasks) == {f"{st}-{s}" for s in seqs for st in seq_stages(lab.workspace, s)}
+        assert set(tasks) == {f"{st}-{sid}/{s}" for s in seqs for st in seq_stages(lab.workspace, s)}
         for s in seqs:
             for st in seq_stages(lab.workspace, s):
-                t = tasks[f"{st}-{s}"]
+                t = tasks[f"{st}-{sid}/{s}"]
                 assert t.state == "Completed" and f"sequence:{s}" in t.tags, t
 
         # artifacts: the stage table and the quality table of the last (or QA) stage
@@ -218,7 +224,7 @@ def test_rerun_with_override_executes_only_changed_stages(lab, integration):
     changed = downstream(target)
     for s in seqs:
         for st in per_seq[s]:
-            assert states[f"{st}-{s}"] == ("Completed" if st in changed else "Cached"), (st, s, states)
+            assert states[f"{st}-{sid}/{s}"] == ("Completed" if st in changed else "Cached"), (st, s, states)
             assert (ws.sequence(s).info(st).write_id == before[(s, st)]) == (st not in changed)
     assert "completed" in p.stdout
     arts = {a.key: a.data for a in api.artifacts(reruns[0].id)}

@@ -66,7 +66,7 @@ class SimSequence:
 
 
 def _ref(store: SequenceStore, stage: str) -> StageRef:
-    return StageRef(store.sequence, stage, store.info(stage).key, str(store.stage_path(stage)))
+    return StageRef.of(store, stage)
 
 
 def _rotate(aa: np.ndarray, noise: np.ndarray) -> np.ndarray:
@@ -192,7 +192,7 @@ def prepare_session(session_dir: str | Path, store_root: str | Path, noise: Init
     session = read_raw_session(session_dir)
     out = {}
     for name in sequences or list(session.sequences):
-        store = SequenceStore(store_root, name)
+        store = SequenceStore(store_root, name, session.session_id)  # a workspace's slot: store/<session>/<name>/
         run_ingest(store, raw_ref(session, name), IngestConfig(workers=1), session=session)
         gt = load_groundtruth(session_dir, name)
         sync = write_gt_sync(store, gt)

@@ -127,7 +127,7 @@ def test_align_translation_recovers_a_shift(ws):
     seq = ws.gesture_seq
     gt = load_groundtruth(ws.session_dir, seq.name)
     cfg = PoseConfig()
-    fitter = Fitter(cfg.hand_model, "right", cfg.render, "cpu")
+    fitter = Fitter(cfg.assets, "right", cfg.render, "cpu")
     est = InitEstimate.load(seq.init)
     with SequenceFrames(seq.ingest, seq.sync) as frames:
         src = ObservationSource(frames, est, cfg.render, fitter.device)
@@ -162,7 +162,7 @@ def test_a_frame_the_iterations_leave_worse_keeps_its_start(ws):
     gt = load_groundtruth(ws.session_dir, seq.name)
     cfg = PoseConfig(lr_orient=1.0, lr_pose=3.0, lr_transl=0.05, align_translation=False,
                      render=RenderObjectiveConfig(crop_schedule=((32, 6),)))
-    fitter = Fitter(cfg.hand_model, "right", cfg.render, "cpu")
+    fitter = Fitter(cfg.assets, "right", cfg.render, "cpu")
     est = InitEstimate.load(seq.init)
     with SequenceFrames(seq.ingest, seq.sync) as frames:
         src = ObservationSource(frames, est, cfg.render, fitter.device)
@@ -204,7 +204,7 @@ def test_backward_pass_recovers_a_first_batch_lost_from_init(ws):
     J_gt, _, _ = groundtruth_hand(ws.session_dir, seq.name)
     cfg = PoseConfig(batch_size=3, first_batch_iterations_factor=1.0,
                      render=RenderObjectiveConfig(crop_schedule=((32, 8),)))
-    fitter = Fitter(cfg.hand_model, "right", cfg.render, "cpu")
+    fitter = Fitter(cfg.assets, "right", cfg.render, "cpu")
     est = InitEstimate.load(seq.init)
     with SequenceFrames(seq.ingest, seq.sync) as frames:
         src = ObservationSource(frames, est, cfg.render, fitter.device)

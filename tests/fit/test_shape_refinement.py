@@ -197,7 +197,7 @@ def test_refine_batch_decreases_the_objective(annotated):
     with SequenceFrames(seq.ingest, seq.sync) as frames:
         kpa = frames.pressure_kpa()
         est = InitEstimate.load(seq.init)
-        fitter = Fitter(pose.hand_model, pose.hand_side, SHAPE_CFG.render)
+        fitter = Fitter(SHAPE_CFG.assets, pose.hand_side, SHAPE_CFG.render)
         src = ObservationSource(frames, est, SHAPE_CFG.render, fitter.device)
         ann = np.flatnonzero(pose.has_annotation)
         height = -pose.vertices[ann][..., 2].max(-1)
@@ -218,7 +218,8 @@ def test_default_shape_settings_lower_the_qa_mask_and_depth_losses(annotated):
     same frames (4 presses, 4 free frames). Here: L_M 0.078 -> 0.065, L_D 0.167 -> 0.150; the former
     defaults (blur 0.5, lambda_M / lambda_D 1, 14 steps of 1e-4) moved them by 0.2 % and 0.02 %."""
     from egopressure.fit.config import ShapeConfig
-    from egopressure.fit.inputs import InitEstimate, PoseResult, load_hand_model
+    from egopressure.fit.inputs import InitEstimate, PoseResult
+    from egopressure.hand.loader import load_hand_model
     from egopressure.fit.objective import RenderObjective
     from egopressure.fit.observations import ObservationSource
     from egopressure.fit.pose_optimization import Fitter
@@ -235,7 +236,7 @@ def test_default_shape_settings_lower_the_qa_mask_and_depth_losses(annotated):
         ann = np.flatnonzero(pose.has_annotation)
         contact = kpa[ann].reshape(len(ann), -1).max(1) > 1
         fr = np.unique(np.concatenate([ann[contact][:4], ann[~contact][:4]]))
-        fitter = Fitter(pose.hand_model, pose.hand_side, cfg.render)
+        fitter = Fitter(cfg.assets, pose.hand_side, cfg.render)
         res = refine_sequence(ShapeRefiner(fitter, cfg), ObservationSource(frames, est, cfg.render, fitter.device),
                               pose, kpa, frames=fr)
         obj = RenderObjective(qa.render_config(), load_hand_model(pose.hand_model, pose.hand_side))

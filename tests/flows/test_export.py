@@ -16,16 +16,19 @@ def test_export_then_import_flows(prefect_server, sim_session_dir, tmp_path):
     build_groundtruth_workspace(sim_session_dir, shared, sequences=[SEQ])
     ws = tmp_path / "ws"
     shutil.copytree(shared / "store", ws / "store")
+    seq = Workspace(ws).sequence(SEQ)
     rows = export_release(str(ws))
-    assert [(r["sequence"], r["computed"]) for r in rows] == [(SEQ, True)]
-    assert rows[0]["summary"]["release_root"] == str(ws / "release")
+    assert [(r["sequence"], r["computed"]) for r in rows] == [(seq.id, True)]
+    assert rows[0]["summary"]["release_root"] == str(ws / "release" / seq.session)  # a release root per session
     again = export_release(str(ws))
     assert again[0]["computed"] is False and again[0]["key"] == rows[0]["key"]  # cached on the export stage key
     first = Workspace(ws).sequence(SEQ).info("export").write_id
     assert Workspace(ws).sequence(SEQ).info("export").write_id == first
 
-    out = import_release(str(ws / "release"), str(tmp_path / "imported"))
-    assert out[0]["sequence"] == SEQ and all(v["computed"] for v in out[0]["stages"].values())
+    out = import_release(str(ws / "release" / seq.session), str(tmp_path / "imported"))
+    # the root's name is the session it imports as: the round trip keeps the id
+    assert out[0]["sequence"] == seq.id and all(v["computed"] for v in out[0]["stages"].values())
+    assert Workspace(tmp_path / "imported").sequences() == [seq.id]
     seqs = annotated_sequences(tmp_path / "imported")
     ds = PressureDataset(seqs, "all", DatasetConfig(crop_size=32))
     orig = PressureDataset(annotated_sequences(ws, [SEQ]), "all", DatasetConfig(crop_size=32))

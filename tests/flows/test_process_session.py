@@ -2,7 +2,7 @@
 exactly that stage's section. The flow runs themselves, caching across them
 included, run on the lab's services (tests/e2e/test_caching.py)."""
 
-from egopressure.config import load_config
+from egopressure.config import SHARED_SECTIONS, load_config
 from egopressure.stages import STAGES
 
 CHANGE = {
@@ -23,9 +23,21 @@ QUICK = "quick"
 
 def test_every_stage_change_invalidates_what_depends_on_it():
     """The CHANGE map covers every stage, each override is valid and changes
-    exactly its own section's hash (what the cache keys on)."""
+    exactly its own section's hash (what the cache keys on), and those of the
+    sections that read it (calibration fits with the pose section)."""
     assert set(CHANGE) == set(STAGES)
     base = load_config(preset=QUICK).stage_hashes()
     for stage, item in CHANGE.items():
         changed = load_config(overrides=[item], preset=QUICK).stage_hashes()
-        assert {k for k in base if base[k] != changed[k]} == {STAGES[stage].section}
+        section = STAGES[stage].section
+        readers = {name for name, fields in SHARED_SECTIONS.items() if section in fields}
+        assert {k for k in base if base[k] != changed[k]} == {section} | readers, stage
+    assert {name for name, fields in SHARED_SECTIONS.items() if "pose" in fields} == {"calibration"}
+
+
+def test_an_assets_change_invalidates_every_stage_that_reads_assets_and_nothing_else():
+    base = load_config(preset=QUICK).stage_hashes()
+    changed = load_config(overrides=["assets.obstacle_boxes=[[[-0.1, -0.1, 0.0], [0.1, 0.1, 0.01]]]"],
+                          preset=QUICK).stage_hashes()
+    assert {k for k in base if base[k] != changed[k]} == {"assets", "init", "calibration", "pose", "shape", "qa",
+                                                          "export"}

@@ -4,6 +4,7 @@ import h5py
 import numpy as np
 import pytest
 
+from egopressure.assets import AssetsConfig, ModelFiles
 from egopressure.init.stage import FLAG_FEW_VIEWS, FLAG_SKIPPED, STAGE, InitConfig, resolved_models
 from egopressure.pipeline import StageDef, StageRef
 
@@ -23,7 +24,7 @@ def _user_models(tmp_path, tiny_onnx, tag=""):
 def test_stage_key_follows_the_model_files(tmp_path, tiny_onnx):
     up = [StageRef("s", "ingest", "a" * 32, "x"), StageRef("s", "sync", "b" * 32, "y")]
     paths = _user_models(tmp_path, tiny_onnx)
-    cfg = InitConfig(backend="sam+hamer", **paths)
+    cfg = InitConfig(backend="sam+hamer", assets=AssetsConfig(models=ModelFiles(**paths)))
     k1 = STAGE.key(up, cfg)
     assert k1 == STAGE.key(up, cfg)  # stable
     assert k1 != STAGE.key(up, InitConfig())  # other files (the built-in ones)
@@ -33,7 +34,7 @@ def test_stage_key_follows_the_model_files(tmp_path, tiny_onnx):
     k2 = STAGE.key(up, cfg)
     assert k2 != k1
     # The code version carries the digest; a downstream stage's key follows init's key.
-    assert STAGE.for_config(cfg).code_version != STAGE.for_config(InitConfig()).code_version
+    assert STAGE.code_version(cfg) != STAGE.code_version(InitConfig())
     downstream = StageDef("pose", code="egopressure.pipeline", version="1")
     keys = {downstream.key([StageRef("s", "init", k, "z")], None) for k in (k1, k2)}
     assert len(keys) == 2
@@ -42,8 +43,9 @@ def test_stage_key_follows_the_model_files(tmp_path, tiny_onnx):
 
 
 def test_sam_hamer_backend_needs_paths():
-    with pytest.raises(ValueError, match="init.regressor"):
-        resolved_models(InitConfig(backend="sam+hamer", segmenter_encoder="a", segmenter_decoder="b"))
+    with pytest.raises(ValueError, match="assets.models.regressor"):
+        resolved_models(InitConfig(backend="sam+hamer", assets=AssetsConfig(models=ModelFiles(segmenter_encoder="a",
+                                                                                                segmenter_decoder="b"))))
     files = resolved_models(InitConfig(backend="mediapipe"))
     assert files["landmarks"].name == "hand_landmark_full.onnx" and "regressor" not in files
 
@@ -53,8 +55,8 @@ def test_missing_model_file_is_named(tmp_path, tiny_onnx):
 
     paths = _user_models(tmp_path, tiny_onnx)
     paths["regressor"] = str(tmp_path / "none.onnx")
-    with pytest.raises(FileNotFoundError, match="init.regressor"):
-        Initializer(InitConfig(backend="sam+hamer", **paths))
+    with pytest.raises(FileNotFoundError, match="assets.models.regressor"):
+        Initializer(InitConfig(backend="sam+hamer", assets=AssetsConfig(models=ModelFiles(**paths))))
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +85,7 @@ def test_stage_on_session_with_a_blind_camera(blanked_sequence, tiny_onnx, tmp_p
     paths = _user_models(tmp_path, tiny_onnx)
     # Random-weight models: this checks the per-view bookkeeping, not accuracy.
     cfg = InitConfig(backend="sam+hamer", min_mask_score=0.0, max_residual_px=1e6, keypoint_max_residual_px=1e6,
-                     fit_iterations=5, **paths)
+                     fit_iterations=5, assets=AssetsConfig(models=ModelFiles(**paths)))
     res = run_init(store, ing, sync, cfg)
     assert res.computed
     v3 = 2  # camera "3" in STATIC_TOKENS order
@@ -131,7 +133,8 @@ def test_calibration_sequence_initializes_only_the_calibration_frames(tmp_path, 
     store, ing, sync = ingest_and_sync(session, seq, tmp_path / "store")
     paths = _user_models(tmp_path, tiny_onnx)
     icfg = InitConfig(backend="sam+hamer", min_mask_score=0.0, max_residual_px=1e6, keypoint_max_residual_px=1e6,
-                      fit_iterations=5, depth_refine=False, calibration_frame_stride=3, **paths)
+                      fit_iterations=5, depth_refine=False, calibration_frame_stride=3,
+                      assets=AssetsConfig(models=ModelFiles(**paths)))
     res = run_init(store, ing, sync, icfg)
     with h5py.File(res.ref.path, "r") as f:
         T = len(f["flags"])

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -27,7 +28,7 @@ SEQ = "p_001_index_press_high_right"
 
 
 def refs(store, stages=("ingest", "sync", "tracking", "shape")):
-    return {s: StageRef(store.sequence, s, store.info(s).key, str(store.stage_path(s))) for s in stages}
+    return {s: StageRef.of(store, s) for s in stages}
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +47,8 @@ def exported(annotated, tmp_path_factory):
     store = annotated.sequence(SEQ)
     r = refs(store)
     res = run_export(store, r["ingest"], r["sync"], r["tracking"], None, r["shape"], ExportConfig(release_dir=str(root), row_group_frames=3))
-    return root, res
+    assert res.summary["release_root"] == str(root / store.session)  # the session's own release root
+    return root / store.session, res
 
 
 def _data(root, name):
@@ -197,8 +199,9 @@ def test_round_trip_identical_arrays(annotated, exported, tmp_path):
     # export of the imported store reproduces the release's shards
     root2 = tmp_path / "release2"
     r2 = refs(ws2.sequence(SEQ))
-    run_export(ws2.sequence(SEQ), r2["ingest"], r2["sync"], r2["tracking"], None, r2["shape"],
-               ExportConfig(release_dir=str(root2)))
+    res2 = run_export(ws2.sequence(SEQ), r2["ingest"], r2["sync"], r2["tracking"], None, r2["shape"],
+                      ExportConfig(release_dir=str(root2)))
+    root2 = Path(res2.summary["release_root"])
     for name in ["annotation.parquet", "pressure.parquet"] + [shard_name(t, k) for t in CAMERA_TOKENS
                                                                  for k in ("color", "depth", "mask")]:
         assert pq.read_table(_data(root, name)).equals(pq.read_table(root2 / "data" / "p_001" / SEQ / name)), name
@@ -272,7 +275,7 @@ def test_failed_export_leaves_previous_release_intact(annotated, tmp_path, monke
     store = annotated.sequence(SEQ)
     r = refs(store)
     cfg = ExportConfig(release_dir=str(tmp_path / "rel"))
-    run_export(store, r["ingest"], r["sync"], r["tracking"], None, r["shape"], cfg)
+    rel = Path(run_export(store, r["ingest"], r["sync"], r["tracking"], None, r["shape"], cfg).summary["release_root"])
     before = {p.relative_to(tmp_path): p.read_bytes() for p in (tmp_path / "rel").rglob("*") if p.is_file()}
 
     def crash(*a, **k):
@@ -281,11 +284,11 @@ def test_failed_export_leaves_previous_release_intact(annotated, tmp_path, monke
     monkeypatch.setattr(release, "_publish", crash)
     with pytest.raises(OSError, match="disk full"):
         release.export_sequence(SequenceFrames(r["ingest"], r["sync"], r["tracking"]),
-                                read_shape_annotation(r["shape"].path), tmp_path / "rel", cfg)
+                                read_shape_annotation(r["shape"].path), rel, cfg)
     after = {p.relative_to(tmp_path): p.read_bytes() for p in (tmp_path / "rel").rglob("*") if p.is_file()}
     assert after == before  # no staging leftovers, nothing half-replaced
     monkeypatch.undo()
     # files removed behind the stage's back: the stage notices and exports again
-    (tmp_path / "rel" / "data" / "p_001" / SEQ / "pressure.parquet").unlink()
+    (rel / "data" / "p_001" / SEQ / "pressure.parquet").unlink()
     res = run_export(store, r["ingest"], r["sync"], r["tracking"], None, r["shape"], cfg)
-    assert res.computed and (tmp_path / "rel" / "data" / "p_001" / SEQ / "pressure.parquet").is_file()
+    assert res.computed and (rel / "data" / "p_001" / SEQ / "pressure.parquet").is_file()

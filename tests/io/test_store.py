@@ -5,7 +5,8 @@ import h5py
 import numpy as np
 import pytest
 
-from egopressure.io.store import SequenceStore, StoreError, Workspace, read_bytes, write_array, write_bytes_list
+from egopressure.io.store import (LegacyLayoutError, SequenceStore, StoreError, Workspace, migrate_workspace, read_bytes,
+                                  write_array, write_bytes_list)
 
 
 def _publish(store, key="k1", value=1.0, stage="sync"):
@@ -78,16 +79,75 @@ def test_bytes_roundtrip(tmp_path):
         assert [read_bytes(f["color"], i) for i in range(3)] == blobs
 
 
-def test_workspace_lists_sequences(tmp_path):
+def test_workspace_lists_sequences_by_session(tmp_path):
     ws = Workspace(tmp_path)
-    _publish(ws.sequence("b"))
-    _publish(ws.sequence("a"))
-    assert ws.sequences() == ["a", "b"]
+    _publish(ws.sequence("s2/b"))
+    _publish(ws.sequence("s1/a"))
+    _publish(ws.sequence("s1/b"))
+    assert ws.sessions() == ["s1", "s2"]
+    assert ws.sequences() == ["s1/a", "s1/b", "s2/b"]
+    assert ws.sequences("s2") == ["s2/b"]
+    assert ws.sequence("s1/b").dir == ws.store_root / "s1" / "b"
+    assert ws.sequence("a").id == "s1/a"  # a bare name resolves where it is unique
+    with pytest.raises(StoreError, match=r"several sessions.*s1/b, s2/b"):
+        ws.sequence("b")
+    with pytest.raises(StoreError, match=r"no sequence 'c'.*s1/a, s1/b, s2/b"):
+        ws.sequence("c")
 
 
-def test_invalid_sequence_name(tmp_path):
+def test_same_sequence_name_in_two_sessions_keeps_both(tmp_path):
+    """The data-loss bug: one slot per sequence name let a later session replace an earlier one's stage."""
+    ws = Workspace(tmp_path)
+    _publish(ws.sequence("session-a/p_001_press_right"), key="first", value=1.0, stage="shape")
+    _publish(ws.sequence("session-b/p_001_press_right"), key="second", value=2.0, stage="shape")
+    assert ws.sequence("session-a/p_001_press_right").info("shape").key == "first"
+    assert ws.sequence("session-b/p_001_press_right").info("shape").metrics == {"m": 2.0}
+    a, b = ws.sequence("session-a/p_001_press_right"), ws.sequence("session-b/p_001_press_right")
+    assert a.lock_dir != b.lock_dir and a.file_stem != b.file_stem
+
+
+def test_invalid_sequence_and_session_names(tmp_path):
     with pytest.raises(ValueError, match="invalid sequence name"):
         SequenceStore(tmp_path, "../x")
+    with pytest.raises(ValueError, match="invalid session name"):
+        SequenceStore(tmp_path, "x", ".hidden")
+    with pytest.raises(ValueError, match="invalid session name"):
+        Workspace(tmp_path).sequence("../x/y")
+
+
+def _legacy_workspace(tmp_path, session_attr="lab-1"):
+    """A store of the flat pre-session layout: store/<sequence>/ingest.h5 recording its session."""
+    ws = Workspace(tmp_path / "ws")
+    flat = SequenceStore(ws.store_root, "p_001_press_right")
+    with flat.publish("ingest", "ki") as out:
+        out.h5.attrs["session"] = session_attr
+    _publish(flat, key="ks")
+    return ws
+
+
+def test_legacy_layout_is_refused_with_how_to_migrate(tmp_path):
+    ws = _legacy_workspace(tmp_path)
+    for call in (ws.sequences, ws.sessions, lambda: ws.sequence("p_001_press_right"),
+                 lambda: ws.sequence("lab-1/p_001_press_right")):
+        with pytest.raises(LegacyLayoutError, match=r"flat layout.*p_001_press_right.*egopressure migrate"):
+            call()
+
+
+def test_migrate_moves_sequences_under_their_session(tmp_path):
+    ws = _legacy_workspace(tmp_path)
+    keys = {s: SequenceStore(ws.store_root, "p_001_press_right").info(s).key for s in ("ingest", "sync")}
+    assert migrate_workspace(ws) == [("p_001_press_right", "lab-1/p_001_press_right")]
+    store = ws.sequence("lab-1/p_001_press_right")
+    assert {s: store.info(s).key for s in ("ingest", "sync")} == keys  # nothing recomputed, keys unchanged
+    assert ws.sequences() == ["lab-1/p_001_press_right"]
+    assert migrate_workspace(ws) == []  # idempotent
+
+
+def test_migrate_refuses_without_a_session_and_moves_nothing(tmp_path):
+    ws = _legacy_workspace(tmp_path, session_attr="")
+    with pytest.raises(StoreError, match=r"ingest.h5 records no session.*nothing was moved"):
+        migrate_workspace(ws)
+    assert (ws.store_root / "p_001_press_right" / "sync.h5").is_file()
 
 
 def test_writer_lock_admits_one_thread_at_a_time(tmp_path):

@@ -69,7 +69,8 @@ def test_pose_prediction_stage_and_predicted_keypoints(store, tmp_path):
 
     ws0, _ = store
     ws = Workspace(tmp_path / "ws")
-    shutil.copytree(ws0.store_root / SEQ, ws.store_root / SEQ)
+    src = ws0.sequence(SEQ)
+    shutil.copytree(src.dir, ws.store_root / src.session / SEQ)
     seq = annotated_sequences(ws, [SEQ])[0]
     torch.manual_seed(0)
     pred = InitNetPosePredictor(InitNet(0.5))

@@ -46,10 +46,10 @@ def test_dataset_statistics_report(sim_session_dir, tmp_path):
     ratio = np.array(s["vertex"]["contact_ratio"])
     assert ratio.shape == (778,) and 0 <= ratio.min() and ratio.max() <= 1 and ratio.max() > 0
     # an index press: the most-touching vertices are at the index fingertip
-    from egopressure.io.release import hand_model_for
+    from egopressure.hand.loader import load_hand_model
 
-    tip = hand_model_for("right").tip_vertex_ids[1]
-    template = np.asarray(hand_model_for("right").v_template)
+    tip = load_hand_model("synthetic", "right").tip_vertex_ids[1]
+    template = np.asarray(load_hand_model("synthetic", "right").v_template)
     top = np.argsort(-ratio)[:5]
     assert np.linalg.norm(template[top] - template[tip], axis=1).max() < 0.03
     assert len(s["betas"]["median"]) == 1 and len(s["betas"]["median"][0]) == 10

@@ -160,12 +160,16 @@ def test_report_written_with_the_table(annotated, tmp_path):
         assert "Losses by Stages" in text and "With Contact" in text and "Without Contact" in text
         assert annotated.seq.name in text and "Pose. + Shape." in text
     pngs = sorted(p.name for p in (tmp_path / "reports").glob("*.png"))
-    assert {f"{annotated.seq.name}_{k}.png" for k in ("overlay", "uv_pressure", "pad_pressure", "views", "losses")} \
-        <= set(pngs)
+    stem = annotated.seq.store.file_stem  # <session>--<sequence>: two sessions' images never collide
+    assert stem == f"{annotated.seq.store.session}--{annotated.seq.name}"
+    assert {f"{stem}_{k}.png" for k in ("overlay", "uv_pressure", "pad_pressure", "views", "losses")} <= set(pngs)
     assert "images failed" not in md
     import cv2
 
-    grid = cv2.imread(str(tmp_path / "reports" / f"{annotated.seq.name}_views.png"))
+    grid = cv2.imread(str(tmp_path / "reports" / f"{stem}_views.png"))
     assert grid.shape[1] >= 7 * 200  # every static view is a column
-    assert write_report(annotated.root, tmp_path / "none", sequences=["no-such-sequence"]).is_file()
-    assert "0 sequence(s)" in (tmp_path / "none" / "report.md").read_text()
+    from egopressure.io.store import StoreError
+
+    with pytest.raises(StoreError, match="no sequence 'no-such-sequence'"):
+        write_report(annotated.root, tmp_path / "none", sequences=["no-such-sequence"])
+    assert not (tmp_path / "none" / "report.md").exists()

@@ -8,13 +8,8 @@ init:
   fit_iterations: 20
   mask_refine: none
   depth_articulated: false
-calibration:
+calibration:  # fits with the pose section below
   frame_stride: 4
-  pose:
-    batch_size: 8
-    first_batch_iterations_factor: 1.0
-    render:
-      crop_schedule: [[24, 4]]
 pose:
   batch_size: 8
   first_batch_iterations_factor: 1.0

@@ -40,7 +40,8 @@ from egopressure.hand.model import mirror_axis_angle
 from egopressure.init.crops import CropWindow, imagenet_tensor, resize_crop
 from egopressure.init.hamer import camera_to_crop
 from egopressure.init.training.nets import CROP, LOG_S_MEAN, InitNet, export_onnx
-from egopressure.init.sam import apply_coords, sha256_file
+from egopressure.assets import sha256_file
+from egopressure.init.sam import apply_coords
 from egopressure.init.training.synthdata import TrainingSpec, TrainingView, generate_training_views
 from egopressure.progress import NULL_PROGRESS, Progress
 
