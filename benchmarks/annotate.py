@@ -140,10 +140,10 @@ def run_once(session: Path, store_root: Path, device: str) -> dict:
     """Fresh stores -> calibration + pose; timings and the output refs."""
     from sim_setup import prepare_session
 
-    from egopressure.fit.calibration import run_calibration
+    from egopressure.stages.calibration import run_calibration
     from egopressure.fit.config import CalibrationConfig, PoseConfig, ShapeConfig
-    from egopressure.fit.pose_stage import run_pose
-    from egopressure.fit.shape_refinement import run_shape
+    from egopressure.stages.pose import run_pose
+    from egopressure.stages.shape import run_shape
 
     seqs = prepare_session(session, store_root)
     cal = next(s for s in seqs.values() if s.is_calibration)

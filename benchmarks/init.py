@@ -110,7 +110,7 @@ def heldout_session(path: Path) -> Path:
 def model_timings(cfg, repeats: int = 20) -> dict[str, float]:
     """Median ms per crop of each model file of `cfg` (1 onnxruntime thread)."""
     from egopressure.init.sam import ort_session
-    from egopressure.init.stage import resolved_models
+    from egopressure.init.config import resolved_models
 
     out = {}
     rng = np.random.default_rng(0)
@@ -141,7 +141,7 @@ def model_timings(cfg, repeats: int = 20) -> dict[str, float]:
 
 
 def evaluate(session: Path, store_root: Path, cfg, sequences: list[str] | None = None) -> dict:
-    from egopressure.init.stage import run_init
+    from egopressure.stages.init import run_init
     from egopressure.io.raw import read_raw_session
     from egopressure.rig.camera import STATIC_TOKENS
     from egopressure.synth.groundtruth import load_groundtruth
@@ -213,7 +213,7 @@ def evaluate(session: Path, store_root: Path, cfg, sequences: list[str] | None =
 
 
 def main() -> None:
-    from egopressure.init.stage import InitConfig
+    from egopressure.init.config import InitConfig
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--session", type=Path, default=Path("bench-workspace/init/session"))

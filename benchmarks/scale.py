@@ -86,11 +86,11 @@ def run_direct(session_dir: Path, store_root: Path) -> float:
     flow's order (calibration sequences first, their betas to the others)."""
     from egopressure.config import load_config
     from egopressure.fit.calibration import calibration_plan
-    from egopressure.io.ingest import raw_ref
+    from egopressure.stages.ingest import raw_ref
     from egopressure.io.raw import read_raw_session
     from egopressure.io.store import SequenceStore
-    from egopressure.qa.stage import groundtruth_for
-    from egopressure.stages import STAGES, stages_for
+    from egopressure.stages.qa import groundtruth_for
+    from egopressure.stages.registry import STAGES, stages_for
 
     cfg = load_config(overrides=["ingest.workers=1"], preset=PRESET)
     t0 = time.perf_counter()
@@ -112,7 +112,7 @@ def run_direct(session_dir: Path, store_root: Path) -> float:
                     up[u] = groundtruth_for(raw=raw_ref(session, name))
                 else:
                     up[u] = results[u].ref
-            results[st] = entry.load()(store, **up, cfg=cfg.section(entry.section))
+            results[st] = entry.run(store, **up, cfg=cfg.section(entry.section))
         done[name] = results
     return time.perf_counter() - t0
 

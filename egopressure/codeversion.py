@@ -2,7 +2,7 @@
 stage's module reaches through its imports (module-level and inside
 functions, transitively: `import_closure`), hashed (`closure_hash`). Imports
 are read from the source with `tokenize` (`scan_imports`), without importing
-anything. `egopressure.pipeline.StageDef.code_version` combines this with the
+anything. `egopressure.stages.contract.StageDef.code_version` combines this with the
 stage's explicit version."""
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ from pathlib import Path
 from egopressure.config import PipelineConfig, config_to_yaml, load_config
 from egopressure.configbase import canonical_json, content_hash
 from egopressure.io.store import Workspace
-from egopressure.stages import STAGES, is_calibration_sequence
+from egopressure.stages.registry import STAGES, is_calibration_sequence
 
 SERVICE_CONFIG = "service-config.yaml"
 """The resolved config of the workspace's service (`egopressure serve` writes it)."""
@@ -100,7 +100,7 @@ def workspace_status(ws: Workspace, cfg: PipelineConfig, sessions: list[str] | N
             why = []
             if info.config != cfg.section(entry.section).model_dump(mode="json"):
                 why.append("config changed")
-            if info.code_version != entry.definition().code_version(cfg.section(entry.section)):
+            if info.code_version != entry.definition.code_version(cfg.section(entry.section)):
                 why.append("code changed")
             for name_, raw in info.inputs.items():
                 now = raw_keys.key(raw)

@@ -63,8 +63,8 @@ def export_release(workspace: str, sequences: list[str] | None = None, config: d
 
 def _published(store) -> dict:
     """The export's upstream refs from what the store holds (an optional one absent: None)."""
-    from egopressure.pipeline import StageRef
-    from egopressure.stages import STAGES
+    from egopressure.stages.contract import StageRef
+    from egopressure.stages.registry import STAGES
 
     return {k: StageRef.of(store, k) if store.has(k) else None for k in STAGES["export"].upstream}
 

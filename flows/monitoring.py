@@ -8,7 +8,7 @@ its HTML report.
   session whose images are corrupt still gets tagged.
 - Quality table: per sequence, the summary metrics of the QA stage, or of the
   last stage of the pipeline while there is no QA stage (generic over
-  `egopressure.stages.STAGES`). It is published three ways: a Prefect
+  `egopressure.stages.registry.STAGES`). It is published three ways: a Prefect
   markdown artifact (`quality-<session>`), MLflow metrics on the session's
   run (`quality/<metric>` = mean over sequences; the per-sequence values are
   on the nested sequence runs as `<stage>/<metric>`), and MLflow artifacts
@@ -32,7 +32,7 @@ import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
-from egopressure.stages import STAGES
+from egopressure.stages.registry import STAGES
 
 QUALITY_STAGE = "qa"
 """The stage whose metrics are the quality table once it exists."""

@@ -18,11 +18,11 @@ from prefect.artifacts import create_markdown_artifact
 
 from egopressure.config import PipelineConfig, config_to_yaml, validate_config
 from egopressure.fit.calibration import calibration_plan
-from egopressure.io.ingest import raw_ref
+from egopressure.stages.ingest import raw_ref
 from egopressure.io.raw import read_raw_session
 from egopressure.io.store import sequence_id
-from egopressure.qa.stage import groundtruth_for
-from egopressure.stages import STAGES
+from egopressure.stages.qa import groundtruth_for
+from egopressure.stages.registry import STAGES
 from egopressure.status import save_run_config, workspace_config
 from flows.failures import ORCHESTRATION_LOST, failed_on_its_own
 from flows.monitoring import publish_run_views, session_tags, tag_current_flow_run

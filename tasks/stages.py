@@ -1,7 +1,8 @@
-"""Prefect tasks: one thin wrapper per stage of `egopressure.stages`.
+"""Prefect tasks: one thin wrapper per stage of the registry
+(`egopressure.stages.registry`).
 
 Each task's cache key is the stage key (upstream keys + its config + its
-code version, see `egopressure.pipeline`) in its store slot, so changing
+code version, see `egopressure.stages.contract`) in its store slot, so changing
 `pose.lr` re-runs pose and what follows, and nothing upstream; the result it
 persists is the small `StageResult` manifest, never arrays. The slot is part
 of the cache key because stage keys are content keys: two sessions with equal
@@ -23,9 +24,9 @@ from prefect.cache_policies import CachePolicy
 from egopressure.config import PipelineConfig
 from egopressure.configbase import content_hash
 from egopressure.io.store import SequenceStore
-from egopressure.pipeline import RawRef, StageRef, StageResult
-from egopressure.stages import STAGES
-from egopressure.stages import stage as stage_entry
+from egopressure.stages.contract import RawRef, StageRef, StageResult
+from egopressure.stages.registry import STAGES
+from egopressure.stages.registry import stage as stage_entry
 from tasks.mlflow_records import MlflowProgress, MlflowTarget
 
 
@@ -59,7 +60,7 @@ def as_refs(name: str, upstream: dict[str, Any]) -> dict[str, StageRef | RawRef 
 def expected_key(name: str, upstream: dict[str, Any], cfg: dict) -> str:
     by_name = as_refs(name, upstream)
     refs = [by_name[k] for k in stage_entry(name).upstream if by_name.get(k) is not None]  # the stage's order
-    return stage_entry(name).definition().key(refs, stage_config(name, cfg))
+    return stage_entry(name).definition.key(refs, stage_config(name, cfg))
 
 
 def cache_key(stage: str, stage_key: str, sequence_id: str) -> str:
@@ -125,7 +126,7 @@ def make_stage_task(name: str, retries: int = 1, timeout_seconds: float | None =
         refs = as_refs(name, upstream)
         extra = {"device": None if device == "auto" else device} if entry.device else {}
         try:
-            result = entry.load()(store, **refs, cfg=stage_config(name, cfg), progress=progress.child(name), **extra)
+            result = entry.run(store, **refs, cfg=stage_config(name, cfg), progress=progress.child(name), **extra)
             if result.computed:
                 progress.params(cfg, prefix=f"{name}.")
                 for k, v in result.metrics.items():
@@ -140,4 +141,4 @@ def make_stage_task(name: str, retries: int = 1, timeout_seconds: float | None =
 
 
 STAGE_TASKS = {name: make_stage_task(name) for name in STAGES}
-"""One task per registry entry (`egopressure.stages.STAGES`), in pipeline order."""
+"""One task per registry entry (`egopressure.stages.registry.STAGES`), in pipeline order."""

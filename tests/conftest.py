@@ -11,6 +11,20 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "90")
 
 
+def _prefect_logging_on_the_session_streams() -> None:
+    """Set up Prefect's logging now, on pytest's session-long streams. Set up
+    first inside a CliRunner test (a command that runs a flow), its console
+    handler would keep that test's stream, which CliRunner closes; the next
+    flow's log line then fails inside logging (a RecursionError) wherever it
+    runs."""
+    from prefect.logging.configuration import setup_logging
+
+    setup_logging()
+
+
+_prefect_logging_on_the_session_streams()
+
+
 def pytest_collection_modifyitems(session, config, items):
     """tests/e2e last: its lab (servers, workers, a watcher) is stopped right
     after its last test, and nothing after it may meet the settings it left."""

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from egopressure.codeversion import PACKAGE_ROOT
-from egopressure.stages import STAGES
+from egopressure.stages.registry import STAGES
 
 
 class Tracer:
@@ -59,10 +59,10 @@ def processed_tiny(session_dir: Path, tmp_path_factory) -> ProcessedTiny:
 
     from egopressure.config import load_config
     from egopressure.fit.calibration import calibration_plan
-    from egopressure.io.ingest import raw_ref
+    from egopressure.stages.ingest import raw_ref
     from egopressure.io.raw import read_raw_session
     from egopressure.io.store import Workspace
-    from egopressure.qa.stage import groundtruth_for
+    from egopressure.stages.qa import groundtruth_for
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -84,7 +84,7 @@ def processed_tiny(session_dir: Path, tmp_path_factory) -> ProcessedTiny:
                     continue
                 refs = {k: (done[k].ref if k in done else extra.get(k)) for k in entry.upstream}
                 kwargs = {"device": "cpu"} if entry.device else {}
-                run, section = entry.load(), cfg.section(entry.section)
+                run, section = entry.run, cfg.section(entry.section)
                 with Tracer() as tracer:
                     done[name] = run(ws.sequence(f"{session.session_id}/{seq}"), **refs, cfg=section, **kwargs)
                 assert done[name].computed, f"{seq}/{name} was not computed"

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 
 from egopressure.io.store import SequenceStore
-from egopressure.pipeline import StageDef
+from egopressure.stages.contract import StageDef
 
-PROBE = StageDef("probe", code="egopressure.pipeline", version="1")
+PROBE = StageDef("probe", code="egopressure.stages.contract", version="1")
 
 
 def run_probe(store_root: str, sequence: str, log: str, hold_s: float = 1.0) -> bool:

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from egopressure.codeversion import PACKAGE_ROOT, closure_hash, import_closure, module_file
-from egopressure.stages import STAGES
+from egopressure.stages.registry import STAGES
 
 
 def _package(root: Path, files: dict[str, str]) -> Path:
@@ -52,7 +52,7 @@ def package_copy(tmp_path_factory) -> Path:
 
 
 def _roots(name: str) -> tuple[str, ...]:
-    return (STAGES[name].definition().code,)
+    return (STAGES[name].definition.code,)
 
 
 @pytest.mark.parametrize("name", list(STAGES))
@@ -80,9 +80,9 @@ def test_an_edit_inside_a_stages_closure_changes_its_code_and_outside_does_not(n
 def test_the_modules_that_were_left_out_of_hand_kept_lists_are_in_the_closures():
     """The holes of the hand-kept lists: init's GrabCut refinement, the
     hand model under export's MANO fields."""
-    assert "egopressure.init.mask_refine" in STAGES["init"].definition().modules
-    assert "egopressure.hand.lbs" in STAGES["export"].definition().modules
-    assert "egopressure.init.training.build" not in STAGES["init"].definition().modules  # training: the model files' sha256
+    assert "egopressure.init.mask_refine" in STAGES["init"].definition.modules
+    assert "egopressure.hand.lbs" in STAGES["export"].definition.modules
+    assert "egopressure.init.training.build" not in STAGES["init"].definition.modules  # training: the model files' sha256
 
 
 # -- every file a stage executes lies inside its closure -------------------------------------------------------
@@ -97,7 +97,7 @@ def test_every_file_a_stage_executes_lies_in_its_closure(sim_session_dir, tmp_pa
 
     chain = processed_tiny(sim_session_dir, tmp_path_factory)
     for name, files in chain.executed.items():
-        allowed = {str(module_file(m)) for m in STAGES[name].definition().modules}
+        allowed = {str(module_file(m)) for m in STAGES[name].definition.modules}
         assert files, f"stage {name} ran no library code"
         assert files <= allowed, f"stage {name} executed files outside its closure: {sorted(files - allowed)}"
 

@@ -20,14 +20,14 @@ import json, sys
 from pathlib import Path
 import egopressure
 from egopressure.config import CONFIG_DIR, load_config
-from egopressure.init.stage import InitConfig, resolved_models
-from egopressure.stages import STAGES
+from egopressure.init.config import InitConfig, resolved_models
+from egopressure.stages.registry import STAGES
 pkg = Path(egopressure.__file__).resolve().parent
 quick = load_config(preset="quick")
 models = resolved_models(InitConfig())
 print(json.dumps({"package": str(pkg), "configs": str(CONFIG_DIR), "quick_init": quick.init.mask_refine,
                   "models": {k: str(p) for k, p in models.items()},
-                  "code": STAGES["init"].definition().code_version()}))
+                  "code": STAGES["init"].definition.code_version()}))
 """
 
 
@@ -56,9 +56,9 @@ def test_the_wheel_installed_without_the_checkout_finds_its_configs_and_models(t
     assert Path(got["configs"]).is_relative_to(pkg) and got["quick_init"] == "none"
     assert got["models"] and all(Path(m).is_relative_to(pkg) and Path(m).is_file() for m in got["models"].values())
     # the same code version as the checkout's: the shipped sources and models are the checkout's
-    from egopressure.stages import STAGES
+    from egopressure.stages.registry import STAGES
 
-    assert got["code"] == STAGES["init"].definition().code_version()
+    assert got["code"] == STAGES["init"].definition.code_version()
     cli = subprocess.run([sys.executable, "-m", "deployments.cli", "config", "--defaults"], cwd=tmp_path, env=env,
                          capture_output=True, text=True)
     assert cli.returncode == 0, cli.stderr[-2000:]

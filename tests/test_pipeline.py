@@ -1,4 +1,4 @@
-"""The stage contract (egopressure.pipeline): one writer per (sequence,
+"""The stage contract (egopressure.stages.contract): one writer per (sequence,
 stage), and upstream files checked against the keys a stage was handed."""
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ def test_a_stage_whose_upstream_was_replaced_fails_clearly_and_publishes_nothing
     import numpy as np
 
     from egopressure.io.store import SequenceStore, StoreError
-    from egopressure.pipeline import StageDef, StageRef
+    from egopressure.stages.contract import StageDef, StageRef
 
     store = SequenceStore(tmp_path / "store", "seq")
     with store.publish("pose", "k-new") as out:
@@ -33,5 +33,5 @@ def test_a_stage_whose_upstream_was_replaced_fails_clearly_and_publishes_nothing
     handed = StageRef("seq", "pose", "k-old", str(store.stage_path("pose")))
     ran = []
     with pytest.raises(StoreError, match=r"upstream 'pose' .*pose\.h5.* now holds key k-new.* k-old"):
-        StageDef("shape", code="egopressure.pipeline").run(store, {"pose": handed}, None, ran.append)
+        StageDef("shape", code="egopressure.stages.contract").run(store, {"pose": handed}, None, ran.append)
     assert ran == [] and not store.has("shape")

@@ -1,5 +1,5 @@
-"""β-calibration (paper, "Annotation refinement", β-calibration) and the
-calibration stage.
+"""β-calibration (paper, "Annotation refinement", β-calibration):
+`calibrate_betas`; the stage is `egopressure.stages.calibration`.
 
 Each participant records, per hand, a calibration sequence: the hand turns
 slowly, fingers spread, so every camera sees it. On it the MANO betas are
@@ -28,24 +28,16 @@ unless the pose config falls back to init's betas (flagged).
 
 from __future__ import annotations
 
-import time
 from collections.abc import Mapping
 
 import numpy as np
 
-from egopressure.assets import hand_model_files
 from egopressure.fit.config import CalibrationConfig
 from egopressure.fit.inputs import InitEstimate
 from egopressure.fit.observations import ObservationSource
-from egopressure.fit.pose_optimization import Fitter, annotatable_frames, optimize_sequence
-from egopressure.io.frames import SequenceFrames
+from egopressure.fit.pose_optimization import Fitter, SequenceFit, annotatable_frames, optimize_sequence
 from egopressure.io.raw import SequenceMeta
-from egopressure.io.store import SequenceStore, StageWriter
-from egopressure.pipeline import StageDef, StageRef, StageResult
 from egopressure.progress import NULL_PROGRESS, Progress
-
-STAGE = StageDef("calibration", code=__name__, version="1", files=hand_model_files)
-
 
 class CalibrationMissingError(RuntimeError):
     """A sequence's participant and hand have no β-calibration sequence."""
@@ -76,6 +68,33 @@ def missing_calibration_message(meta: SequenceMeta) -> str:
             f"such frames are flagged)")
 
 
+def calibrate_betas(fitter: Fitter, source: ObservationSource, init: InitEstimate, cfg: CalibrationConfig,
+                    where: str = "the sequence", progress: Progress = NULL_PROGRESS) -> tuple[SequenceFit, np.ndarray]:
+    """β-calibration (module docstring): the MANO betas, one variable shared by
+    every batch, optimized with the per-frame pose and translation on the
+    usable frames t with t % `cfg.frame_stride` == 0, under the pose objective
+    of `cfg.pose` plus the l2 penalty on the betas. Returns the fit (its
+    `betas` (10,)) and the start betas (10,). `where` names the sequence in
+    errors (CalibrationError: no usable frame on the grid)."""
+    pcfg = cfg.pose
+    ok, _ = annotatable_frames(source, init, pcfg.render.min_views)
+    usable = np.flatnonzero(ok)
+    if len(usable) == 0:
+        raise CalibrationError(f"{where}: no frame with {pcfg.render.min_views} usable views to calibrate on")
+    chosen = usable[usable % cfg.frame_stride == 0]
+    if len(chosen) == 0:
+        raise CalibrationError(f"{where}: no usable frame on the frame_stride {cfg.frame_stride} grid "
+                               f"(t % {cfg.frame_stride} == 0) to calibrate on")
+    start = init.median_betas() if cfg.betas_start == "init" else np.zeros(init.betas.shape[1])
+    start = np.clip(start, -cfg.max_abs_beta, cfg.max_abs_beta)
+    betas = fitter.tensor(start).clone()
+    scale = fitter.tensor(betas_step_scale(fitter.model)) if cfg.betas_step_by_effect else None
+    res = optimize_sequence(fitter, source, init, start, pcfg, frames=chosen, betas_param=betas,
+                            betas_lr=cfg.lr_betas, betas_weight=cfg.weight_betas, max_abs_beta=cfg.max_abs_beta,
+                            betas_step_scale=scale, progress=progress, prefix="calibration")
+    return res, start
+
+
 def betas_step_scale(model) -> np.ndarray:
     """(10,) per-beta step scale: mean vertex displacement per unit beta
     (norm of the shape blend shape, averaged over vertices) over the largest."""
@@ -83,81 +102,6 @@ def betas_step_scale(model) -> np.ndarray:
     return effect / max(float(effect.max()), 1e-12)
 
 
-def run_calibration(store: SequenceStore, ingest: StageRef, sync: StageRef, init: StageRef, cfg: CalibrationConfig,
-                    progress: Progress = NULL_PROGRESS, *, device=None) -> StageResult:
-    """β-calibration on the calibration sequence in `store` (layout:
-    docs/store-layout.md `calibration`). `device`: torch device (None: CUDA
-    if available); not part of the stage key."""
-    upstream = {"ingest": ingest, "sync": sync, "init": init}
 
-    def compute(out: StageWriter) -> None:
-        _calibrate(out, ingest, sync, init, cfg, progress, device)
-
-    return STAGE.run(store, upstream, cfg, compute)
-
-
-def _calibrate(out: StageWriter, ingest, sync, init, cfg: CalibrationConfig, progress: Progress, device) -> None:
-    t0 = time.perf_counter()
-    with SequenceFrames(ingest, sync) as frames:
-        meta = frames.meta
-        if not meta.is_calibration:
-            raise CalibrationError(f"sequence {meta.name!r} ({ingest.path}): not a β-calibration sequence "
-                                   f"(sequence.json is_calibration is false)")
-        est = InitEstimate.load(init)
-        pcfg = cfg.pose
-        fitter = Fitter(pcfg.assets, meta.hand_side, pcfg.render, device)
-        src = ObservationSource(frames, est, pcfg.render, fitter.device, pcfg.assets.obstacle_boxes)
-        ok, _ = annotatable_frames(src, est, pcfg.render.min_views)
-        usable = np.flatnonzero(ok)
-        if len(usable) == 0:
-            raise CalibrationError(f"sequence {meta.name!r} ({init.path}): no frame with {pcfg.render.min_views} "
-                                   f"usable views to calibrate on")
-        chosen = usable[usable % cfg.frame_stride == 0]
-        if len(chosen) == 0:
-            raise CalibrationError(f"sequence {meta.name!r} ({init.path}): no usable frame on the frame_stride "
-                                   f"{cfg.frame_stride} grid (t % {cfg.frame_stride} == 0) to calibrate on")
-        start = est.median_betas() if cfg.betas_start == "init" else np.zeros(est.betas.shape[1])
-        start = np.clip(start, -cfg.max_abs_beta, cfg.max_abs_beta)
-        betas = fitter.tensor(start).clone()
-        scale = fitter.tensor(betas_step_scale(fitter.model)) if cfg.betas_step_by_effect else None
-        res = optimize_sequence(fitter, src, est, start, pcfg, frames=chosen, betas_param=betas,
-                                betas_lr=cfg.lr_betas, betas_weight=cfg.weight_betas, max_abs_beta=cfg.max_abs_beta,
-                                betas_step_scale=scale, progress=progress, prefix="calibration")
-        est.close()
-    T = len(res.has_annotation)
-    full_pose = np.full((T, 48), np.nan)
-    fitted = res.has_annotation
-    art = res.pca[fitted] @ fitter.components[: pcfg.n_pca]
-    full_pose[fitted] = np.concatenate([res.orient[fitted], art], 1)
-    f = out.h5
-    f["betas"] = res.betas.astype(np.float32)
-    f["full_pose"] = full_pose.astype(np.float32)
-    f["transl"] = res.transl
-    f["frames"] = np.flatnonzero(fitted).astype(np.int64)
-    f["losses"] = res.losses.astype(np.float32)
-    from egopressure.fit.pose_optimization import LOSS_NAMES
-
-    f["losses"].attrs["loss_names"] = list(LOSS_NAMES)
-    f.attrs["participant"] = meta.participant_id
-    f.attrs["hand_side"] = meta.hand_side
-    f.attrs["hand_model"] = pcfg.assets.hand_model
-    f.attrs["fallback"] = False
-    f.attrs["betas_start"] = start.astype(np.float32)
-    seconds = time.perf_counter() - t0
-    out.metrics.update({
-        "frames_fitted": float(fitted.sum()),
-        "betas_norm": float(np.linalg.norm(res.betas)),
-        "betas_change": float(np.linalg.norm(res.betas - start)),
-        "L_M": float(np.nanmean(res.losses[fitted, 2])),
-        "L_D": float(np.nanmean(res.losses[fitted, 4])),
-        "seconds": seconds,
-    })
-    out.summary["betas"] = [float(b) for b in res.betas]
-    out.summary["participant"] = meta.participant_id
-    out.summary["hand_side"] = meta.hand_side
-    for k, v in out.metrics.items():
-        progress.metric(f"calibration/{k}", v)
-
-
-__all__ = ["CalibrationError", "CalibrationMissingError", "STAGE", "betas_step_scale", "calibration_plan",
-           "missing_calibration_message", "run_calibration"]
+__all__ = ["CalibrationError", "CalibrationMissingError", "betas_step_scale", "calibrate_betas", "calibration_plan",
+           "missing_calibration_message"]

@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 
 from egopressure.hand.pca import articulation_to_pca
-from egopressure.pipeline import StageRef
+from egopressure.stages.contract import StageRef
 from egopressure.rig.camera import STATIC_TOKENS
 
 

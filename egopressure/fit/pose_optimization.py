@@ -43,7 +43,7 @@ first batch, whose frames stayed 3-11 mm off while every later batch reached
 
 `optimize_sequence` runs the batches over a sequence (also used by
 β-calibration with a shared, l2-regularized betas variable);
-the stage is `egopressure.fit.pose_stage`.
+the stage is `egopressure.stages.pose`.
 """
 
 from __future__ import annotations

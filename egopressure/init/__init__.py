@@ -4,7 +4,7 @@ multi-view triangulation, MANO keypoint fitting, MediaPipe landmarks, and the
 built-in models trained on the rig simulator.
 
 Modules: `config` (InitConfig, the model files), `initializer` (the
-per-frame algorithm, Initializer), `stage` (STAGE, run_init), `sam` (SAM prompt encoding,
+per-frame algorithm, Initializer), `sam` (SAM prompt encoding,
 SamSegmenter), `hamer` (HandRegressor, crop camera -> camera translation),
 `crops` (CropWindow), `boxes` (rig keying, DetectorBoxes), `triangulation`,
 `keypoint_fit`, `mediapipe` (HandLandmarker, build_mediapipe_onnx), `nets`
@@ -19,8 +19,6 @@ from __future__ import annotations
 
 _EXPORTS = {
     "InitConfig": "egopressure.init.config",
-    "STAGE": "egopressure.init.stage",
-    "run_init": "egopressure.init.stage",
     "Initializer": "egopressure.init.initializer",
     "resolved_models": "egopressure.init.config",
     "SamSegmenter": "egopressure.init.sam",

@@ -3,7 +3,7 @@
 of the stage's code version (`StageDef.files`), so pointing the config at
 other ONNX files, or replacing a file in place, re-runs init and everything
 after it. The algorithm is `egopressure.init.initializer`, the
-stage `egopressure.init.stage`."""
+stage `egopressure.stages.init`."""
 
 from __future__ import annotations
 

@@ -70,7 +70,7 @@ the calibration sequence's init, the start of the session's critical path
 (init -> calibration -> every other sequence's pose).
 
 `Initializer.run` computes every frame of a sequence from its frames
-(`SequenceFrames`) into a writer's file; the stage (`egopressure.init.stage`)
+(`SequenceFrames`) into a writer's file; the stage (`egopressure.stages.init`)
 opens the store around it, and its config is `egopressure.init.config`.
 """
 

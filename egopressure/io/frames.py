@@ -21,7 +21,7 @@ import h5py
 import numpy as np
 
 from egopressure.io.ingest import IngestedSequence
-from egopressure.pipeline import StageRef
+from egopressure.stages.contract import StageRef
 from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN, RigCalibration
 from egopressure.rig.registration import depth_pixel_rays, register_depth_to_color
 

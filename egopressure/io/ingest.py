@@ -1,4 +1,5 @@
-"""Ingest stage: one raw sequence -> the store's `ingest` file.
+"""Ingest: one raw sequence -> the `ingest` stage file (the stage:
+`egopressure.stages.ingest`).
 
 Both raw layouts (docs/raw-session.md) give the same file. Frame folders:
 every image is decoded once to validate it (an unreadable or truncated file
@@ -51,13 +52,9 @@ from egopressure.configbase import ConfigBase
 from egopressure.io.k4a import CaptureStats, K4aError
 from egopressure.io.raw import MarkerLog, RawSequence, RawSession, RawSessionError, SequenceMeta, jpeg_size
 from egopressure.io.store import SequenceStore, StageWriter, read_bytes, write_array, write_bytes_list
-from egopressure.pipeline import RawRef, StageDef, StageResult
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import CAMERA_TOKENS, RigCalibration
 from egopressure.rig.timing import RigTiming
-
-STAGE = StageDef("ingest", code=__name__, version="1")
-
 
 class IngestConfig(ConfigBase):
     """Ingest: raw session -> store."""
@@ -71,26 +68,6 @@ class IngestConfig(ConfigBase):
     compressed the (noisy, 16-bit) depth and IR only 1.06-1.44x. A store short of disk sets 'lzf'."""
     gap_factor: float = 1.5
     """A device-clock step above gap_factor x trigger period marks dropped frames."""
-
-
-def raw_ref(session: RawSession, sequence: str) -> RawRef:
-    """The ingest stage's upstream: a raw sequence, keyed by its content."""
-    return RawRef("raw-sequence", str(session.sequences[sequence].dir), session.sequence_key(sequence), sequence)
-
-
-def run_ingest(store: SequenceStore, raw: RawRef, cfg: IngestConfig, session: RawSession | None = None,
-               progress: Progress = NULL_PROGRESS) -> StageResult:
-    """Ingest the raw sequence `raw` into `store` (see the module docstring)."""
-    if session is None:
-        from egopressure.io.raw import read_raw_session
-
-        session = read_raw_session(Path(raw.path).parent)
-    seq = session.sequences[raw.sequence]
-
-    def compute(out: StageWriter) -> None:
-        _ingest(session, seq, cfg, out, progress)
-
-    return STAGE.run(store, {"raw": raw}, cfg, compute)
 
 
 def _decode(path: Path, flags: int, kind: str) -> np.ndarray:
@@ -189,7 +166,9 @@ def _read_recording(seq: RawSequence, token: str, calib, pool) -> _Camera:
                    sum(stats.incomplete.values()))
 
 
-def _ingest(session: RawSession, seq: RawSequence, cfg: IngestConfig, out: StageWriter, progress: Progress) -> None:
+def ingest_sequence(session: RawSession, seq: RawSequence, cfg: IngestConfig, out: StageWriter,
+                    progress: Progress = NULL_PROGRESS) -> None:
+    """Read and validate every stream of `seq` and write them into the stage file of `out` (layout: the module docstring)."""
     t_start = time.perf_counter()
     f = out.h5
     f.attrs["session"] = session.session_id

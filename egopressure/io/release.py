@@ -1,8 +1,8 @@
 """Export an annotated sequence to the public EgoPressure release layout
 (FORMATS.md; field shapes in `egopressure.io.release_schema`).
 
-The export stage `run_export(store, ingest, sync, tracking, init, shape, cfg)`
-writes one sequence under its session's release root
+`export_sequence` writes one sequence into a release root; the export stage
+(`egopressure.stages.export.run_export`) calls it with its session's root
 `<workspace>/<cfg.release_dir>/<session>/` (`release_root_for`):
 
 ```
@@ -59,7 +59,7 @@ import pyarrow.parquet as pq
 
 from pydantic import Field
 
-from egopressure.assets import AssetsConfig, hand_model_files
+from egopressure.assets import AssetsConfig
 from egopressure.configbase import ConfigBase
 from egopressure.hand.loader import load_hand_model
 from egopressure.io.frames import SequenceFrames
@@ -70,16 +70,11 @@ from egopressure.io.release_schema import (
     PRESSURE_SCHEMA,
     ShapeAnnotation,
     image_schema,
-    read_shape_annotation,
     sequence_name,
     shard_name,
 )
-from egopressure.io.store import SequenceStore, StageWriter
-from egopressure.pipeline import StageDef, StageRef, StageResult
 from egopressure.progress import NULL_PROGRESS, Progress
-from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN, STATIC_TOKENS, CameraCalibration, project_points
-
-STAGE = StageDef("export", code=__name__, version="1", files=hand_model_files)
+from egopressure.rig.camera import CAMERA_TOKENS, STATIC_TOKENS, CameraCalibration, project_points
 
 STAGING_DIRNAME = ".staging"
 
@@ -155,76 +150,6 @@ def hand_silhouette(vertices_world: np.ndarray, faces: np.ndarray, R: np.ndarray
     if len(tri):
         cv2.fillPoly(out, list(tri), 255, lineType=cv2.LINE_8, shift=shift)
     return out
-
-
-def release_root_for(store: SequenceStore, cfg: ExportConfig) -> Path:
-    """The release root of the store's session: `<release_dir>/<session>/`,
-    `cfg.release_dir` resolved against the workspace (the store root's
-    parent). A release root per session, because two sessions may hold
-    sequences of the same release name `<participant>_<gesture>_<hand>` (a
-    gesture recorded again): each root is a complete release layout, and
-    `import-release` of it gets the session back by the root's name."""
-    p = Path(cfg.release_dir)
-    base = p if p.is_absolute() else store.root.parent / p
-    return base / store.session if store.session else base
-
-
-# -- stage ---------------------------------------------------------------------------------------
-
-
-def run_export(store: SequenceStore, ingest: StageRef, sync: StageRef, tracking: StageRef, init: StageRef | None,
-               shape: StageRef, cfg: ExportConfig, progress: Progress = NULL_PROGRESS) -> StageResult:
-    """Export the sequence to the release layout (see the module docstring).
-
-    Returns the stage result; `summary` holds the release root, the sequence's
-    three paths and the totals; the full manifest is in the stage file."""
-    upstream = {"ingest": ingest, "sync": sync, "tracking": tracking, "shape": shape}
-    if init is not None:
-        upstream["init"] = init
-    key = STAGE.key(list(upstream.values()), cfg)
-    if store.has(STAGE.name, key) and not _manifest_intact(store):
-        progress.message(f"export {store.id}: release files changed or missing; exporting again")
-        store.delete(STAGE.name)
-    root = release_root_for(store, cfg)
-
-    def compute(out: StageWriter) -> None:
-        with SequenceFrames(ingest, sync, tracking) as frames:
-            ann = read_shape_annotation(shape.path)
-            init_masks = None
-            if init is not None and cfg.mask_source == "init":
-                init_masks = h5py.File(init.path, "r")
-            try:
-                manifest = export_sequence(frames, ann, root, cfg, init_masks, progress)
-            finally:
-                if init_masks is not None:
-                    init_masks.close()
-        out.h5.attrs["manifest_json"] = json.dumps(manifest, sort_keys=True)
-        out.metrics["files"] = len(manifest["files"])
-        out.metrics["bytes"] = sum(f["bytes"] for f in manifest["files"].values())
-        out.metrics["frames"] = manifest["frames"]
-        out.metrics["annotated_frames"] = manifest["annotated_frames"]
-        out.summary.update({k: manifest[k] for k in ("release_root", "participant", "sequence", "frames")})
-
-    return STAGE.run(store, upstream, cfg, compute)
-
-
-def read_export_manifest(store: SequenceStore) -> dict:
-    """The manifest recorded by the export stage of `store`."""
-    with store.open(STAGE.name) as f:
-        return json.loads(f.attrs["manifest_json"])
-
-
-def _manifest_intact(store: SequenceStore) -> bool:
-    try:
-        m = read_export_manifest(store)
-    except Exception:
-        return False
-    root = Path(m["release_root"])
-    for rel, info in m["files"].items():
-        p = root / rel
-        if not p.is_file() or p.stat().st_size != info["bytes"]:
-            return False
-    return True
 
 
 # -- the writer ------------------------------------------------------------------------------------
@@ -432,5 +357,4 @@ def _write_sequence(frames: SequenceFrames, ann: ShapeAnnotation, paths: Release
     return mask_sources
 
 
-__all__ = ["ExportConfig", "ReleaseFormatError", "ReleasePaths", "STAGE", "export_sequence",
-           "hand_silhouette", "read_export_manifest", "release_root_for", "run_export"]
+__all__ = ["ExportConfig", "ReleaseFormatError", "ReleasePaths", "export_sequence", "hand_silhouette"]

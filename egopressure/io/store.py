@@ -493,8 +493,9 @@ def write_bytes_list(group: h5py.Group, name: str, items: list[bytes]) -> h5py.D
     ds = group.create_dataset(name, shape=(len(items),), dtype=BYTES_DTYPE)
     if items:  # one write of all blobs (a write per item costs 3-6x more)
         blobs = np.empty(len(items), dtype=object)
-        blobs[:] = [np.frombuffer(b, dtype=np.uint8) for b in items]
-        ds[...] = blobs
+        for i, b in enumerate(items):  # element by element: blobs of one length must not become a 2-D array
+            blobs[i] = np.frombuffer(b, dtype=np.uint8)
+        ds.write_direct(blobs)  # (`ds[...] = blobs` would broadcast blobs of one length as a 2-D array)
     return ds
 
 

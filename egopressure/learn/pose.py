@@ -45,7 +45,7 @@ from egopressure.configbase import ConfigBase, canonical_json, content_hash
 from egopressure.io.frames import SequenceFrames
 from egopressure.io.release_schema import read_shape_annotation
 from egopressure.io.store import SequenceStore, StageWriter, write_array
-from egopressure.pipeline import StageDef, StageRef, StageResult
+from egopressure.stages.contract import StageDef, StageRef, StageResult
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import CAMERA_TOKENS, Intrinsics, project_points, transform_points
 

@@ -21,7 +21,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from egopressure.pipeline import StageRef
+from egopressure.stages.contract import StageRef
 from egopressure.qa.clicks import FINGERS, TIP_KEYPOINTS, ManualClicks
 from egopressure.qa.clicks import read_clicks
 from egopressure.qa.tip_triangulation import MAX_REPROJECTION_PX, triangulate_clicks

@@ -34,7 +34,7 @@ import h5py
 import numpy as np
 
 from egopressure.io.store import SequenceStore, Workspace
-from egopressure.pipeline import StageRef
+from egopressure.stages.contract import StageRef
 from egopressure.qa.metrics import GROUNDTRUTH_METRICS, STAGES
 
 STAGE_TITLES = {"init": "Initial", "pose": "Pose.", "shape": "Pose. + Shape."}

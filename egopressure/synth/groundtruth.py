@@ -181,7 +181,7 @@ def _py(v):
 def groundtruth_ref(session_dir: str | os.PathLike, sequence: str) -> "RawRef":
     """The ground-truth file of `sequence` as an upstream input (content-keyed)."""
     from egopressure.io.raw import hash_files
-    from egopressure.pipeline import RawRef
+    from egopressure.stages.contract import RawRef
 
     gt = groundtruth_dir(session_dir)
     path = gt / f"{sequence}.h5"

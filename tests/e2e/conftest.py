@@ -403,7 +403,8 @@ def fingerprint_store(workspace: Path) -> dict:
 
     # manifest_json: the export's digests of release files, which carry the session's own id and paths
     # (the release's content is checked by tests/io/test_release.py)
-    skip = {"write_id", "created_utc", "computed_by", "metrics_json", "manifest_json"}
+    # inputs_json: the raw sequence's path (where this copy of the session lies) beside its content key
+    skip = {"write_id", "created_utc", "computed_by", "metrics_json", "manifest_json", "inputs_json"}
     ws = Workspace(workspace)
     root = str(Path(workspace).resolve())
     out = {}

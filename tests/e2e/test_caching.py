@@ -10,7 +10,7 @@ import pytest
 
 from egopressure.config import load_config
 from egopressure.io.store import Workspace
-from egopressure.stages import STAGES, stages_for
+from egopressure.stages.registry import STAGES, stages_for
 from flows.process_session import run_process_session
 
 pytestmark = [pytest.mark.services, pytest.mark.slow]
@@ -85,9 +85,10 @@ def test_incremental_reruns_count_real_executions(lab, tmp_path):
                                                             preset="quick"))
     expected = sorted({(calib, "calibration")} | {(gesture, st) for st in per_sequence[gesture]})
     assert _ran(rows) == expected
-    now = _write_ids(ws)
+    now = _write_ids(ws)  # keyed by sequence id <session>/<sequence>
+    rewritten = {(f"{SESSION}/{seq}", st) for seq, st in expected}
     for key, wid in ids.items():
-        assert (now[key] == wid) == (key not in expected), key
+        assert (now[key] == wid) == (key not in rewritten), key
 
 
 def check_mlflow_records(uri: str, experiment: str, ws, calib: str, gesture: str) -> None:

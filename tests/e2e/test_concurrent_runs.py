@@ -11,8 +11,8 @@ import pytest
 
 from egopressure.config import load_config
 from egopressure.io.store import Workspace
-from egopressure.pipeline import stage_key
-from egopressure.stages import STAGES
+from egopressure.stages.contract import stage_key
+from egopressure.stages.registry import STAGES
 from flows.process_session import run_process_session
 
 pytestmark = [pytest.mark.services, pytest.mark.slow]

@@ -28,7 +28,7 @@ from pathlib import Path
 import pytest
 
 from egopressure.config import load_config
-from egopressure.stages import STAGES
+from egopressure.stages.registry import STAGES
 
 pytestmark = [pytest.mark.services, pytest.mark.slow]
 
@@ -268,15 +268,15 @@ STORE_ENOSPC_BUG = (
 _ENOSPC_CANARY = r"""
 import sys
 from egopressure.config import PipelineConfig
-from egopressure.io.ingest import raw_ref
+from egopressure.stages.ingest import raw_ref
 from egopressure.io.raw import read_raw_session
 from egopressure.io.store import SequenceStore, StoreError
-from egopressure.stages import STAGES
+from egopressure.stages.registry import STAGES
 session = read_raw_session(sys.argv[1])
 entry = next(iter(STAGES.values()))  # the first stage reads the raw session only
 seq = next(iter(session.sequences))
 try:
-    entry.load()(SequenceStore(sys.argv[2], seq), **{u: raw_ref(session, seq) for u in entry.upstream},
+    entry.run(SequenceStore(sys.argv[2], seq), **{u: raw_ref(session, seq) for u in entry.upstream},
                  cfg=PipelineConfig().section(entry.section))
 except StoreError as exc:
     print("STORE-ERROR", exc, flush=True)

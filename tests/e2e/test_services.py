@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from egopressure.config import SHARED_SECTIONS, PipelineConfig
-from egopressure.stages import STAGES, is_calibration_sequence, stages_for
+from egopressure.stages.registry import STAGES, is_calibration_sequence, stages_for
 
 pytestmark = [pytest.mark.services, pytest.mark.slow]
 

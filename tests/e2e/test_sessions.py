@@ -10,7 +10,7 @@ import pytest
 
 from egopressure.config import load_config
 from egopressure.io.store import Workspace
-from egopressure.stages import stages_for
+from egopressure.stages.registry import stages_for
 from egopressure.status import workspace_status
 from flows.export import export_release
 from flows.process_session import run_process_session

@@ -16,7 +16,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # sim_setup (the importlib import mode adds no path)
 
 from egopressure.fit.config import CalibrationConfig, PoseConfig, RenderObjectiveConfig  # noqa: E402
-from egopressure.pipeline import StageResult  # noqa: E402
+from egopressure.stages.contract import StageResult  # noqa: E402
 
 POSE_CFG = PoseConfig(render=RenderObjectiveConfig(crop_schedule=((32, 12),)), first_batch_iterations_factor=1.0)
 """A short schedule (one 32-pixel level, 12 Adam iterations per batch): ~1 s per frame on one core,
@@ -46,8 +46,8 @@ def fit_workspace(session_dir: Path, root: Path) -> FitWorkspace:
     torch.set_num_threads(1)
     from sim_setup import prepare_session
 
-    from egopressure.fit.calibration import run_calibration
-    from egopressure.fit.pose_stage import run_pose
+    from egopressure.stages.calibration import run_calibration
+    from egopressure.stages.pose import run_pose
 
     seqs = prepare_session(session_dir, root)
     cal = next(s for s in seqs.values() if s.is_calibration)

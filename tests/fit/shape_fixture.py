@@ -13,7 +13,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # sim_setup (the importlib import mode adds no path)
 
 from egopressure.fit.config import PoseConfig, RenderObjectiveConfig, ShapeConfig  # noqa: E402
-from egopressure.pipeline import StageRef  # noqa: E402
+from egopressure.stages.contract import StageRef  # noqa: E402
 
 POSE_CFG = PoseConfig(render=RenderObjectiveConfig(crop_schedule=((32, 8),)), betas_fallback="init",
                       first_batch_iterations_factor=1.0)
@@ -46,10 +46,10 @@ def annotated_workspace(session_dir: Path, root: Path) -> AnnotatedWorkspace:
     torch.set_num_threads(1)
     from sim_setup import InitNoise, prepare_session
 
-    from egopressure.fit.pose_stage import run_pose
-    from egopressure.fit.shape_refinement import run_shape
+    from egopressure.stages.pose import run_pose
+    from egopressure.stages.shape import run_shape
     from egopressure.qa.config import QaConfig
-    from egopressure.qa.stage import groundtruth_for, run_qa
+    from egopressure.stages.qa import groundtruth_for, run_qa
     from egopressure.synth.groundtruth import groundtruth_dir
 
     names = [p.stem for p in groundtruth_dir(session_dir).glob("*.h5")]

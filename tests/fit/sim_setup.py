@@ -26,10 +26,11 @@ import torch
 
 from egopressure.hand import HandLayer
 from egopressure.hand.pca import articulation_to_pca, pca_to_articulation
-from egopressure.io.ingest import IngestConfig, raw_ref, run_ingest
+from egopressure.io.ingest import IngestConfig
+from egopressure.stages.ingest import raw_ref, run_ingest
 from egopressure.io.raw import read_raw_session
 from egopressure.io.store import SequenceStore, write_array
-from egopressure.pipeline import StageDef, StageRef
+from egopressure.stages.contract import StageDef, StageRef
 from egopressure.rig.camera import CAMERA_TOKENS, STATIC_TOKENS
 from egopressure.rig.pad import apply_noise_floor, counts_to_kpa
 from egopressure.synth import load_groundtruth

@@ -16,8 +16,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fit_workspace import (CALIBRATION_CFG, TIPS, canonical_vertices, fit_workspace, groundtruth_hand,  # noqa: E402
                            hand_from_params)
 
-from egopressure.fit.calibration import (CalibrationError, betas_step_scale, calibration_plan,  # noqa: E402
-                                         run_calibration)
+from egopressure.fit.calibration import CalibrationError, betas_step_scale, calibration_plan
+from egopressure.stages.calibration import run_calibration
 from egopressure.io.raw import SequenceMeta  # noqa: E402
 
 

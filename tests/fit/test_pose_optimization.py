@@ -20,7 +20,7 @@ from egopressure.fit.calibration import CalibrationMissingError  # noqa: E402
 from egopressure.fit.config import PoseConfig, RenderObjectiveConfig  # noqa: E402
 from egopressure.fit.pose_optimization import (FLAG_BETAS_FALLBACK, FLAG_REVERTED, LOSS_NAMES, Fitter,  # noqa: E402
                                                align_translation, pose_optimization)
-from egopressure.fit.pose_stage import run_pose  # noqa: E402
+from egopressure.stages.pose import run_pose  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -236,7 +236,7 @@ def test_a_frame_with_one_usable_view_is_flagged_not_fitted(ws, tmp_path):
 
     from egopressure.fit.config import ShapeConfig
     from egopressure.fit.pose_optimization import FLAG_FEW_VIEWS
-    from egopressure.fit.shape_refinement import run_shape
+    from egopressure.stages.shape import run_shape
     from egopressure.io.store import SequenceStore
 
     seq = ws.gesture_seq

@@ -15,8 +15,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from egopressure.fit.pressure_render import (SupersampledPadCamera, VirtualPressureRenderer,  # noqa: E402
                                              pressure_reprojection_metrics)
-from egopressure.fit.shape_refinement import (LOSS_NAMES, release_to_uv_pressure_kpa,  # noqa: E402
-                                              uv_pressure_to_release)
+from egopressure.fit.shape_refinement import LOSS_NAMES, release_to_uv_pressure_kpa, uv_pressure_to_release
 from egopressure.rig.pad import GRID_COLS, GRID_ROWS, grid_to_pad_xy  # noqa: E402
 
 

@@ -3,7 +3,7 @@ table, the HTML report; plain functions, no server."""
 
 import json
 
-from egopressure.stages import STAGES
+from egopressure.stages.registry import STAGES
 from flows.monitoring import (QUALITY_STAGE, artifact_key, html_files_named_in, html_report, quality_markdown,
                               quality_table, session_id_of, session_tags, table_stage)
 from tiny_session import write_tiny_session

@@ -3,7 +3,7 @@ exactly that stage's section. The flow runs themselves, caching across them
 included, run on the lab's services (tests/e2e/test_caching.py)."""
 
 from egopressure.config import SHARED_SECTIONS, load_config
-from egopressure.stages import STAGES
+from egopressure.stages.registry import STAGES
 
 CHANGE = {
     "ingest": "ingest.gap_factor=1.6",

@@ -8,10 +8,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from egopressure.io.ingest import IngestConfig, raw_ref, run_ingest
+from egopressure.io.ingest import IngestConfig
+from egopressure.stages.ingest import raw_ref, run_ingest
 from egopressure.io.raw import read_raw_session
 from egopressure.io.store import SequenceStore
-from egopressure.pipeline import StageRef
+from egopressure.stages.contract import StageRef
 from egopressure.rig.camera import CAMERA_TOKENS
 
 

@@ -202,7 +202,8 @@ def sim_sequence(tmp_path_factory):
 def test_stage_depth_root_beats_the_keypoint_triangulation(sim_sequence):
     import h5py
 
-    from egopressure.init.stage import InitConfig, run_init
+    from egopressure.init.config import InitConfig
+    from egopressure.stages.init import run_init
     from egopressure.synth.groundtruth import load_groundtruth
 
     session, seq, store, ing, sync = sim_sequence
@@ -274,8 +275,9 @@ def test_view_evidence_is_zero_inside_the_mask(scene, right_hand):
 
 
 def test_depth_options_change_the_stage_key():
-    from egopressure.init.stage import STAGE, InitConfig
-    from egopressure.pipeline import StageRef
+    from egopressure.init.config import InitConfig
+    from egopressure.stages.init import STAGE
+    from egopressure.stages.contract import StageRef
 
     up = [StageRef("s", "ingest", "a" * 32, "x"), StageRef("s", "sync", "b" * 32, "y")]
     keys = {STAGE.key(up, InitConfig(**kw)) for kw in
@@ -293,7 +295,8 @@ def test_neutral_start_escapes_a_wrong_articulation(right_hand):
     does not pull it away."""
     from egopressure.hand.lbs import HandLayer
     from egopressure.init.depth_fit import hand_cloud
-    from egopressure.init.stage import InitConfig, Initializer
+    from egopressure.init.config import InitConfig
+    from egopressure.init.initializer import Initializer
 
     fp = _pose()
     fp[3:] = right_hand.hands_mean + np.random.default_rng(3).normal(0, 0.1, 45)

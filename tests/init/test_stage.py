@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 
 from egopressure.assets import AssetsConfig, ModelFiles
-from egopressure.init.stage import FLAG_FEW_VIEWS, FLAG_SKIPPED, STAGE, InitConfig, resolved_models
-from egopressure.pipeline import StageDef, StageRef
+from egopressure.init.config import InitConfig, resolved_models
+from egopressure.init.initializer import FLAG_FEW_VIEWS, FLAG_SKIPPED
+from egopressure.stages.init import STAGE
+from egopressure.stages.contract import StageDef, StageRef
 
 
 def _user_models(tmp_path, tiny_onnx, tag=""):
@@ -35,7 +37,7 @@ def test_stage_key_follows_the_model_files(tmp_path, tiny_onnx):
     assert k2 != k1
     # The code version carries the digest; a downstream stage's key follows init's key.
     assert STAGE.code_version(cfg) != STAGE.code_version(InitConfig())
-    downstream = StageDef("pose", code="egopressure.pipeline", version="1")
+    downstream = StageDef("pose", code="egopressure.stages.contract", version="1")
     keys = {downstream.key([StageRef("s", "init", k, "z")], None) for k in (k1, k2)}
     assert len(keys) == 2
     # Same files, different threads: still a different key only if the config differs (threads is config).
@@ -51,7 +53,7 @@ def test_sam_hamer_backend_needs_paths():
 
 
 def test_missing_model_file_is_named(tmp_path, tiny_onnx):
-    from egopressure.init.stage import Initializer
+    from egopressure.init.initializer import Initializer
 
     paths = _user_models(tmp_path, tiny_onnx)
     paths["regressor"] = str(tmp_path / "none.onnx")
@@ -78,7 +80,7 @@ def blanked_sequence(tmp_path_factory):
 
 @pytest.mark.slow
 def test_stage_on_session_with_a_blind_camera(blanked_sequence, tiny_onnx, tmp_path):
-    from egopressure.init.stage import run_init
+    from egopressure.stages.init import run_init
     from egopressure.synth.groundtruth import load_groundtruth
 
     session, seq, store, ing, sync = blanked_sequence
@@ -122,7 +124,7 @@ def test_stage_on_session_with_a_blind_camera(blanked_sequence, tiny_onnx, tmp_p
 def test_calibration_sequence_initializes_only_the_calibration_frames(tmp_path, tiny_onnx):
     """On a β-calibration sequence init runs on the frames t % calibration_frame_stride == 0
     only; the others are written empty and flagged, never dropped."""
-    from egopressure.init.stage import run_init
+    from egopressure.stages.init import run_init
     from egopressure.synth.config import sim_preset
     from egopressure.synth.session import simulate_session
     from sim_helpers import ingest_and_sync

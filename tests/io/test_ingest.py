@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from egopressure.io.ingest import IngestConfig, IngestedSequence, raw_ref, run_ingest
+from egopressure.io.ingest import IngestConfig, IngestedSequence
+from egopressure.stages.ingest import raw_ref, run_ingest
 from egopressure.io.raw import RawSessionError, read_raw_session
 from egopressure.io.store import Workspace
 
@@ -90,7 +91,8 @@ def test_colour_size_must_match_calibration(tiny_session, tmp_path):
 _KILL_SCRIPT = """
 import sys
 sys.path.insert(0, {tests!r})
-from egopressure.io.ingest import IngestConfig, raw_ref, run_ingest
+from egopressure.io.ingest import IngestConfig
+from egopressure.stages.ingest import raw_ref, run_ingest
 from egopressure.io.raw import read_raw_session
 from egopressure.io.store import Workspace
 s = read_raw_session({session!r})

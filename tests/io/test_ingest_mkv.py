@@ -8,7 +8,8 @@ import h5py
 import numpy as np
 import pytest
 
-from egopressure.io.ingest import IngestConfig, IngestedSequence, raw_ref, run_ingest
+from egopressure.io.ingest import IngestConfig, IngestedSequence
+from egopressure.stages.ingest import raw_ref, run_ingest
 from egopressure.io.k4a import K4aRecording
 from egopressure.io.raw import RawSessionError, read_raw_session
 from egopressure.io.store import Workspace

@@ -174,3 +174,13 @@ def test_writer_lock_admits_one_thread_at_a_time(tmp_path):
     assert overlaps == [1, 1, 1, 1]
     with store.writer_lock("shape"), store.writer_lock("pose"):  # one lock per stage
         pass
+
+
+def test_bytes_of_one_length_roundtrip(tmp_path):
+    """Blobs of equal length are still a list of blobs (numpy would make them one 2-D array)."""
+    store = SequenceStore(tmp_path, "s")
+    blobs = [bytes([i]) * 5 for i in range(4)]
+    with store.publish("ingest", "k") as out:
+        write_bytes_list(out.h5, "color", blobs)
+    with store.open("ingest") as f:
+        assert [read_bytes(f["color"], i) for i in range(4)] == blobs

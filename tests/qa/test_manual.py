@@ -190,7 +190,7 @@ def _write_annotation(path, keypoints, has):
 def test_end_to_end_on_simulated_clicks(sim_session_dir, sim_seq, tmp_path):
     """Noisy clicks -> CSV -> triangulation with the 2 px filter -> errors of
     an annotation that is the ground truth shifted by 3 mm, and of the noisy init."""
-    from egopressure.pipeline import StageRef
+    from egopressure.stages.contract import StageRef
     from egopressure.synth import load_groundtruth
 
     clicks = simulate_clicks(sim_session_dir, sim_seq.name, noise_px=0.3, seed=3)

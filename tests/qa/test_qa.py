@@ -124,8 +124,8 @@ def test_qa_stage_layout_and_table(annotated):
 def test_qa_flags_a_frame_whose_mesh_is_off(annotated, tmp_path):
     """Move one frame's annotated mesh 4 cm: that frame is flagged (mask loss), the others are not more flagged."""
     from egopressure.io.store import SequenceStore
-    from egopressure.pipeline import StageRef
-    from egopressure.qa.stage import run_qa
+    from egopressure.stages.contract import StageRef
+    from egopressure.stages.qa import run_qa
 
     seq = annotated.seq
     bad_path = tmp_path / "shape_bad.h5"

@@ -8,7 +8,7 @@ import numpy as np
 
 from egopressure.io.ingest import IngestedSequence
 from egopressure.io.store import SequenceStore, StageWriter
-from egopressure.pipeline import StageDef, StageRef, StageResult
+from egopressure.stages.contract import StageDef, StageRef, StageResult
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN
 from egopressure.tracking.config import TrackingConfig

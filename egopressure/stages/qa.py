@@ -38,7 +38,7 @@ from egopressure.fit.pose_optimization import resolve_device
 from egopressure.fit.pressure_render import VirtualPressureRenderer, pressure_reprojection_metrics
 from egopressure.hand.lbs import HandLayer
 from egopressure.hand.loader import load_hand_model
-from egopressure.pipeline import RawRef, StageDef
+from egopressure.stages.contract import RawRef, StageDef
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.qa.config import QaConfig
 from egopressure.qa.clicks import TIP_KEYPOINTS

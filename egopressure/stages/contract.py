@@ -22,7 +22,6 @@ stage whose output is current costs one attribute read.
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -190,8 +189,3 @@ def check_upstream(stage: str, upstream: Mapping[str, Upstream]) -> None:
         found = f"key {info.key[:12]}" if info is not None else "no complete output"
         raise StoreError(f"stage {stage}: upstream {name!r} ({u.path}) now holds {found}, not the key "
                          f"{u.key[:12]} this run was handed: another run replaced it; run again")
-
-
-def load_stage_def(module: str, attr: str = "STAGE") -> StageDef:
-    """Import `module` and return its `StageDef` (for registries)."""
-    return getattr(importlib.import_module(module), attr)

@@ -13,7 +13,7 @@ from __future__ import annotations
 from egopressure.init.config import InitConfig, resolved_models
 from egopressure.init.initializer import FLAG_FEW_VIEWS, FLAG_SKIPPED, Initializer
 from egopressure.io.store import SequenceStore, StageWriter
-from egopressure.pipeline import StageDef, StageRef, StageResult, Upstream
+from egopressure.stages.contract import StageDef, StageRef, StageResult, Upstream
 from egopressure.progress import NULL_PROGRESS, Progress
 
 
