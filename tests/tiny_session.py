@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from egopressure.io.raw import MarkerLog, RawSessionWriter, SequenceMeta
+from egopressure.io.raw import MarkerLog, SequenceMeta
+from egopressure.io.raw_writer import RawSessionWriter
 from egopressure.rig.camera import CAMERA_TOKENS, CameraCalibration, Intrinsics, look_at, rt_to_matrix
 from egopressure.rig.timing import RigTiming
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from egopressure.io.k4a import K4aDeviceConfig
 from egopressure.io.k4a_calibration import COLOR_RESOLUTIONS, DEPTH_MODES, ModeInfo, factory_calibration_json
-from egopressure.io.raw import RecordingDevice
+from egopressure.io.raw_writer import RecordingDevice
 from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN, Intrinsics, RigCalibration
 from egopressure.rig.timing import RigTiming
 

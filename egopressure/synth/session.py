@@ -7,7 +7,7 @@ capture (clocks, the keyframed hand motion and its contact with the pad at
 every trigger pulse and every pad frame, the tissue deformation, the pressure
 grids, the head-mounted camera's poses), then a process pool renders the
 trigger pulses (`egopressure.synth.frames.render_frame`) and this process
-writes everything through `egopressure.io.raw.RawSessionWriter`, and the
+writes everything through `egopressure.io.raw_writer.RawSessionWriter`, and the
 ground truth beside the session (`egopressure.synth.groundtruth`).
 
 Determinism: every random draw comes from a Generator seeded by the config's
@@ -39,7 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from egopressure.configbase import canonical_json
-from egopressure.io.raw import RawSessionWriter, SequenceMeta
+from egopressure.io.raw import SequenceMeta
+from egopressure.io.raw_writer import RawSessionWriter
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN, RigCalibration, rt_to_matrix
 from egopressure.rig.markers import default_marker_layout

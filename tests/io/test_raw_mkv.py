@@ -9,9 +9,8 @@ import numpy as np
 import pytest
 
 from egopressure.io.k4a import K4aDeviceConfig
-from egopressure.io.raw import (
-    MarkerLog, RawSessionError, RawSessionWriter, RecordingDevice, SequenceMeta, read_raw_session,
-)
+from egopressure.io.raw import MarkerLog, RawSessionError, SequenceMeta, read_raw_session
+from egopressure.io.raw_writer import RawSessionWriter, RecordingDevice
 from egopressure.rig.camera import CAMERA_TOKENS, CameraCalibration, Intrinsics, RigCalibration, look_at, rt_to_matrix
 from egopressure.rig.timing import RigTiming
 from egopressure.synth.mkv import synthetic_devices
