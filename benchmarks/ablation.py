@@ -183,15 +183,15 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     from sim_setup import prepare_session
 
-    from egopressure.stages.calibration import run_calibration
-    from egopressure.stages.pose import run_pose
-    from egopressure.stages.shape import run_shape
     from egopressure.io.store import SequenceStore
     from egopressure.qa.clicks import simulate_clicks
     from egopressure.qa.config import QaConfig
     from egopressure.qa.manual import evaluate_against_clicks, pool_evaluations, read_init_keypoints
-    from egopressure.stages.qa import groundtruth_for, run_qa
     from egopressure.qa.tip_triangulation import MAX_REPROJECTION_PX
+    from egopressure.stages.calibration import run_calibration
+    from egopressure.stages.pose import run_pose
+    from egopressure.stages.qa import groundtruth_for, run_qa
+    from egopressure.stages.shape import run_shape
 
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     variants = ["full"] + [v for v in variants if v != "full"]

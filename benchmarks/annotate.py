@@ -140,8 +140,8 @@ def run_once(session: Path, store_root: Path, device: str) -> dict:
     """Fresh stores -> calibration + pose; timings and the output refs."""
     from sim_setup import prepare_session
 
-    from egopressure.stages.calibration import run_calibration
     from egopressure.fit.config import CalibrationConfig, PoseConfig, ShapeConfig
+    from egopressure.stages.calibration import run_calibration
     from egopressure.stages.pose import run_pose
     from egopressure.stages.shape import run_shape
 

@@ -126,8 +126,8 @@ def bench_ingest(session, name: str, tmp: Path, threads: int, **cfg) -> float:
     which keys the stage, is computed first: the flow does it for every run,
     cached or not)."""
     from egopressure.io.ingest import IngestConfig
-    from egopressure.stages.ingest import raw_ref, run_ingest
     from egopressure.io.store import Workspace
+    from egopressure.stages.ingest import raw_ref, run_ingest
 
     ws = Workspace(tmp / f"ws-{time.perf_counter_ns()}")
     ref = raw_ref(session, name)

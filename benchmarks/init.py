@@ -109,8 +109,8 @@ def heldout_session(path: Path) -> Path:
 
 def model_timings(cfg, repeats: int = 20) -> dict[str, float]:
     """Median ms per crop of each model file of `cfg` (1 onnxruntime thread)."""
-    from egopressure.init.sam import ort_session
     from egopressure.init.config import resolved_models
+    from egopressure.init.sam import ort_session
 
     out = {}
     rng = np.random.default_rng(0)
@@ -141,9 +141,9 @@ def model_timings(cfg, repeats: int = 20) -> dict[str, float]:
 
 
 def evaluate(session: Path, store_root: Path, cfg, sequences: list[str] | None = None) -> dict:
-    from egopressure.stages.init import run_init
     from egopressure.io.raw import read_raw_session
     from egopressure.rig.camera import STATIC_TOKENS
+    from egopressure.stages.init import run_init
     from egopressure.synth.groundtruth import load_groundtruth
     from sim_helpers import gt_masks, ingest_and_sync
 

@@ -86,9 +86,9 @@ def run_direct(session_dir: Path, store_root: Path) -> float:
     flow's order (calibration sequences first, their betas to the others)."""
     from egopressure.config import load_config
     from egopressure.fit.calibration import calibration_plan
-    from egopressure.stages.ingest import raw_ref
     from egopressure.io.raw import read_raw_session
     from egopressure.io.store import SequenceStore
+    from egopressure.stages.ingest import raw_ref
     from egopressure.stages.qa import groundtruth_for
     from egopressure.stages.registry import STAGES, stages_for
 

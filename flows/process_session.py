@@ -18,9 +18,9 @@ from prefect.artifacts import create_markdown_artifact
 
 from egopressure.config import PipelineConfig, config_to_yaml, validate_config
 from egopressure.fit.calibration import calibration_plan
-from egopressure.stages.ingest import raw_ref
 from egopressure.io.raw import read_raw_session
 from egopressure.io.store import sequence_id
+from egopressure.stages.ingest import raw_ref
 from egopressure.stages.qa import groundtruth_for
 from egopressure.stages.registry import STAGES
 from egopressure.status import save_run_config, workspace_config

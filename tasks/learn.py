@@ -35,8 +35,8 @@ from typing import Any
 from prefect import get_run_logger, task
 from prefect.cache_policies import CachePolicy
 
-from egopressure.configbase import canonical_json, content_hash
 from egopressure.codeversion import closure_hash
+from egopressure.configbase import canonical_json, content_hash
 from tasks.mlflow_records import MlflowProgress, MlflowTarget, create_run, end_run, mlflow_client
 
 LEARN_CODE = ("egopressure.learn.experiment", "egopressure.learn.datasets", "egopressure.learn.models",

@@ -59,9 +59,9 @@ def processed_tiny(session_dir: Path, tmp_path_factory) -> ProcessedTiny:
 
     from egopressure.config import load_config
     from egopressure.fit.calibration import calibration_plan
-    from egopressure.stages.ingest import raw_ref
     from egopressure.io.raw import read_raw_session
     from egopressure.io.store import Workspace
+    from egopressure.stages.ingest import raw_ref
     from egopressure.stages.qa import groundtruth_for
 
     threads = torch.get_num_threads()

@@ -52,8 +52,8 @@ def test_a_changed_raw_input_makes_ingest_stale(tiny_session, tmp_path):
     import numpy as np
 
     from egopressure.config import load_config
-    from egopressure.stages.ingest import raw_ref, run_ingest
     from egopressure.io.raw import read_raw_session
+    from egopressure.stages.ingest import raw_ref, run_ingest
 
     cfg = load_config()
     session = read_raw_session(tiny_session)

@@ -11,8 +11,8 @@ import h5py
 import numpy as np
 
 from egopressure.hand.pca import articulation_to_pca
-from egopressure.stages.contract import StageRef
 from egopressure.rig.camera import STATIC_TOKENS
+from egopressure.stages.contract import StageRef
 
 
 class FitInputError(ValueError):

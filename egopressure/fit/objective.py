@@ -28,10 +28,10 @@ from torch import Tensor
 from egopressure.fit.config import RenderObjectiveConfig
 from egopressure.fit.losses import appearance_loss, depth_volumetric_iou_loss, mask_iou_loss
 from egopressure.fit.observations import FrameViews
-from egopressure.render.facebox import FaceBoxRasterizer
 from egopressure.hand.model import HandModel
-from egopressure.render.obstacles import cull_fragments
 from egopressure.render.face_setup import RasterSettings
+from egopressure.render.facebox import FaceBoxRasterizer
+from egopressure.render.obstacles import cull_fragments
 from egopressure.render.shaders import DepthShader, HardSilhouetteShader, SoftSilhouetteShader, TextureShader
 
 

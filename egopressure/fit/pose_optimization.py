@@ -55,15 +55,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from egopressure.fit.config import PoseConfig
 from egopressure.assets import AssetsConfig
+from egopressure.fit.config import PoseConfig
 from egopressure.fit.inputs import InitEstimate
-from egopressure.hand.loader import load_hand_model
 from egopressure.fit.intersection import PartFilter, detect_collisions, mesh_intersection_loss, pad_collision_loss
 from egopressure.fit.losses import temporal_continuity_loss
 from egopressure.fit.objective import RenderObjective
 from egopressure.fit.observations import FrameViews, ObservationSource
 from egopressure.hand.lbs import HandLayer, HandOutput
+from egopressure.hand.loader import load_hand_model
 from egopressure.progress import NULL_PROGRESS, Progress
 
 LOSS_NAMES = ("loss_total", "L_R", "L_M", "L_A", "L_D", "L_insec", "L_pad", "L_temp")

@@ -21,9 +21,9 @@ import h5py
 import numpy as np
 
 from egopressure.io.ingest import IngestedSequence
-from egopressure.stages.contract import StageRef
 from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN, RigCalibration
 from egopressure.rig.registration import depth_pixel_rays, register_depth_to_color
+from egopressure.stages.contract import StageRef
 
 TRACK_TRACKED, TRACK_INTERPOLATED, TRACK_LOST = 0, 1, 2
 

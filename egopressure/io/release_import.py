@@ -60,11 +60,11 @@ from egopressure.io.release_schema import (
 )
 from egopressure.io.store import (SequenceStore, StageWriter, Workspace, check_name, sequence_id, write_array,
                                   write_bytes_list)
-from egopressure.stages.contract import RawRef, StageDef, StageResult
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import CAMERA_TOKENS, RigCalibration
 from egopressure.rig.pad import counts_to_kpa
 from egopressure.rig.timing import RigTiming
+from egopressure.stages.contract import RawRef, StageDef, StageResult
 
 INGEST_STAGE = StageDef("ingest", code=__name__, version="release-1")
 SYNC_STAGE = StageDef("sync", code=__name__, version="release-1")

@@ -64,8 +64,8 @@ from egopressure.io.release_schema import ShapeAnnotation, read_shape_annotation
 from egopressure.io.store import SequenceStore, Workspace
 from egopressure.learn.crops import CropCamera, crop_camera, hand_window, pad_window
 from egopressure.learn.models.keypoint_map import KeypointDepthMapConfig, keypoint_depth_map
-from egopressure.stages.contract import StageRef
 from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN, STATIC_TOKENS
+from egopressure.stages.contract import StageRef
 
 CAMERA_SELECTIONS: dict[str, tuple[str, ...]] = {
     "ego": (EGO_TOKEN,),

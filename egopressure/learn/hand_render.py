@@ -39,8 +39,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from egopressure.learn.models.losses import composite_no_pressure_background
 from egopressure.hand.uv import UVLayout, UVScatter
+from egopressure.learn.models.losses import composite_no_pressure_background
 from egopressure.render import (
     DepthShader,
     HardSilhouetteShader,

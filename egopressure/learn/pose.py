@@ -45,9 +45,9 @@ from egopressure.configbase import ConfigBase, canonical_json, content_hash
 from egopressure.io.frames import SequenceFrames
 from egopressure.io.release_schema import read_shape_annotation
 from egopressure.io.store import SequenceStore, StageWriter, write_array
-from egopressure.stages.contract import StageDef, StageRef, StageResult
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import CAMERA_TOKENS, Intrinsics, project_points, transform_points
+from egopressure.stages.contract import StageDef, StageRef, StageResult
 
 STAGE = StageDef("pose_prediction", code=__name__, version="1")
 
@@ -155,8 +155,8 @@ class OnnxPosePredictor:
     """Predictions of a HaMeR-format ONNX regressor (`egopressure.init.hamer.HandRegressor`)."""
 
     def __init__(self, path: str | os.PathLike, crop_scale: float = 1.3, threads: int = 1):
-        from egopressure.init.hamer import HandRegressor
         from egopressure.assets import sha256_file
+        from egopressure.init.hamer import HandRegressor
 
         self.regressor = HandRegressor(path, threads)
         self.crop_scale = float(crop_scale)
@@ -323,8 +323,8 @@ def annotated_pose_views(sequences, cameras=CAMERA_TOKENS, participants=None, fr
     """`egopressure.init.training.synthdata.TrainingView`s from annotated stores: the
     full colour image, the annotated mesh's silhouette, its box, the projected
     joints, and the annotation's MANO parameters in the camera frame."""
-    from egopressure.init.training.synthdata import TrainingView
     from egopressure.hand.loader import load_hand_model
+    from egopressure.init.training.synthdata import TrainingView
     from egopressure.io.release import hand_silhouette
 
     views = []

@@ -53,8 +53,8 @@ class StatisticsConfig(ConfigBase):
 
 def _vertex_pressure_tables(num_vertices: int = 778):
     """(texel_vertices (S*S, 3), valid (S*S,)) of the hand's UV layout."""
-    from egopressure.learn.hand_render import hand_uv_layout
     from egopressure.hand.uv import UVScatter
+    from egopressure.learn.hand_render import hand_uv_layout
 
     sc = UVScatter(hand_uv_layout())
     return sc.texel_vertices.numpy(), sc.valid_texels.numpy().reshape(-1), sc
@@ -86,8 +86,8 @@ def dataset_statistics(sequences, out_dir: str | os.PathLike, cfg: StatisticsCon
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from egopressure.io.frames import SequenceFrames
     from egopressure.hand.loader import load_hand_model
+    from egopressure.io.frames import SequenceFrames
 
     cfg = cfg or StatisticsConfig()
     out = Path(out_dir)

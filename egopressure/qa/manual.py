@@ -21,10 +21,10 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from egopressure.stages.contract import StageRef
 from egopressure.qa.clicks import FINGERS, TIP_KEYPOINTS, ManualClicks
 from egopressure.qa.clicks import read_clicks
 from egopressure.qa.tip_triangulation import MAX_REPROJECTION_PX, triangulate_clicks
+from egopressure.stages.contract import StageRef
 
 
 def _resolve_refs(source) -> dict:
@@ -53,8 +53,8 @@ def read_init_keypoints(init_path: str, hand_model: str) -> np.ndarray:
         side = str(f.attrs.get("hand_side", "right"))
     import torch
 
-    from egopressure.hand.loader import load_hand_model
     from egopressure.hand import HandLayer
+    from egopressure.hand.loader import load_hand_model
 
     T = len(fp)
     out = np.full((T, 21, 3), np.nan)

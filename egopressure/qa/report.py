@@ -34,8 +34,8 @@ import h5py
 import numpy as np
 
 from egopressure.io.store import SequenceStore, Workspace
-from egopressure.stages.contract import StageRef
 from egopressure.qa.metrics import GROUNDTRUTH_METRICS, STAGES
+from egopressure.stages.contract import StageRef
 
 STAGE_TITLES = {"init": "Initial", "pose": "Pose.", "shape": "Pose. + Shape."}
 ROW_TITLES = {"overall": "Overall", "with_contact": "With Contact", "without_contact": "Without Contact"}

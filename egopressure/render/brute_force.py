@@ -13,9 +13,9 @@ import torch
 from torch import Tensor
 
 from egopressure.render.cameras import Cameras
-from egopressure.render.fragments import Fragments
 from egopressure.render.face_selection import Selection, empty_selection, pick_slots
 from egopressure.render.face_setup import PAD_EDGE, FaceSetup, RasterSettings, setup_faces
+from egopressure.render.fragments import Fragments
 from egopressure.render.rasterize import evaluate_fragments
 
 

@@ -13,8 +13,8 @@ from __future__ import annotations
 from egopressure.init.config import InitConfig, resolved_models
 from egopressure.init.initializer import FLAG_FEW_VIEWS, FLAG_SKIPPED, Initializer
 from egopressure.io.store import SequenceStore, StageWriter
-from egopressure.stages.contract import StageDef, StageRef, StageResult, Upstream
 from egopressure.progress import NULL_PROGRESS, Progress
+from egopressure.stages.contract import StageDef, StageRef, StageResult, Upstream
 
 
 STAGE = StageDef("init", code=__name__, version="1", files=resolved_models)

@@ -14,8 +14,8 @@ from egopressure.fit.config import PoseConfig
 from egopressure.fit.inputs import InitEstimate
 from egopressure.fit.observations import ObservationSource
 from egopressure.fit.pose_optimization import FLAG_BETAS_FALLBACK, LOSS_NAMES, Fitter, SequenceFit, optimize_sequence
-from egopressure.stages.contract import StageDef
 from egopressure.progress import NULL_PROGRESS, Progress
+from egopressure.stages.contract import StageDef
 
 STAGE = StageDef("pose", code=__name__, version="1", files=hand_model_files)
 

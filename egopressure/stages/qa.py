@@ -38,12 +38,12 @@ from egopressure.fit.pose_optimization import resolve_device
 from egopressure.fit.pressure_render import VirtualPressureRenderer, pressure_reprojection_metrics
 from egopressure.hand.lbs import HandLayer
 from egopressure.hand.loader import load_hand_model
-from egopressure.stages.contract import RawRef, StageDef
 from egopressure.progress import NULL_PROGRESS, Progress
-from egopressure.qa.config import QaConfig
 from egopressure.qa.clicks import TIP_KEYPOINTS
+from egopressure.qa.config import QaConfig
 from egopressure.qa.metrics import (FLAG_BITS, GROUNDTRUTH_METRICS, STAGES, hard_render_losses, losses_by_stages,
                                     match_timeline, mpjpe_mm, qa_flags, v2v_mm, view_mean)
+from egopressure.stages.contract import RawRef, StageDef
 
 STAGE = StageDef("qa", code=__name__, version="1", files=hand_model_files)
 

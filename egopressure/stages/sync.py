@@ -8,9 +8,9 @@ import numpy as np
 
 from egopressure.io.ingest import IngestedSequence
 from egopressure.io.store import SequenceStore, StageWriter, write_array
-from egopressure.stages.contract import StageDef, StageRef, StageResult
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import CAMERA_TOKENS
+from egopressure.stages.contract import StageDef, StageRef, StageResult
 from egopressure.sync.config import SyncConfig
 from egopressure.sync.synchronize import CameraStream, PadStream, synchronize
 

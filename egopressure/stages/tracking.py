@@ -8,9 +8,9 @@ import numpy as np
 
 from egopressure.io.ingest import IngestedSequence
 from egopressure.io.store import SequenceStore, StageWriter
-from egopressure.stages.contract import StageDef, StageRef, StageResult
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN
+from egopressure.stages.contract import StageDef, StageRef, StageResult
 from egopressure.tracking.config import TrackingConfig
 from egopressure.tracking.track import TrackStatus, track_head
 

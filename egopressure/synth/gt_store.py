@@ -40,11 +40,11 @@ import numpy as np
 from egopressure.configbase import ConfigBase, canonical_json, content_hash
 from egopressure.io.release_schema import ShapeAnnotation, write_shape_annotation
 from egopressure.io.store import SequenceStore, StageWriter, Workspace, sequence_id
-from egopressure.stages.contract import StageDef, StageRef, StageResult
-from egopressure.synth.groundtruth import groundtruth_ref
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import STATIC_TOKENS, RigCalibration
 from egopressure.rig.pad import kpa_to_counts
+from egopressure.stages.contract import StageDef, StageRef, StageResult
+from egopressure.synth.groundtruth import groundtruth_ref
 
 GT_ANNOTATION_SOURCE = ("simulator ground truth (egopressure.synth.groundtruth via egopressure.synth.gt_store); "
                         "not the pipeline's annotation")
@@ -166,12 +166,12 @@ def build_groundtruth_workspace(session_dir: str | os.PathLike, workspace: str |
     sequence ids `<session>/<sequence>`. Stages whose output is current are
     not recomputed."""
     from egopressure.io.ingest import IngestConfig
-    from egopressure.stages.ingest import raw_ref, run_ingest
     from egopressure.io.raw import read_raw_session
-    from egopressure.sync.config import SyncConfig
+    from egopressure.stages.ingest import raw_ref, run_ingest
     from egopressure.stages.sync import run_sync
-    from egopressure.tracking.config import TrackingConfig
     from egopressure.stages.tracking import run_tracking
+    from egopressure.sync.config import SyncConfig
+    from egopressure.tracking.config import TrackingConfig
 
     session = read_raw_session(session_dir)
     ws = Workspace(workspace)

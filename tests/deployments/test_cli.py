@@ -42,9 +42,9 @@ def test_evaluate_clicks_reports_a_bad_field_with_file_and_line(tmp_path):
 def _flat_store(ws, session_dir):
     """A store of the pre-session layout: store/<sequence>/, ingested by the real stage."""
     from egopressure.io.ingest import IngestConfig
-    from egopressure.stages.ingest import raw_ref, run_ingest
     from egopressure.io.raw import read_raw_session
     from egopressure.io.store import SequenceStore
+    from egopressure.stages.ingest import raw_ref, run_ingest
 
     s = read_raw_session(session_dir)
     seq = sorted(s.sequences)[0]

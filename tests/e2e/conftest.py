@@ -47,8 +47,8 @@ leave no room for the markers' switch-on and -off events)."""
 def simulated_base(cache_root: Path) -> Path:
     """The simulated session, generated once and kept in `cache_root` under a
     key of the simulator config and source (a change of either regenerates it)."""
-    from egopressure.configbase import canonical_json, content_hash
     from egopressure.codeversion import source_hash
+    from egopressure.configbase import canonical_json, content_hash
     from egopressure.synth import sim_preset, simulate_session
 
     cfg = sim_preset("tiny", **SIM)

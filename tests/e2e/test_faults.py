@@ -268,9 +268,9 @@ STORE_ENOSPC_BUG = (
 _ENOSPC_CANARY = r"""
 import sys
 from egopressure.config import PipelineConfig
-from egopressure.stages.ingest import raw_ref
 from egopressure.io.raw import read_raw_session
 from egopressure.io.store import SequenceStore, StoreError
+from egopressure.stages.ingest import raw_ref
 from egopressure.stages.registry import STAGES
 session = read_raw_session(sys.argv[1])
 entry = next(iter(STAGES.values()))  # the first stage reads the raw session only

@@ -46,10 +46,10 @@ def annotated_workspace(session_dir: Path, root: Path) -> AnnotatedWorkspace:
     torch.set_num_threads(1)
     from sim_setup import InitNoise, prepare_session
 
-    from egopressure.stages.pose import run_pose
-    from egopressure.stages.shape import run_shape
     from egopressure.qa.config import QaConfig
+    from egopressure.stages.pose import run_pose
     from egopressure.stages.qa import groundtruth_for, run_qa
+    from egopressure.stages.shape import run_shape
     from egopressure.synth.groundtruth import groundtruth_dir
 
     names = [p.stem for p in groundtruth_dir(session_dir).glob("*.h5")]

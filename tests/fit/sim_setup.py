@@ -27,12 +27,12 @@ import torch
 from egopressure.hand import HandLayer
 from egopressure.hand.pca import articulation_to_pca, pca_to_articulation
 from egopressure.io.ingest import IngestConfig
-from egopressure.stages.ingest import raw_ref, run_ingest
 from egopressure.io.raw import read_raw_session
 from egopressure.io.store import SequenceStore, write_array
-from egopressure.stages.contract import StageDef, StageRef
 from egopressure.rig.camera import CAMERA_TOKENS, STATIC_TOKENS
 from egopressure.rig.pad import apply_noise_floor, counts_to_kpa
+from egopressure.stages.contract import StageDef, StageRef
+from egopressure.stages.ingest import raw_ref, run_ingest
 from egopressure.synth import load_groundtruth
 
 SYNC_STANDIN = StageDef("sync", code="egopressure.synth.groundtruth", version="gt-standin-1")

@@ -17,8 +17,8 @@ from fit_workspace import (CALIBRATION_CFG, TIPS, canonical_vertices, fit_worksp
                            hand_from_params)
 
 from egopressure.fit.calibration import CalibrationError, betas_step_scale, calibration_plan
-from egopressure.stages.calibration import run_calibration
 from egopressure.io.raw import SequenceMeta  # noqa: E402
+from egopressure.stages.calibration import run_calibration
 
 
 @pytest.fixture(scope="module")

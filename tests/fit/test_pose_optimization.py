@@ -236,8 +236,8 @@ def test_a_frame_with_one_usable_view_is_flagged_not_fitted(ws, tmp_path):
 
     from egopressure.fit.config import ShapeConfig
     from egopressure.fit.pose_optimization import FLAG_FEW_VIEWS
-    from egopressure.stages.shape import run_shape
     from egopressure.io.store import SequenceStore
+    from egopressure.stages.shape import run_shape
 
     seq = ws.gesture_seq
     shutil.copytree(seq.store.dir, tmp_path / "store" / seq.name)

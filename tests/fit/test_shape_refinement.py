@@ -218,11 +218,11 @@ def test_default_shape_settings_lower_the_qa_mask_and_depth_losses(annotated):
     defaults (blur 0.5, lambda_M / lambda_D 1, 14 steps of 1e-4) moved them by 0.2 % and 0.02 %."""
     from egopressure.fit.config import ShapeConfig
     from egopressure.fit.inputs import InitEstimate, PoseResult
-    from egopressure.hand.loader import load_hand_model
     from egopressure.fit.objective import RenderObjective
     from egopressure.fit.observations import ObservationSource
     from egopressure.fit.pose_optimization import Fitter
     from egopressure.fit.shape_refinement import ShapeRefiner, refine_sequence
+    from egopressure.hand.loader import load_hand_model
     from egopressure.io.frames import SequenceFrames
     from egopressure.qa.config import QaConfig
     from egopressure.qa.metrics import hard_render_losses

@@ -9,11 +9,11 @@ import cv2
 import numpy as np
 
 from egopressure.io.ingest import IngestConfig
-from egopressure.stages.ingest import raw_ref, run_ingest
 from egopressure.io.raw import read_raw_session
 from egopressure.io.store import SequenceStore
-from egopressure.stages.contract import StageRef
 from egopressure.rig.camera import CAMERA_TOKENS
+from egopressure.stages.contract import StageRef
+from egopressure.stages.ingest import raw_ref, run_ingest
 
 
 def blank_camera(session_dir: Path, sequence: str, token: str) -> None:

@@ -276,8 +276,8 @@ def test_view_evidence_is_zero_inside_the_mask(scene, right_hand):
 
 def test_depth_options_change_the_stage_key():
     from egopressure.init.config import InitConfig
-    from egopressure.stages.init import STAGE
     from egopressure.stages.contract import StageRef
+    from egopressure.stages.init import STAGE
 
     up = [StageRef("s", "ingest", "a" * 32, "x"), StageRef("s", "sync", "b" * 32, "y")]
     keys = {STAGE.key(up, InitConfig(**kw)) for kw in
@@ -294,8 +294,8 @@ def test_neutral_start_escapes_a_wrong_articulation(right_hand):
     neutral start finds the hand; started from the truth, the neutral start
     does not pull it away."""
     from egopressure.hand.lbs import HandLayer
-    from egopressure.init.depth_fit import hand_cloud
     from egopressure.init.config import InitConfig
+    from egopressure.init.depth_fit import hand_cloud
     from egopressure.init.initializer import Initializer
 
     fp = _pose()

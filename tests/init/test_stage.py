@@ -7,8 +7,8 @@ import pytest
 from egopressure.assets import AssetsConfig, ModelFiles
 from egopressure.init.config import InitConfig, resolved_models
 from egopressure.init.initializer import FLAG_FEW_VIEWS, FLAG_SKIPPED
-from egopressure.stages.init import STAGE
 from egopressure.stages.contract import StageDef, StageRef
+from egopressure.stages.init import STAGE
 
 
 def _user_models(tmp_path, tiny_onnx, tag=""):

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from egopressure.io.ingest import IngestConfig, IngestedSequence
-from egopressure.stages.ingest import raw_ref, run_ingest
 from egopressure.io.raw import RawSessionError, read_raw_session
 from egopressure.io.store import Workspace
+from egopressure.stages.ingest import raw_ref, run_ingest
 
 SEQ = "p_001_press_palm_low_right"
 
@@ -92,9 +92,9 @@ _KILL_SCRIPT = """
 import sys
 sys.path.insert(0, {tests!r})
 from egopressure.io.ingest import IngestConfig
-from egopressure.stages.ingest import raw_ref, run_ingest
 from egopressure.io.raw import read_raw_session
 from egopressure.io.store import Workspace
+from egopressure.stages.ingest import raw_ref, run_ingest
 s = read_raw_session({session!r})
 run_ingest(Workspace({ws!r}).sequence(s.session_id + "/" + {seq!r}), raw_ref(s, {seq!r}), IngestConfig(compression="gzip"), s)
 """

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from egopressure.io.ingest import IngestConfig, IngestedSequence
-from egopressure.stages.ingest import raw_ref, run_ingest
 from egopressure.io.k4a import K4aRecording
 from egopressure.io.raw import RawSessionError, read_raw_session
 from egopressure.io.store import Workspace
+from egopressure.stages.ingest import raw_ref, run_ingest
 
 SEQ = "p_001_index_press_high_right"
 

@@ -12,7 +12,6 @@ import pytest
 
 from egopressure.io.frames import SequenceFrames
 from egopressure.io.release import ExportConfig, ReleaseFormatError
-from egopressure.stages.export import read_export_manifest, run_export
 from egopressure.io.release_import import import_release_sequence, open_release_sequence, read_imported_mask
 from egopressure.io.release_schema import (
     ANNOTATION_FIELDS,
@@ -21,9 +20,10 @@ from egopressure.io.release_schema import (
     shard_name,
 )
 from egopressure.io.store import Workspace
-from egopressure.stages.contract import StageRef
 from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN
 from egopressure.rig.pad import counts_to_kpa
+from egopressure.stages.contract import StageRef
+from egopressure.stages.export import read_export_manifest, run_export
 
 SEQ = "p_001_index_press_high_right"
 

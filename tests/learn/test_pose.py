@@ -63,8 +63,8 @@ def store(sim_session_dir):
 def test_pose_prediction_stage_and_predicted_keypoints(store, tmp_path):
     import shutil
 
-    from egopressure.io.store import Workspace
     from egopressure.init.training.nets import InitNet
+    from egopressure.io.store import Workspace
     from egopressure.learn.datasets import DatasetConfig, PressureDataset, annotated_sequences
 
     ws0, _ = store

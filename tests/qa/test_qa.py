@@ -24,8 +24,8 @@ def test_perfect_masks_give_zero_mask_loss():
     the same mesh, so L_M = L_D = 0; a shifted mesh has L_M > 0."""
     from egopressure.fit.objective import RenderObjective
     from egopressure.fit.observations import FrameViews
-    from egopressure.hand.synthetic import synthetic_hand
     from egopressure.hand import HandLayer
+    from egopressure.hand.synthetic import synthetic_hand
     from egopressure.qa.config import QaConfig
 
     model = synthetic_hand("right")

@@ -35,13 +35,13 @@ import torch
 import torch.nn.functional as F
 from scipy.spatial.transform import Rotation
 
+from egopressure.assets import sha256_file
 from egopressure.configbase import ConfigBase
 from egopressure.hand.model import mirror_axis_angle
 from egopressure.init.crops import CropWindow, imagenet_tensor, resize_crop
 from egopressure.init.hamer import camera_to_crop
-from egopressure.init.training.nets import CROP, LOG_S_MEAN, InitNet, export_onnx
-from egopressure.assets import sha256_file
 from egopressure.init.sam import apply_coords
+from egopressure.init.training.nets import CROP, LOG_S_MEAN, InitNet, export_onnx
 from egopressure.init.training.synthdata import TrainingSpec, TrainingView, generate_training_views
 from egopressure.progress import NULL_PROGRESS, Progress
 
@@ -228,8 +228,8 @@ def onnx_parity(net: InitNet, paths: dict[str, str], views: list[TrainingView], 
     """Max |ONNX - PyTorch| over the outputs of each exported model on real crops."""
     import onnxruntime as ort
 
-    from egopressure.init.training.nets import PoseRegressor, SegmenterDecoder, SegmenterEncoder
     from egopressure.init.sam import SAM_PIXEL_MEAN, SAM_PIXEL_STD
+    from egopressure.init.training.nets import PoseRegressor, SegmenterDecoder, SegmenterEncoder
 
     rng = np.random.default_rng([seed, 0x0AA])
     sess = {k: ort.InferenceSession(p, providers=["CPUExecutionProvider"]) for k, p in paths.items()}
