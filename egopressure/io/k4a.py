@@ -1,4 +1,5 @@
-"""Azure Kinect recordings (k4arecorder MKV): reader and writer, on PyAV.
+"""Azure Kinect recordings (k4arecorder MKV): the reader, on PyAV (the writer:
+`egopressure.io.k4a_writer`).
 
 Facts from the Azure Kinect SDK (src/record/, FORMATS.md "Azure Kinect
 recordings"):
@@ -23,15 +24,6 @@ calibration becomes the rig's camera model of the recorded modes through
 `egopressure.io.k4a_calibration` (the SDK's mode-specific rules). A track
 whose size is the mode's size times s < 1 (the rig simulator's reduced
 resolution) gets the mode camera scaled by s (pixel centres kept).
-
-`K4aRecordingWriter` writes k4arecorder's layout of tracks, tags and
-attachment with PyAV. ffmpeg's Matroska muxer stores timestamps in ms; k4arecorder
-in µs (TimecodeScale 1000 ns). The writer hands the muxer µs as if they were
-ms and sets TimecodeScale to 1000 ns when the file is closed (the DURATION
-tags are rewritten to match), so every timestamp is exact to the µs. ffmpeg
-names the colour track's codec V_MJPEG and the depth/IR ones V_UNCOMPRESSED
-(FourCC b16g) where k4arecorder writes V_MS/VFW/FOURCC: PyAV/ffmpeg (and this
-reader) read both alike; the SDK's own playback reads only the latter.
 """
 
 from __future__ import annotations
@@ -50,6 +42,7 @@ from egopressure.io.k4a_calibration import (
     K4aCalibrationError, color_mode_intrinsics, depth_mode_info, depth_mode_intrinsics, depth_to_color,
     parse_color_mode, parse_factory_calibration,
 )
+from egopressure.io.ebml import top_level_elements
 from egopressure.rig.camera import Intrinsics
 
 TRACKS = ("COLOR", "DEPTH", "IR")
@@ -386,58 +379,7 @@ def _ns_to_us(ns: int) -> int:
     return int(ns // 1000) if ns >= 0 else -int((-ns) // 1000)
 
 
-# -- file integrity (EBML) ---------------------------------------------------------------
-
-_EBML_ID, _SEGMENT_ID, _INFO_ID, _TAGS_ID = 0x1A45DFA3, 0x18538067, 0x1549A966, 0x1254C367
-_UNKNOWN_SIZE = {(1 << (7 * n)) - 1 for n in range(1, 9)}
-
-
-def _vint(buf: bytes, i: int, keep_marker: bool = False) -> tuple[int, int]:
-    """An EBML variable-length integer at buf[i]: (value, length in bytes)."""
-    first = buf[i]
-    n, mask = 1, 0x80
-    while n <= 8 and not first & mask:
-        n, mask = n + 1, mask >> 1
-    if n > 8 or i + n > len(buf):
-        raise ValueError("bad EBML variable-length integer")
-    v = first if keep_marker else first & (mask - 1)
-    for k in range(1, n):
-        v = (v << 8) | buf[i + k]
-    return v, n
-
-
-def _top_level(path: Path) -> tuple[int, int, list[tuple[int, int, int, int]]]:
-    """(segment data offset, segment size, [(id, element offset, data offset, size)]) of a Matroska file."""
-    size = path.stat().st_size
-    with open(path, "rb") as f:
-        head = f.read(64)
-        i = 0
-        eid, n = _vint(head, i, True)
-        if eid != _EBML_ID:
-            raise ValueError("no EBML header")
-        i += n
-        sz, n = _vint(head, i)
-        i += n + sz
-        f.seek(i)
-        head = f.read(16)
-        eid, n = _vint(head, 0, True)
-        if eid != _SEGMENT_ID:
-            raise ValueError("no Matroska segment after the EBML header")
-        seg_size, m = _vint(head, n)
-        start = i + n + m
-        if seg_size in _UNKNOWN_SIZE:
-            return start, -1, []
-        elements, pos, end = [], start, min(start + seg_size, size)
-        while pos < end:
-            f.seek(pos)
-            h = f.read(16)
-            if len(h) < 2:
-                break
-            eid, n = _vint(h, 0, True)
-            sz, m = _vint(h, n)
-            elements.append((eid, pos, pos + n + m, sz))
-            pos += n + m + sz
-        return start, seg_size, elements
+# -- file integrity ----------------------------------------------------------------------
 
 
 def check_complete_file(path: Path) -> None:
@@ -447,7 +389,7 @@ def check_complete_file(path: Path) -> None:
     if not path.is_file():
         raise K4aError(f"{path}: recording is missing")
     try:
-        start, seg_size, elements = _top_level(path)
+        start, seg_size, elements = top_level_elements(path)
     except (ValueError, IndexError, OSError) as exc:
         raise K4aError(f"{path}: not a Matroska file ({exc})") from None
     if seg_size < 0:
@@ -458,159 +400,7 @@ def check_complete_file(path: Path) -> None:
                        f"{start + seg_size}")
 
 
-# -- writer ----------------------------------------------------------------------------
-
-
-class K4aRecordingWriter:
-    """Writes one k4arecorder-layout MKV: tracks COLOR (MJPG), DEPTH and IR
-    (b16g), attachment calibration.json, the K4A_* tags of `device`.
-
-    `color_size`, `depth_size`: (W, H) of the tracks; `calibration_json`: the
-    factory calibration. Call `write_capture` per capture in time order, then
-    `close()`. The file appears under `path` only when closed (written as
-    `<path>.part` and renamed)."""
-
-    def __init__(self, path: str | os.PathLike, device: K4aDeviceConfig, color_size: tuple[int, int],
-                 depth_size: tuple[int, int], calibration_json: dict, fps: int = 30):
-        import av
-
-        self.path = Path(path)
-        self.device = device
-        self.tmp = self.path.with_name(self.path.name + ".part")
-        self.depth_size = (int(depth_size[0]), int(depth_size[1]))
-        self._start_ns: int | None = None
-        self._last_us: int | None = None
-        # bitexact: no random UIDs or version strings (same input, same bytes); no CRCs (patched on close)
-        self.container = av.open(str(self.tmp), "w", format="matroska",
-                                 options={"write_crc32": "0", "strict": "unofficial", "fflags": "+bitexact"})
-        c = self.container
-        c.metadata["title"] = "Azure Kinect"
-        streams = {}
-        for i, (name, codec, (w, h)) in enumerate((("COLOR", "mjpeg", color_size), ("DEPTH", "rawvideo", depth_size),
-                                                   ("IR", "rawvideo", depth_size))):
-            s = c.add_stream(codec, rate=fps)
-            s.width, s.height = int(w), int(h)
-            s.time_base = Fraction(1, 1000)
-            if codec == "rawvideo":
-                s.pix_fmt = "gray16be"
-                s.codec_context.codec_tag = "b16g"
-            else:
-                s.pix_fmt = "yuvj422p"
-            s.metadata["title"] = name
-            s.metadata[f"K4A_{name}_TRACK"] = str(i + 1)  # bitexact muxing: TrackUID = track number
-            mode = {"COLOR": device.color_mode, "DEPTH": device.depth_mode, "IR": device.ir_mode}[name]
-            s.metadata[f"K4A_{name}_MODE"] = mode
-            streams[name] = s
-        self.streams = streams
-        att = c.add_attachment(CALIBRATION_ATTACHMENT, "application/octet-stream",
-                               json.dumps(calibration_json, separators=(",", ":")).encode("utf-8"))
-        att.metadata["K4A_CALIBRATION_FILE"] = CALIBRATION_ATTACHMENT
-
-    def write_capture(self, color_jpeg: bytes | None, depth: np.ndarray | None, ir: np.ndarray | None,
-                      depth_timestamp_us: int, color_timestamp_us: int | None = None) -> None:
-        """One capture: JPEG bytes, depth (H, W) uint16 mm, IR (H, W) uint16;
-        device times in µs (colour defaults to depth - the depth delay). None
-        for the colour, or for depth and IR, writes an incomplete capture (as
-        a device delivers when it drops an image)."""
-        import av
-
-        td = int(depth_timestamp_us)
-        tc = td - self.device.depth_delay_us if color_timestamp_us is None else int(color_timestamp_us)
-        w, h = self.depth_size
-        if (depth is None) != (ir is None):
-            raise ValueError(f"{self.path}: depth and IR come together (both given or both None)")
-        for name, img in (("DEPTH", depth), ("IR", ir)):
-            if img is not None and (np.asarray(img).dtype != np.uint16 or np.asarray(img).shape != (h, w)):
-                raise ValueError(f"{self.path}: {name} image must be uint16 ({h}, {w}), got "
-                                 f"{np.asarray(img).dtype} {np.asarray(img).shape}")
-        blocks = []
-        if color_jpeg is not None:
-            blocks.append(("COLOR", bytes(color_jpeg), tc))
-        if depth is not None:
-            blocks += [("DEPTH", np.asarray(depth).astype(">u2").tobytes(), td),
-                       ("IR", np.asarray(ir).astype(">u2").tobytes(), td)]
-        if not blocks:
-            return
-        first = min(b[2] for b in blocks)
-        if self._last_us is not None and first <= self._last_us:
-            raise ValueError(f"{self.path}: captures must be written in time order ({first} after "
-                             f"{self._last_us} µs)")
-        if self._start_ns is None:  # k4arecorder: the device time of the first block
-            self._start_ns = first * 1000
-            for k, v in self.device.tags(self._start_ns).items():
-                self.container.metadata[k] = v
-        self._last_us = max(b[2] for b in blocks)
-        start_us = self._start_ns // 1000
-        for name, data, ts in blocks:
-            p = av.Packet(data)
-            p.stream = self.streams[name]
-            p.time_base = Fraction(1, 1000)  # µs handed over as ms: see the module docstring
-            p.pts = p.dts = ts - start_us
-            p.is_keyframe = True
-            self.container.mux(p)
-
-    def close(self) -> Path:
-        """Finish the file and publish it under `path`."""
-        self.container.close()
-        _set_timestamps_to_us(self.tmp)
-        os.replace(self.tmp, self.path)
-        return self.path
-
-    def abort(self) -> None:
-        """Drop a half-written file."""
-        try:
-            self.container.close()
-        except Exception:  # noqa: BLE001 - the file is being thrown away
-            pass
-        self.tmp.unlink(missing_ok=True)
-
-    def __enter__(self) -> "K4aRecordingWriter":
-        return self
-
-    def __exit__(self, exc_type, *exc) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
-
-
-def _set_timestamps_to_us(path: Path) -> None:
-    """TimecodeScale 1 ms -> 1 µs (ffmpeg wrote µs values as ms), and the
-    DURATION tags (strings HH:MM:SS.nnnnnnnnn) divided by 1000 to match."""
-    _, _, elements = _top_level(path)
-    with open(path, "r+b") as f:
-        for eid, _, data, size in elements:
-            if eid not in (_INFO_ID, _TAGS_ID):
-                continue
-            f.seek(data)
-            buf = bytearray(f.read(size))
-            if eid == _INFO_ID:
-                pat = b"\x2a\xd7\xb1\x83\x0f\x42\x40"  # TimecodeScale, 3 bytes, 1000000
-                i = buf.find(pat)
-                if i < 0 or buf.find(pat, i + 1) >= 0:
-                    raise RuntimeError(f"{path}: ffmpeg's TimecodeScale element not found where expected")
-                buf[i + 4:i + 7] = b"\x00\x03\xe8"  # 1000 ns, same length
-            else:
-                pat = b"\x45\xa3\x88DURATION\x44\x87"  # TagName "DURATION", then TagString
-                i = buf.find(pat)
-                while i >= 0:
-                    j = i + len(pat)
-                    n, m = _vint(bytes(buf), j)
-                    s = bytes(buf[j + m:j + m + n])
-                    text = s.rstrip(b"\0").decode("ascii")
-                    hh, mm, rest = text.split(":")
-                    sec, frac = rest.split(".")
-                    ns = ((int(hh) * 60 + int(mm)) * 60 + int(sec)) * 10**9 + int(frac.ljust(9, "0")[:9])
-                    us_ns = ns // 1000
-                    new = (f"{us_ns // 3_600_000_000_000:02d}:{us_ns // 60_000_000_000 % 60:02d}:"
-                           f"{us_ns // 10**9 % 60:02d}.{us_ns % 10**9:09d}").encode("ascii")
-                    buf[j + m:j + m + n] = new.ljust(n, b"\0")[:n]
-                    i = buf.find(pat, j)
-            f.seek(data)
-            f.write(bytes(buf))
-
-
 __all__ = [
     "CALIBRATION_ATTACHMENT", "CaptureStats", "K4aCapture", "K4aDeviceConfig", "K4aError", "K4aRecording",
-    "K4aRecordingWriter", "K4aTrack", "TRACKS", "WIRED_SYNC_MODES", "check_complete_file",
+    "K4aTrack", "TRACKS", "WIRED_SYNC_MODES", "check_complete_file",
 ]

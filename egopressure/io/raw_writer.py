@@ -15,7 +15,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from egopressure.io.k4a import K4aDeviceConfig, K4aRecordingWriter
+from egopressure.io.k4a import K4aDeviceConfig
+from egopressure.io.k4a_writer import K4aRecordingWriter
 from egopressure.io.raw import (COMPLETE_MARKER, FORMAT, LAYOUTS, STREAMS, MarkerLog, RawSessionError, SequenceMeta,
                                 jpeg_size, recording_path)
 from egopressure.rig.camera import CAMERA_TOKENS, RigCalibration, token_to_key

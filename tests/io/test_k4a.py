@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from egopressure.io.k4a import CaptureStats, K4aDeviceConfig, K4aError, K4aRecording, K4aRecordingWriter
+from egopressure.io.k4a import CaptureStats, K4aDeviceConfig, K4aError, K4aRecording
+from egopressure.io.k4a_writer import K4aRecordingWriter
 from egopressure.io.k4a_calibration import (
     COLOR_RESOLUTIONS, DEPTH_MODES, K4aCalibrationError, color_mode_intrinsics, factory_calibration_json,
     parse_factory_calibration,

@@ -6,7 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from egopressure.io.k4a import K4aRecording, K4aRecordingWriter
+from egopressure.io.k4a import K4aRecording
+from egopressure.io.k4a_writer import K4aRecordingWriter
 from egopressure.io.k4a_calibration import (
     COLOR_RESOLUTIONS, color_mode_intrinsics, depth_mode_intrinsics, depth_to_color,
     parse_factory_calibration,
