@@ -1,94 +1,43 @@
-"""Annotation benchmark: β-calibration and pose optimization on a simulated session.
+"""Annotation benchmark: the whole annotation (init + pose + shape) of one
+sequence of a simulated session, on the real upstream stages.
 
-    .venv/bin/python benchmarks/annotate.py [--session DIR] [--preset tiny] [--repeats N]
-                                            [--device cpu|cuda] [--threads 1]
+    .venv/bin/python benchmarks/annotate.py [--session DIR] [--sim-preset demo]
+        [--sequence index_press_high] [--init real|groundtruth] [--device cpu|cuda]
+        [--threads 2] [--repeats 1] [--set SECTION.KEY=VALUE ...]
 
-Simulates (or reuses, `--session`) a session of the rig simulator (preset
-`tiny` by default: the calibration routine and index_press_high, 16 frames
-each, 320 x 180 colour), writes the ingest stage and the sync / init stand-ins
-of tests/fit/sim_setup.py (init = ground truth with HaMeR-like noise), then
-runs, `--repeats` times into fresh stores, the calibration stage and the pose
-stage (with the calibrated betas) at their default configs, and reports
+By default it simulates (once, into `out/bench/annotate/<preset>-session`) the
+demo session, the same preset `make demo` processes (colour 1280 x 720 scaled
+0.5, 7 static views), picks one annotated sequence (`--sequence`, a substring
+of its name; default index_press_high) and the β-calibration sequence of its
+participant and hand, and runs every stage as a plain function into a fresh
+store, at the workspace defaults (`egopressure/configs/default.yaml`):
 
-- time: seconds per fitted frame (wall and process CPU), median over the repeats;
-- accuracy vs the simulator's ground truth, for init, the calibration stage (its
-  fitted frames, poses written with the calibrated betas) and the pose stage
-  (its annotated frames), each against init on the same frames: MPJPE over
-  the 21 keypoints, fingertip error, V2V (mean vertex error), mm;
-- the shape: L2 error of the betas and V2V of the shape in the canonical
-  (flat) pose, mm, for init's median betas and the calibrated betas.
+    ingest, sync, init              both sequences
+    calibration                     the calibration sequence
+    pose, shape, qa                 the annotated sequence
 
-Also the shape stage after each pose stage (`run_shape`, default config):
-its seconds per frame and accuracy, and the issue's figure, seconds per
-annotated frame for pose + shape, with the share the stages' own timers put
-on rendering (the rasterizer and the virtual pressure render).
+Headline: wall seconds per annotated frame of init + pose + shape of the
+annotated sequence, one sequence on this machine's cores (`--threads` torch
+threads, default 2), with the process CPU seconds beside it. The
+calibration (its sequence's init and the β fit) is per participant and hand,
+shared by all their sequences; it is printed on its own and as the figure
+with it amortized over this one sequence (an upper bound: a participant
+records several).
 
-Prints a table; the last line is one JSON object (units in the key names).
+Also printed: a breakdown by stage and by hot spot (the stages' own
+`seconds_<phase>` timers: ONNX inference, GrabCut, the depth fits,
+rasterization, observations, collisions, the virtual pressure render), and
+the QA figures the run reached (L_M and L_D at each stage, tips / MPJPE /
+V2V vs the simulator's ground truth, pressure reprojection).
 
-Measured (tiny preset, seed 0, CPU, 1 torch thread, 3 repeats, on a 2-core
-machine shared with other jobs, load average ~4, so wall times are inflated
-and CPU times are the better guide),
-`.venv/bin/python benchmarks/annotate.py --session out/smoke/session --repeats 3`:
+`--init groundtruth` is the ground-truth stand-in variant (labelled so in the
+output): sync from the simulator's timeline and init from its ground truth
+with HaMeR-like noise (`tests/fit/sim_setup.py`), then the real calibration,
+pose, shape and QA. It isolates the fitting stages; the headline variant is
+`--init real`.
 
-    stage        frames  s/frame wall  s/frame CPU  MPJPE mm  tips mm  V2V mm  init MPJPE mm  init tips mm  init V2V mm
-    calibration       8          2.35         1.85      1.95     2.56    1.92          16.49         21.08        14.91
-    pose             14          1.91         1.45      2.83     4.34    2.56          12.00         13.37        11.39
-
-    shape         beta L2 error  canonical V2V mm
-    init median            2.07              7.86
-    calibrated             1.34              1.97
-
-Measured at f3e9fa2 (the shape stage's 10 iterations at lambda_M 20 /
-lambda_D 6) against e6561a1 (14 iterations), each twice, alternating, on
-the same session, `--repeats 3`, machine otherwise idle (the old code run
-from a worktree: `PYTHONPATH=<worktree> .venv/bin/python benchmarks/annotate.py`):
-
-    commit    pose s/frame   shape s/frame   pose + shape s/frame   rendering
-    f3e9fa2   1.12, 1.41     0.53, 0.60      1.65, 1.98             51%, 51%
-    e6561a1   1.14, 1.14     0.75, 0.71      1.89, 1.86             53%, 53%
-
-The shape stage takes 0.77x the time (medians 0.565 vs 0.73 s); the pose
-stage is unchanged code, so its 1.12 vs 1.41 is the machine's noise.
-Accuracy is the same for both (calibration MPJPE 1.26 mm, pose 1.62 mm,
-tips 2.54 mm, V2V 1.47 mm; calibrated canonical V2V 1.07 mm).
-
-Measured 2026-12-15 (same command, 1 repeat, while `make test` ran on the
-other core: wall inflated, CPU the guide), after this session's pose-stage
-changes (start ranking by the full objective, median batch correction,
-diverged frames reverted):
-
-    stage        frames  s/frame wall  s/frame CPU  MPJPE mm  tips mm  V2V mm
-    calibration       8          2.37         2.29      1.73     2.39    1.71
-    pose             14          3.33         1.78      3.27     4.96    2.81
-    shape            14          1.68         1.13      3.28     5.01    2.81
-    pose + shape: 5.01 s wall / 2.91 s CPU per annotated frame, 54% rendering
-
-Calibrated shape: beta L2 error 1.49, canonical V2V 1.18 mm (above: 1.34,
-1.97). Pose is 0.44 mm MPJPE worse than in the table above, already in the
-first batch, where no start ranking or correction acts; with the median
-replaced by the mean, or without the init-as-is start, it is within 0.05
-mm of this. The table above predates several sessions' changes and I did
-not bisect it. On the demo's ONNX-initialized palm press these changes,
-with init's new self-intersection term, took pose from 12.1 to 2.6 mm.
-
-Measured at 0d03a02 (same command, 1 repeat, machine otherwise idle), with
-the pose stage's backward pass for the first batch and the calibration
-fitting the frames t % 2 == 0 (7 of them here):
-
-    stage        frames  s/frame wall  s/frame CPU  MPJPE mm  tips mm  V2V mm
-    calibration       7          1.81         1.82      1.72     2.40    1.73
-    pose             14          1.63         1.63      3.07     4.64    2.65
-    shape            14          0.99         0.99      3.08     4.68    2.66
-    pose + shape: 2.61 s wall / 2.63 s CPU per annotated frame, 53% rendering
-
-Calibrated shape: beta L2 error 1.49, canonical V2V 1.17 mm.
-
-Before the fixes that came with this benchmark, the same session gave
-calibration 16.5 -> 51.8 mm MPJPE (diverging) and pose 12.0 -> 9.6 mm at
-2.6 s/frame wall. `--device cuda` has not been measured (no GPU was lent).
-Betas 3-5 and 7-9 of the synthetic hand move its vertices by < 0.4 mm per
-unit, so the beta L2 error is dominated by betas the images hardly
-constrain; the canonical V2V is the shape error that matters.
+The last line is one JSON object (units in the key names). Results are in
+docs/performance.md.
 """
 
 from __future__ import annotations
@@ -102,13 +51,31 @@ import tempfile
 import time
 from pathlib import Path
 
-import h5py
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests" / "fit"))
 
-TIPS = [4, 8, 12, 16, 20]
+HOT_SPOTS = {
+    # (stage, the stage's seconds_<phase> metric) -> label
+    ("init", "seconds_regressor"): "init: regressor ONNX",
+    ("init", "seconds_segmenter"): "init: segmenter ONNX",
+    ("init", "seconds_keying"): "init: keying + boxes",
+    ("init", "seconds_grabcut"): "init: GrabCut",
+    ("init", "seconds_clouds"): "init: depth clouds",
+    ("init", "seconds_keypoint_fit"): "init: keypoint fit",
+    ("init", "seconds_depth_rigid"): "init: rigid depth fit",
+    ("init", "seconds_depth_articulated"): "init: articulated depth fit",
+    ("init", "seconds_collisions"): "init: collisions (in the articulated fit)",
+    ("pose", "seconds_render"): "pose: rasterization",
+    ("pose", "seconds_observations"): "pose: observations",
+    ("pose", "seconds_collisions"): "pose: collisions",
+    ("shape", "seconds_render"): "shape: rasterization",
+    ("shape", "seconds_pressure_render"): "shape: virtual pressure render",
+    ("shape", "seconds_observations"): "shape: observations",
+    ("shape", "seconds_collisions"): "shape: collisions",
+}
+QA_FIGURES = ["L_M_init", "L_M_pose", "L_M_shape", "L_D_init", "L_D_pose", "L_D_shape", "tips_mm_init",
+              "tips_mm_pose", "tips_mm_shape", "mpjpe_mm_shape", "v2v_mm_shape", "pressure_mae_kpa",
+              "pressure_contact_iou", "pressure_volumetric_iou"]
 
 
 def simulated_session(path: Path, preset: str) -> Path:
@@ -116,169 +83,190 @@ def simulated_session(path: Path, preset: str) -> Path:
 
     if (path / "COMPLETE").is_file():
         return path
+    shutil.rmtree(path, ignore_errors=True)
+    shutil.rmtree(Path(str(path) + ".groundtruth"), ignore_errors=True)
     return simulate_session(path, sim_preset(preset))
 
 
-def _hand(layer, betas, full_pose, transl):
-    import torch
+def pick_sequences(session, pattern: str) -> tuple[str, str]:
+    """(the annotated sequence matching `pattern`, its calibration sequence)."""
+    from egopressure.fit.calibration import calibration_plan
 
-    T = len(full_pose)
-    b = np.array(np.broadcast_to(np.asarray(betas, np.float64), (T, 10)))
-    t = lambda a: torch.as_tensor(np.array(a, dtype=np.float64))  # noqa: E731
-    with torch.no_grad():
-        out = layer(t(b), full_pose=t(full_pose), transl=t(transl))
-    return out.keypoints.numpy(), out.vertices.numpy()
-
-
-def _errors(J, V, Jg, Vg) -> dict[str, float]:
-    e = np.linalg.norm(J - Jg, axis=-1)
-    return {"mpjpe_mm": float(e.mean() * 1000), "tips_mm": float(e[:, TIPS].mean() * 1000),
-            "v2v_mm": float(np.linalg.norm(V - Vg, axis=-1).mean() * 1000)}
+    plan = calibration_plan({n: s.meta for n, s in session.sequences.items()})
+    names = [n for n in session.sequences if plan[n] != n and pattern in n]
+    if not names:
+        raise SystemExit(f"--sequence {pattern!r}: no annotated sequence of {session.dir} matches "
+                         f"(sequences: {sorted(session.sequences)})")
+    name = sorted(names)[0]
+    if plan[name] is None:
+        raise SystemExit(f"{name}: its participant and hand have no calibration sequence")
+    return name, plan[name]
 
 
-def run_once(session: Path, store_root: Path, device: str) -> dict:
-    """Fresh stores -> calibration + pose; timings and the output refs."""
-    from sim_setup import prepare_session
+class Clock:
+    """Wall and process-CPU seconds of each stage run (process CPU counts every thread)."""
 
-    from egopressure.fit.config import CalibrationConfig, PoseConfig, ShapeConfig
-    from egopressure.stages.calibration import run_calibration
-    from egopressure.stages.pose import run_pose
-    from egopressure.stages.shape import run_shape
+    def __init__(self):
+        self.wall: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
 
-    seqs = prepare_session(session, store_root)
-    cal = next(s for s in seqs.values() if s.is_calibration)
-    ges = [s for s in seqs.values() if not s.is_calibration and s.name.split("_")[1] == cal.name.split("_")[1]]
-    out = {"cal_seq": cal, "pose_seqs": ges}
-    c0, w0 = time.process_time(), time.perf_counter()
-    rc = run_calibration(cal.store, cal.ingest, cal.sync, cal.init, CalibrationConfig(), device=device)
-    out["cal_wall"], out["cal_cpu"] = time.perf_counter() - w0, time.process_time() - c0
-    out["cal_ref"], out["cal_frames"] = rc.ref, int(rc.metrics["frames_fitted"])
-    for st in ("pose", "shape"):
-        out[f"{st}_refs"], out[f"{st}_wall"], out[f"{st}_cpu"], out[f"{st}_frames"] = [], 0.0, 0.0, 0
-    out["render_s"] = 0.0
-
-    def timed(st, run):
+    def run(self, key: str, fn):
         c0, w0 = time.process_time(), time.perf_counter()
-        r = run()
-        out[f"{st}_wall"] += time.perf_counter() - w0
-        out[f"{st}_cpu"] += time.process_time() - c0
-        out[f"{st}_refs"].append(r.ref)
-        out[f"{st}_frames"] += int(r.metrics["frames_annotated"])
-        # the stage's own timers: rasterization (+ the shape stage's virtual pressure render)
-        out["render_s"] += r.metrics["render_share"] * r.metrics["seconds"]
+        r = fn()
+        self.wall[key] = self.wall.get(key, 0.0) + time.perf_counter() - w0
+        self.cpu[key] = self.cpu.get(key, 0.0) + time.process_time() - c0
         return r
 
-    for s in ges:
-        rp = timed("pose", lambda: run_pose(s.store, s.ingest, s.sync, s.init, rc.ref, PoseConfig(), device=device))
-        timed("shape", lambda: run_shape(s.store, s.ingest, s.sync, s.init, rp.ref, ShapeConfig(), device=device))
+
+def run_once(session_dir: Path, store_root: Path, target: str, cal: str, init_mode: str, cfg, device: str) -> dict:
+    """Fresh store -> every stage of `cal` and `target`; timings, stage metrics."""
+    from egopressure.io.raw import read_raw_session
+    from egopressure.io.store import SequenceStore
+    from egopressure.stages.calibration import run_calibration
+    from egopressure.stages.contract import StageRef
+    from egopressure.stages.ingest import raw_ref, run_ingest
+    from egopressure.stages.init import run_init
+    from egopressure.stages.pose import run_pose
+    from egopressure.stages.qa import groundtruth_for, run_qa
+    from egopressure.stages.shape import run_shape
+    from egopressure.stages.sync import run_sync
+
+    session = read_raw_session(session_dir)
+    clock = Clock()
+    refs: dict[tuple[str, str], StageRef] = {}
+    metrics: dict[tuple[str, str], dict] = {}
+    stores = {n: SequenceStore(store_root, n, session.session_id) for n in (cal, target)}
+
+    def record(name, stage, result):
+        refs[name, stage] = result.ref
+        metrics[name, stage] = dict(result.metrics)
+
+    if init_mode == "groundtruth":
+        from sim_setup import prepare_session
+
+        for n, s in prepare_session(session_dir, store_root, sequences=[cal, target]).items():
+            refs[n, "ingest"], refs[n, "sync"], refs[n, "init"] = s.ingest, s.sync, s.init
+    else:
+        for n in (cal, target):
+            st = stores[n]
+            record(n, "ingest", clock.run(f"{n}/ingest", lambda: run_ingest(st, raw_ref(session, n), cfg.ingest,
+                                                                            session=session)))
+            record(n, "sync", clock.run(f"{n}/sync", lambda: run_sync(st, refs[n, "ingest"], cfg.sync)))
+            record(n, "init", clock.run(f"{n}/init", lambda: run_init(st, refs[n, "ingest"], refs[n, "sync"],
+                                                                      cfg.init)))
+    R = lambda n, s: refs[n, s]  # noqa: E731
+    record(cal, "calibration", clock.run("calibration", lambda: run_calibration(
+        stores[cal], R(cal, "ingest"), R(cal, "sync"), R(cal, "init"), cfg.calibration, device=device)))
+    t, st = target, stores[target]
+    record(t, "pose", clock.run("pose", lambda: run_pose(st, R(t, "ingest"), R(t, "sync"), R(t, "init"),
+                                                         R(cal, "calibration"), cfg.pose, device=device)))
+    record(t, "shape", clock.run("shape", lambda: run_shape(st, R(t, "ingest"), R(t, "sync"), R(t, "init"),
+                                                            R(t, "pose"), cfg.shape, device=device)))
+    gt = groundtruth_for(session_dir=session_dir, sequence=t)
+    record(t, "qa", clock.run("qa", lambda: run_qa(st, R(t, "ingest"), R(t, "sync"), R(t, "init"), R(t, "pose"),
+                                                   R(t, "shape"), cfg.qa, groundtruth=gt, device=device)))
+    return {"clock": clock, "metrics": metrics}
+
+
+def summarize(r: dict, target: str, cal: str, init_mode: str) -> dict:
+    """One run's figures (the JSON keys)."""
+    c, m = r["clock"], r["metrics"]
+    frames = m[target, "pose"]["frames_annotated"]
+    init_w = c.wall.get(f"{target}/init", 0.0)
+    init_c = c.cpu.get(f"{target}/init", 0.0)
+    out = {"annotated_frames": frames, "calibration_frames": m[cal, "calibration"]["frames_fitted"]}
+    for st, w, cp in (("init", init_w, init_c), ("pose", c.wall["pose"], c.cpu["pose"]),
+                      ("shape", c.wall["shape"], c.cpu["shape"])):
+        out[f"{st}_s_per_frame_wall"] = w / max(frames, 1)
+        out[f"{st}_s_per_frame_cpu"] = cp / max(frames, 1)
+    out["annotation_s_per_frame_wall"] = sum(out[f"{s}_s_per_frame_wall"] for s in ("init", "pose", "shape"))
+    out["annotation_s_per_frame_cpu"] = sum(out[f"{s}_s_per_frame_cpu"] for s in ("init", "pose", "shape"))
+    cal_w = c.wall.get(f"{cal}/init", 0.0) + c.wall["calibration"]
+    out["calibration_s_wall"] = cal_w
+    out["annotation_with_calibration_s_per_frame_wall"] = out["annotation_s_per_frame_wall"] + cal_w / max(frames, 1)
+    out["sync_s_wall"] = c.wall.get(f"{target}/sync", 0.0)
+    out["ingest_s_wall"] = c.wall.get(f"{target}/ingest", 0.0)
+    out["qa_s_wall"] = c.wall["qa"]
+    for (st, key), _ in HOT_SPOTS.items():
+        v = m.get((target, st), {}).get(key)
+        if v is not None:
+            out[f"{st}_{key}_per_frame"] = float(v) / max(frames, 1)
+    qa = m[target, "qa"]
+    for k in QA_FIGURES:
+        if k in qa:
+            out[f"qa_{k}"] = float(qa[k])
     return out
-
-
-def accuracy(session: Path, run: dict) -> dict:
-    from egopressure.hand import HandLayer
-    from egopressure.hand.synthetic import synthetic_hand
-    from egopressure.synth import load_groundtruth
-
-    res: dict[str, float] = {}
-    cal = run["cal_seq"]
-    gt = load_groundtruth(session, cal.name)
-    layer = HandLayer(synthetic_hand(gt.attrs["hand_side"]))
-    bg = np.asarray(gt.mano["betas"], np.float64)
-    Jg, Vg = _hand(layer, bg, gt.mano["full_pose"], gt.mano["transl"])
-    with h5py.File(cal.init.path, "r") as f:
-        ib, ifp, itr = f["betas"][()], f["full_pose"][()], f["transl"][()]
-    Ji, Vi = _hand(layer, ib, ifp, itr)
-    with h5py.File(run["cal_ref"].path, "r") as f:
-        cb, cfp, ctr, fr = f["betas"][()].astype(np.float64), f["full_pose"][()], f["transl"][()], f["frames"][()]
-    J, V = _hand(layer, cb, cfp[fr], ctr[fr])
-    res.update({f"calibration_{k}": v for k, v in _errors(J, V, Jg[fr], Vg[fr]).items()})
-    res.update({f"calibration_init_{k}": v for k, v in _errors(Ji[fr], Vi[fr], Jg[fr], Vg[fr]).items()})
-    zeros = np.zeros((1, 48)), np.zeros((1, 3))
-    v_gt = _hand(layer, bg, *zeros)[1][0]
-    med = np.median(ib, axis=0)
-    res["betas_init_l2_error"] = float(np.linalg.norm(med - bg))
-    res["betas_calibrated_l2_error"] = float(np.linalg.norm(cb - bg))
-    res["shape_init_canonical_v2v_mm"] = float(np.linalg.norm(_hand(layer, med, *zeros)[1][0] - v_gt, axis=-1).mean() * 1000)
-    res["shape_calibrated_canonical_v2v_mm"] = float(
-        np.linalg.norm(_hand(layer, cb, *zeros)[1][0] - v_gt, axis=-1).mean() * 1000)
-    Js, Vs, Jis, Vis, Jgs, Vgs, Jss, Vss = [], [], [], [], [], [], [], []
-    for s, ref, sref in zip(run["pose_seqs"], run["pose_refs"], run["shape_refs"]):
-        gt = load_groundtruth(session, s.name)
-        Jg, Vg = _hand(layer, np.asarray(gt.mano["betas"], np.float64), gt.mano["full_pose"], gt.mano["transl"])
-        with h5py.File(s.init.path, "r") as f:
-            Ji, Vi = _hand(layer, f["betas"][()], f["full_pose"][()], f["transl"][()])
-        with h5py.File(ref.path, "r") as f:
-            ann, J, V = f["has_annotation"][()], f["joints"][()], f["vertices"][()]
-        with h5py.File(sref.path, "r") as f:
-            ann = ann & f["has_annotation"][()].astype(bool)
-            Jsh, Vsh = f["joint_position"][()], f["vertices"][()]
-        for acc, x in ((Js, J), (Vs, V), (Jis, Ji), (Vis, Vi), (Jgs, Jg), (Vgs, Vg), (Jss, Jsh), (Vss, Vsh)):
-            acc.append(x[ann])
-    cat = np.concatenate
-    res.update({f"pose_{k}": v for k, v in _errors(cat(Js), cat(Vs), cat(Jgs), cat(Vgs)).items()})
-    res.update({f"shape_{k}": v for k, v in _errors(cat(Jss), cat(Vss), cat(Jgs), cat(Vgs)).items()})
-    res.update({f"pose_init_{k}": v for k, v in _errors(cat(Jis), cat(Vis), cat(Jgs), cat(Vgs)).items()})
-    res.update({f"shape_init_{k}": res[f"pose_init_{k}"] for k in ("mpjpe_mm", "tips_mm", "v2v_mm")})
-    return res
 
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--session", type=Path, default=ROOT / "out" / "bench" / "annotate" / "session",
-                    help="simulated session folder (simulated there if missing)")
-    ap.add_argument("--preset", default="tiny", help="simulator preset for a new session")
-    ap.add_argument("--repeats", type=int, default=1, help="runs into fresh stores (timings: median)")
-    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch device of the fitting")
-    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    ap.add_argument("--session", type=Path, default=None,
+                    help="simulated session folder (default: out/bench/annotate/<preset>-session, simulated if missing)")
+    ap.add_argument("--sim-preset", default="demo", help="simulator preset of a new session (demo, tiny)")
+    ap.add_argument("--sequence", default="index_press_high", help="substring of the annotated sequence's name")
+    ap.add_argument("--init", dest="init_mode", default="real", choices=["real", "groundtruth"],
+                    help="real: the real sync and init stages; groundtruth: the ground-truth stand-ins")
+    ap.add_argument("--repeats", type=int, default=1, help="runs into fresh stores (figures: median)")
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch device of the fitting stages")
+    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (one sequence on the machine)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], help="pipeline config override")
     args = ap.parse_args(argv)
     import torch
+
+    from egopressure.config import load_config
+    from egopressure.io.raw import read_raw_session
 
     torch.set_num_threads(args.threads)
     if args.device == "cuda" and not torch.cuda.is_available():
         ap.error("--device cuda: no CUDA device available")
-    session = simulated_session(args.session, args.preset)
+    cfg = load_config(overrides=args.overrides)
+    session_dir = args.session or ROOT / "out" / "bench" / "annotate" / f"{args.sim_preset}-session"
+    session_dir = simulated_session(session_dir, args.sim_preset)
+    target, cal = pick_sequences(read_raw_session(session_dir), args.sequence)
     runs = []
     for _ in range(max(1, args.repeats)):
         tmp = Path(tempfile.mkdtemp(prefix="annotate-bench-"))
         try:
-            r = run_once(session, tmp, args.device)
-            acc = accuracy(session, r)  # reads the stores: before they are removed
-            runs.append((r, acc))
+            runs.append(summarize(run_once(session_dir, tmp, target, cal, args.init_mode, cfg, args.device),
+                                  target, cal, args.init_mode))
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
-    med = lambda xs: float(statistics.median(xs))  # noqa: E731
-    r0, acc = runs[0]  # accuracy is deterministic on CPU; the first run's
-    out = {
-        "device": args.device, "threads": args.threads, "repeats": len(runs), "preset": args.preset,
-        "calibration_frames": r0["cal_frames"], "pose_frames": r0["pose_frames"],
-        "calibration_s_per_frame_wall": med([r["cal_wall"] / max(r["cal_frames"], 1) for r, _ in runs]),
-        "calibration_s_per_frame_cpu": med([r["cal_cpu"] / max(r["cal_frames"], 1) for r, _ in runs]),
-        "pose_s_per_frame_wall": med([r["pose_wall"] / max(r["pose_frames"], 1) for r, _ in runs]),
-        "pose_s_per_frame_cpu": med([r["pose_cpu"] / max(r["pose_frames"], 1) for r, _ in runs]),
-        "shape_frames": r0["shape_frames"],
-        "shape_s_per_frame_wall": med([r["shape_wall"] / max(r["shape_frames"], 1) for r, _ in runs]),
-        "shape_s_per_frame_cpu": med([r["shape_cpu"] / max(r["shape_frames"], 1) for r, _ in runs]),
-        # the issue's figure: one annotated frame = its pose optimization + its shape refinement
-        "pose_shape_s_per_frame_wall": med([r["pose_wall"] / max(r["pose_frames"], 1)
-                                            + r["shape_wall"] / max(r["shape_frames"], 1) for r, _ in runs]),
-        "pose_shape_s_per_frame_cpu": med([r["pose_cpu"] / max(r["pose_frames"], 1)
-                                           + r["shape_cpu"] / max(r["shape_frames"], 1) for r, _ in runs]),
-        "pose_shape_render_share": med([r["render_s"] / max(r["pose_wall"] + r["shape_wall"], 1e-9) for r, _ in runs]),
-        **acc,
-    }
-    print(f"{'stage':<12} {'frames':>6} {'s/frame wall':>13} {'s/frame CPU':>12} {'MPJPE mm':>9} {'tips mm':>8} "
-          f"{'V2V mm':>7} {'init MPJPE mm':>14} {'init tips mm':>13} {'init V2V mm':>12}")
-    for st, n in (("calibration", out["calibration_frames"]), ("pose", out["pose_frames"]),
-                  ("shape", out["shape_frames"])):
-        print(f"{st:<12} {n:>6} {out[f'{st}_s_per_frame_wall']:>13.2f} {out[f'{st}_s_per_frame_cpu']:>12.2f} "
-              f"{out[f'{st}_mpjpe_mm']:>9.2f} {out[f'{st}_tips_mm']:>8.2f} {out[f'{st}_v2v_mm']:>7.2f} "
-              f"{out[f'{st}_init_mpjpe_mm']:>14.2f} {out[f'{st}_init_tips_mm']:>13.2f} {out[f'{st}_init_v2v_mm']:>12.2f}")
-    print(f"pose + shape: {out['pose_shape_s_per_frame_wall']:.2f} s wall / {out['pose_shape_s_per_frame_cpu']:.2f} s CPU "
-          f"per annotated frame (target <= 3 on 2 CPU cores), {100 * out['pose_shape_render_share']:.0f}% of it rendering")
+    out = {k: float(statistics.median(r[k] for r in runs)) for k in runs[0]}
+    variant = "real sync + init" if args.init_mode == "real" else "GROUND-TRUTH STAND-IN sync + init (not the headline)"
+    out = {"variant_init": args.init_mode, "device": args.device, "threads": args.threads, "repeats": len(runs),
+           "session": session_dir.name, "sequence": target, **out}
+    f = out["annotated_frames"]
+    print(f"annotation benchmark: {target} ({int(f)} annotated frames), {variant}, {args.device}, "
+          f"{args.threads} torch threads, median of {len(runs)}")
     print()
-    print(f"{'shape':<12} {'beta L2 error':>14} {'canonical V2V mm':>17}")
-    print(f"{'init median':<12} {out['betas_init_l2_error']:>14.2f} {out['shape_init_canonical_v2v_mm']:>17.2f}")
-    print(f"{'calibrated':<12} {out['betas_calibrated_l2_error']:>14.2f} {out['shape_calibrated_canonical_v2v_mm']:>17.2f}")
+    print(f"{'stage':<8} {'s/frame wall':>13} {'s/frame CPU':>12}")
+    for st in ("init", "pose", "shape"):
+        if args.init_mode == "groundtruth" and st == "init":
+            print(f"{'init':<8} {'(stand-in)':>13} {'':>12}")
+            continue
+        print(f"{st:<8} {out[f'{st}_s_per_frame_wall']:>13.2f} {out[f'{st}_s_per_frame_cpu']:>12.2f}")
+    print(f"{'total':<8} {out['annotation_s_per_frame_wall']:>13.2f} {out['annotation_s_per_frame_cpu']:>12.2f}"
+          f"   (target <= 3 s/frame wall on 2 cores)")
+    print(f"calibration (per participant and hand, {int(out['calibration_frames'])} frames fitted): "
+          f"{out['calibration_s_wall']:.1f} s wall; amortized over this one sequence "
+          f"{out['annotation_with_calibration_s_per_frame_wall']:.2f} s/frame")
+    if args.init_mode == "real":
+        print(f"ingest {out['ingest_s_wall']:.1f} s, sync {out['sync_s_wall']:.1f} s, qa {out['qa_s_wall']:.1f} s "
+              f"(wall, this sequence; not in the annotation figure)")
+    print()
+    print(f"{'hot spot':<44} {'s/frame':>8}")
+    for (st, key), label in HOT_SPOTS.items():
+        k = f"{st}_{key}_per_frame"
+        if k in out:
+            print(f"{label:<44} {out[k]:>8.3f}")
+    print()
+    print(f"{'QA figure':<28} {'init':>8} {'pose':>8} {'shape':>8}")
+    for name, unit in (("L_M", ""), ("L_D", ""), ("tips_mm", " (vs ground truth)")):
+        vals = [out.get(f"qa_{name}_{s}") for s in ("init", "pose", "shape")]
+        print(f"{name + unit:<28} " + " ".join(f"{v:>8.4f}" if v is not None else f"{'-':>8}" for v in vals))
+    for k in ("mpjpe_mm_shape", "v2v_mm_shape", "pressure_mae_kpa", "pressure_contact_iou", "pressure_volumetric_iou"):
+        if f"qa_{k}" in out:
+            print(f"{k:<28} {out[f'qa_{k}']:>26.4f}")
     print(json.dumps(out, sort_keys=True))
     return out
 

@@ -49,7 +49,7 @@ the stage is `egopressure.stages.pose`.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -65,6 +65,7 @@ from egopressure.fit.observations import FrameViews, ObservationSource
 from egopressure.hand.lbs import HandLayer, HandOutput
 from egopressure.hand.loader import load_hand_model
 from egopressure.progress import NULL_PROGRESS, Progress
+from egopressure.timing import Timer
 
 LOSS_NAMES = ("loss_total", "L_R", "L_M", "L_A", "L_D", "L_insec", "L_pad", "L_temp")
 """Per-frame losses the pose stage records (L_temp: the batch's value)."""
@@ -84,16 +85,6 @@ def resolve_device(device=None) -> torch.device:
     if device is None or str(device) == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(device)
-
-
-@dataclass
-class Timer:
-    """Wall-clock seconds spent per named phase (the benchmark's render share)."""
-
-    seconds: dict[str, float] = field(default_factory=dict)
-
-    def add(self, name: str, dt: float) -> None:
-        self.seconds[name] = self.seconds.get(name, 0.0) + dt
 
 
 class Fitter:

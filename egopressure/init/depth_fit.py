@@ -45,6 +45,7 @@ Units: metres, radians; world frame (pad top z = 0, the hand at z < 0).
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import cv2
@@ -401,7 +402,7 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
                        scale_m: float = 0.004, silhouette_weight: float = 1.0, pca_prior: float = 1e-7,
                        scale_start_m: float | None = None, pad_band_m: float = 0.0, pad_weight: float = 1.0,
                        max_points: int = 3000, intersection_weight: float = 0.0, intersection_sigma_mm: float = 0.5,
-                       intersection_rounds: int = 4, maxfun_factor: float = 1.5) -> CloudFit:
+                       intersection_rounds: int = 4, maxfun_factor: float = 1.5, timer=None) -> CloudFit:
     """Articulated MANO fit of all frames to their clouds and silhouettes.
 
     Unknowns per frame: global orientation (3), an articulation change in the
@@ -426,7 +427,8 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
     gets fingers fitted through each other). Frames with no cloud keep their
     initialization. `evidence[t]`: the used views' masks of frame t. Each
     L-BFGS-B run stops after `maxfun_factor` x `iterations` evaluations (the
-    penalty's steep walls otherwise take the line search ~150)."""
+    penalty's steep walls otherwise take the line search ~150). `timer` (an
+    `egopressure.timing.Timer`) gets the collision detection's seconds."""
     import torch
     from scipy.optimize import minimize
 
@@ -538,7 +540,12 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
         bp = np.repeat(np.arange(B), n)
         C = (torch.as_tensor(np.concatenate(P)).to(dt), torch.as_tensor(bp), torch.as_tensor(np.concatenate(J)),
              torch.as_tensor(1.0 / n[bp]).to(dt))
-        col = detect_collisions(o.vertices, faces, part_filter) if intersection_weight > 0 and collide else None
+        col = None
+        if intersection_weight > 0 and collide:
+            t0 = time.perf_counter()
+            col = detect_collisions(o.vertices, faces, part_filter)
+            if timer is not None:
+                timer.add("collisions", time.perf_counter() - t0)
         return o, samp.numpy(), P, J, C, sil_w, col
 
     def soft_l1(s):

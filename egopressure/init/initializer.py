@@ -87,6 +87,7 @@ from egopressure.init.config import InitConfig, resolved_models
 from egopressure.io.store import StageWriter
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import STATIC_TOKENS, project_points, undistort_pixels
+from egopressure.timing import Timer
 
 FLAG_FEW_VIEWS = 1
 """`flags` bit 0: the root was triangulated from fewer than 2 views (`views_used`)."""
@@ -136,6 +137,9 @@ class Initializer:
         self.keying = KeyingParams(min_height_m=cfg.keying_min_height_m, green_margin=cfg.keying_green_margin,
                                    dark_red=cfg.keying_dark_red)
         self._models: dict[str, object] = {}
+        self.timer = Timer()
+        """Seconds per phase of the last `run` (keying, regressor, segmenter, grabcut, clouds, keypoint_fit,
+        depth_rigid, depth_articulated, collisions): the stage's `seconds_<phase>` metrics."""
 
     def hand_model(self, side: str):
         """The MANO-format HandModel the parameters refer to."""
@@ -169,10 +173,11 @@ class Initializer:
 
         win = CropWindow.around_box(box, self.cfg.crop_scale)
         c = calib.color
-        if self.regressor is not None:
-            est = self.regressor.predict(bgr, win, side, c.fx, c.fy, c.cx, c.cy)
-            return ViewResult(box, win, est.keypoints_2d, est)
-        kp = self.landmarks.predict(bgr, win)
+        with self.timer.phase("regressor"):
+            if self.regressor is not None:
+                est = self.regressor.predict(bgr, win, side, c.fx, c.fy, c.cx, c.cy)
+                return ViewResult(box, win, est.keypoints_2d, est)
+            kp = self.landmarks.predict(bgr, win)
         return ViewResult(box, win, kp.keypoints_2d, None)
 
     def segment(self, bgr: np.ndarray, view: ViewResult, root_uv: np.ndarray | None, side: str) -> None:
@@ -181,7 +186,8 @@ class Initializer:
         labels = None if pts is None else np.ones(1)
         H, W = bgr.shape[:2]
         if not self.cfg.segment_in_crop:
-            r = self.segmenter.segment(bgr, view.box, pts, labels)
+            with self.timer.phase("segmenter"):
+                r = self.segmenter.segment(bgr, view.box, pts, labels)
             view.mask, view.mask_score = r.mask, r.score
             return
         win = view.window
@@ -197,7 +203,8 @@ class Initializer:
             box = np.array([S - 1 - box[2], box[1], S - 1 - box[0], box[3]])
             if p is not None:
                 p = np.stack([S - 1 - p[:, 0], p[:, 1]], -1)
-        r = self.segmenter.segment(crop, box, p, labels)
+        with self.timer.phase("segmenter"):
+            r = self.segmenter.segment(crop, box, p, labels)
         m = r.mask[:, ::-1] if flip else r.mask
         view.mask = win.paste(np.ascontiguousarray(m), (H, W), False)
         view.mask_score = r.score
@@ -248,6 +255,7 @@ class Initializer:
         clouds: list = [None] * T
         stride = cfg.calibration_frame_stride if frames.meta.is_calibration else 1
         skipped = np.arange(T) % stride != 0
+        self.timer = timer = Timer()
         t_start = time.perf_counter()
         for t in range(T):
             if skipped[t]:
@@ -267,9 +275,11 @@ class Initializer:
                 if depth is not None:
                     depths[v] = depth
                     if self.detector is None or cfg.mask_depth_support:
-                        box_keyed, keyed[v] = keying_and_support(bgr, depth, cam, self.keying,
-                                                                 cfg.mask_support_grow_px)
-                b = self.box(bgr, depth, cam, box_keyed)
+                        with timer.phase("keying"):
+                            box_keyed, keyed[v] = keying_and_support(bgr, depth, cam, self.keying,
+                                                                     cfg.mask_support_grow_px)
+                with timer.phase("keying"):
+                    b = self.box(bgr, depth, cam, box_keyed)
                 if b is None:
                     continue
                 imgs[v] = bgr
@@ -283,9 +293,10 @@ class Initializer:
                 if cfg.mask_depth_support and v in keyed and views[v].mask is not None:
                     views[v].mask = views[v].mask & keyed[v]
                     if cfg.mask_refine == "grabcut":
-                        views[v].mask = grabcut_refine(imgs[v], views[v].mask, keyed[v],
-                                                       keying_colour(imgs[v], self.keying),
-                                                       cfg.mask_refine_sure_erode_px, cfg.mask_refine_iterations)
+                        with timer.phase("grabcut"):
+                            views[v].mask = grabcut_refine(imgs[v], views[v].mask, keyed[v],
+                                                           keying_colour(imgs[v], self.keying),
+                                                           cfg.mask_refine_sure_erode_px, cfg.mask_refine_iterations)
                 if cfg.refine_box_from_mask and views[v].mask is not None and views[v].mask.any():
                     b2 = box_of_mask(views[v].mask)
                     if b2 is not None and max(b2[2] - b2[0], b2[3] - b2[1]) >= cfg.min_box_px:
@@ -338,9 +349,11 @@ class Initializer:
             if cfg.depth_refine:
                 dv = [v for v in (views if cfg.depth_all_views else use) if v in depths]
                 depth_views[t, dv] = True
-                pv = {v: hand_points_world(depths[v], cams[v], views[v].mask, cfg.depth_erode_px,
-                                           cfg.keying_min_height_m) for v in dv}
-                clouds[t] = hand_cloud(pv, {v: cams[v].center for v in pv}, cfg.depth_points_per_view, rng_seed=t)
+                with timer.phase("clouds"):
+                    pv = {v: hand_points_world(depths[v], cams[v], views[v].mask, cfg.depth_erode_px,
+                                               cfg.keying_min_height_m) for v in dv}
+                    clouds[t] = hand_cloud(pv, {v: cams[v].center for v in pv}, cfg.depth_points_per_view,
+                                           rng_seed=t)
             if use and self.regressor is not None:
                 chosen[t] = use[int(np.argmax(view_conf[t, use]))]
             progress.advance("init frames", t + 1, T)
@@ -364,8 +377,9 @@ class Initializer:
         fit_ok = (n_used >= 2) & np.isfinite(root).all(1)
         if (cfg.keypoint_refine or self.regressor is None) and fit_ok.any():
             w = np.where(kp3_views >= 2, 1.0, 0.0) * fit_ok[:, None]
-            fit = fit_mano_to_keypoints(layer, kp3, w, full_pose, np.nan_to_num(transl), betas,
-                                        iterations=cfg.fit_iterations)
+            with timer.phase("keypoint_fit"):
+                fit = fit_mano_to_keypoints(layer, kp3, w, full_pose, np.nan_to_num(transl), betas,
+                                            iterations=cfg.fit_iterations)
             full_pose = np.where(fit_ok[:, None], fit.full_pose, full_pose)
             transl = np.where(fit_ok[:, None], fit.transl, transl)
         depth_fitted = np.zeros(T, bool)
@@ -416,6 +430,7 @@ class Initializer:
             "detections": float(has_detection.sum()),
             "s_per_frame": (time.perf_counter() - t_start) / max(n_init, 1),
             "views_s_per_frame": t_views / max(n_init, 1), "depth_fitted_frames": float(depth_fitted.sum()),
+            "seconds": time.perf_counter() - t_start, **timer.metrics(),
         })
         out.summary["models"] = {k: file_digest(p) for k, p in resolved_models(cfg).items()}
 
@@ -438,6 +453,8 @@ class Initializer:
         starts: list[list] = [[] for _ in range(T)]
         sid, sw = surface_samples(layer.model.faces)
         b1 = torch.as_tensor(np.asarray(betas, np.float64)[None])
+        timer = self.timer
+        t_rigid = time.perf_counter()
         for t in range(T):
             c = clouds[t]
             if c is None or len(c) < cfg.depth_min_points or not np.all(np.isfinite(transl[t])):
@@ -466,7 +483,9 @@ class Initializer:
             starts[t] = fits
             full_pose[t], transl[t] = fits[0][1], fits[0][2]
             fitted[t] = True
+        timer.add("depth_rigid", time.perf_counter() - t_rigid)
         if cfg.depth_articulated and fitted.any():
+            t_art = time.perf_counter()
             evidence = [[ViewEvidence.from_mask(masks[t, v] > 0, cams[v].R, cams[v].T, cams[v].color)
                          for v in np.nonzero(depth_views[t])[0]] if fitted[t] else [] for t in range(T)]
             best_cost = np.full(T, np.inf)
@@ -494,11 +513,12 @@ class Initializer:
                                         pad_band_m=cfg.keying_min_height_m + 0.002 if cfg.mask_depth_support
                                         else 0.0, pad_weight=cfg.depth_pad_weight,
                                         intersection_weight=cfg.depth_intersection_weight,
-                                        intersection_rounds=cfg.depth_intersection_rounds)
+                                        intersection_rounds=cfg.depth_intersection_rounds, timer=timer)
                 better = cf.fitted & (cf.cost < best_cost)
                 fp_best[better], tr_best[better], best_cost[better] = cf.full_pose[better], cf.transl[better], \
                     cf.cost[better]
             full_pose, transl = fp_best, tr_best
+            timer.add("depth_articulated", time.perf_counter() - t_art)
         if fitted.any():
             with torch.no_grad():
                 kp = layer(b1.expand(T, 10), torch.as_tensor(full_pose),
