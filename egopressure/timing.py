@@ -4,6 +4,7 @@ stages write into their metrics (`seconds_<phase>`) and that
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -12,12 +13,16 @@ from dataclasses import dataclass, field
 
 @dataclass
 class Timer:
-    """Wall-clock seconds spent per named phase (phases may nest; each is timed on its own)."""
+    """Wall-clock seconds spent per named phase (phases may nest; each is timed on its own).
+    Thread-safe: phases timed in several threads at once add up their seconds (so a phase may
+    exceed the wall time)."""
 
     seconds: dict[str, float] = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     def add(self, name: str, dt: float) -> None:
-        self.seconds[name] = self.seconds.get(name, 0.0) + dt
+        with self._lock:
+            self.seconds[name] = self.seconds.get(name, 0.0) + dt
 
     @contextmanager
     def phase(self, name: str) -> Iterator[None]:

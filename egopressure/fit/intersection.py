@@ -55,11 +55,40 @@ class PartFilter:
             ignore[c, parents[c]] = ignore[parents[c], c] = True
         self.ignore = ignore
 
+        self.parts = np.unique(self.part)
+        self._order = np.argsort(self.part, kind="stable")
+        self._starts = np.searchsorted(self.part[self._order], self.parts)
+        pp = self.parts
+        self._pairs = np.array([(a, b) for a in range(len(pp)) for b in range(a + 1, len(pp))
+                                if not ignore[pp[a], pp[b]]], np.int64).reshape(-1, 2)
+
     def keep(self, pairs: np.ndarray) -> np.ndarray:
         """(K,) bool for face pairs (K, 2)."""
         if len(pairs) == 0:
             return np.zeros(0, dtype=bool)
         return ~self.ignore[self.part[pairs[:, 0]], self.part[pairs[:, 1]]]
+
+    def candidates(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """The faces (ids) that can be in a kept colliding pair, from the faces'
+        boxes lo, hi (F, 3): those whose box overlaps the intersection of its
+        part's box with the box of a part it may collide with. Exact: two
+        intersecting triangles of parts p, q have overlapping boxes, which lie
+        in the box of p and that of q, so each overlaps their intersection."""
+        lo_s, hi_s = lo[self._order], hi[self._order]
+        plo = np.minimum.reduceat(lo_s, self._starts)  # (P, 3) per part
+        phi = np.maximum.reduceat(hi_s, self._starts)
+        a, b = self._pairs[:, 0], self._pairs[:, 1]
+        ilo, ihi = np.maximum(plo[a], plo[b]), np.minimum(phi[a], phi[b])
+        live = np.all(ilo <= ihi, axis=1)
+        if not live.any():
+            return np.zeros(0, np.int64)
+        part_index = np.searchsorted(self.parts, self.part)  # (F,) index into parts
+        out = np.zeros(len(lo), bool)
+        for pa, pb, l_, h_ in zip(a[live], b[live], ilo[live], ihi[live]):
+            for p in (pa, pb):
+                sel = part_index == p
+                out[sel] |= np.all((lo[sel] <= h_) & (hi[sel] >= l_), axis=1)
+        return np.nonzero(out)[0]
 
 
 def detect_collisions(verts: Tensor | np.ndarray, faces: np.ndarray, part_filter: PartFilter | None = None) -> Tensor:
@@ -67,10 +96,15 @@ def detect_collisions(verts: Tensor | np.ndarray, faces: np.ndarray, part_filter
     (P, 3) long rows (frame b, face i, face j), no gradient."""
     v = verts.detach().cpu().numpy() if torch.is_tensor(verts) else np.asarray(verts)
     rows = []
+    f = np.asarray(faces, np.int64)
     for b in range(v.shape[0]):
-        pairs = self_intersections(v[b], faces)
-        if part_filter is not None and len(pairs):
-            pairs = pairs[part_filter.keep(pairs)]
+        if part_filter is None:
+            pairs = self_intersections(v[b], f)
+        else:
+            tri = v[b][f]
+            cand = part_filter.candidates(tri.min(axis=1), tri.max(axis=1))
+            pairs = self_intersections(v[b], f, candidates=cand, keep=part_filter.keep) if len(cand) > 1 \
+                else np.zeros((0, 2), np.int64)
         if len(pairs):
             rows.append(np.concatenate([np.full((len(pairs), 1), b), pairs], 1))
     out = np.concatenate(rows, 0) if rows else np.zeros((0, 3), dtype=np.int64)

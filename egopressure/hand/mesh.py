@@ -195,19 +195,32 @@ def _segments_hit_triangles(p0, p1, a, b, c, eps):
     return ok & (u > eps) & (v > eps) & (u + v < 1 - eps) & (t > eps) & (t < 1 - eps)
 
 
-def self_intersections(vertices: np.ndarray, faces: np.ndarray, eps: float = 1e-9) -> np.ndarray:
+def self_intersections(vertices: np.ndarray, faces: np.ndarray, eps: float = 1e-9,
+                       candidates: np.ndarray | None = None, keep=None) -> np.ndarray:
     """(K, 2) pairs of face ids (i < j) whose triangles intersect.
 
     Pairs that share a vertex are excluded (adjacent triangles always touch).
     Broad phase: overlapping bounding boxes; narrow phase: an edge of one
     triangle crossing the other's interior (exact for non-coplanar triangles;
     exactly coplanar overlaps are not reported). ``eps`` is a relative
-    tolerance on the barycentric / segment parameters.
+    tolerance on the barycentric / segment parameters. ``candidates`` (C,)
+    face ids: only pairs among them are tested; ``keep``: a function of face
+    pairs (P, 2) -> (P,) bool applied before the narrow phase (pairs it drops
+    are never reported).
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     tri = v[f]
-    pairs = _box_overlap_pairs(tri.min(axis=1), tri.max(axis=1))
+    if candidates is None:
+        pairs = _box_overlap_pairs(tri.min(axis=1), tri.max(axis=1))
+    else:
+        candidates = np.asarray(candidates, np.int64)
+        sub = tri[candidates]
+        pairs = candidates[_box_overlap_pairs(sub.min(axis=1), sub.max(axis=1))] if len(candidates) > 1 \
+            else np.zeros((0, 2), np.int64)
+        pairs = np.sort(pairs, axis=1)
+    if keep is not None and len(pairs):
+        pairs = pairs[keep(pairs)]
     if len(pairs) == 0:
         return pairs.reshape(0, 2)
     fa, fb = f[pairs[:, 0]], f[pairs[:, 1]]

@@ -20,8 +20,12 @@ fixed) are moved rigidly, rotation about the wrist joint then translation,
     min_{r, t}  sum_i rho( n_j . (p_i - v_j(r, t)) )^2 + w_pt |p_i - v_j|^2 terms
 
 with v_j the nearest front-facing vertex of p_i (ICP: correspondences
-re-found each outer iteration; scipy least_squares with a soft-l1 loss
-whose scale shrinks from `scale_start_m` to `scale_end_m`). Before the
+re-found each outer iteration; soft-l1 loss whose scale shrinks from
+`scale_start_m` to `scale_end_m`, minimised per iteration by
+iteratively reweighted Gauss-Newton, `_irls_gauss_newton`: the 6 unknowns
+make each step one 6 x 6 solve, where scipy's least_squares spent its
+time in per-evaluation overhead and SVDs, 4x the time for the same
+minimum). Before the
 first iteration the translation moves the front-facing vertices' median
 onto the points' (the keypoint root may be centimetres off). The robust cost
 of the final correspondences ranks candidate orientations (the stage tries
@@ -50,7 +54,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -155,20 +158,26 @@ class RigidFit:
 
 
 def _correspond(verts: np.ndarray, normals: np.ndarray, cloud: HandCloud, min_facing: float = 0.0):
-    """Per point the nearest vertex facing the point's camera: (index (N,), ok (N,) bool)."""
+    """Per point the nearest vertex facing the point's camera: (index (N,), ok (N,) bool).
+    (One k-d tree per camera over its facing vertices, built unbalanced: a tree is queried
+    once, and the sliding-midpoint build is twice as fast as the balanced one.)"""
     N = len(cloud)
     j = np.zeros(N, np.int64)
     ok = np.zeros(N, bool)
+    to_cam = cloud.centers[:, None, :] - verts[None]  # (C, S, 3)
+    facing = np.einsum("sj,csj->cs", normals, to_cam)
+    if min_facing:
+        facing -= min_facing * np.linalg.norm(to_cam, axis=2)
+    order = np.argsort(cloud.view, kind="stable")
+    bounds = np.searchsorted(cloud.view[order], np.arange(len(cloud.centers) + 1))
     for c in range(len(cloud.centers)):
-        sel = np.nonzero(cloud.view == c)[0]
+        sel = order[bounds[c]:bounds[c + 1]]
         if not len(sel):
             continue
-        to_cam = cloud.centers[c] - verts
-        facing = np.einsum("ij,ij->i", normals, to_cam) > min_facing * np.linalg.norm(to_cam, axis=1)
-        ids = np.nonzero(facing)[0]
+        ids = np.flatnonzero(facing[c] > 0)
         if len(ids) < 4:
             continue
-        _, k = cKDTree(verts[ids]).query(cloud.points[sel])
+        _, k = cKDTree(verts[ids], balanced_tree=False, compact_nodes=False).query(cloud.points[sel])
         j[sel] = ids[k]
         ok[sel] = True
     return j, ok
@@ -213,11 +222,57 @@ def _rigid_residuals(p: np.ndarray, A: np.ndarray, N: np.ndarray, pivot: np.ndar
         EJ = E @ _so3_right_jacobian(y[:3])
         q = p - pivot - y[3:]
         En, Ea = N @ E.T, A @ E.T
-        J1 = np.concatenate([np.cross(En, q) @ EJ, -En], 1)  # q . (-[En]x E Jr) = (En x q) . E Jr
-        J2 = np.concatenate([_skew(Ea) @ EJ, np.broadcast_to(-eye, (len(q), 3, 3))], 2)  # d(-E A) = [Ea]x E Jr
-        return np.concatenate([J1, sw * J2.reshape(-1, 6)], 0)
+        M = len(q)
+        J = np.zeros((4 * M, 6))
+        J[:M, :3] = np.cross(En, q) @ EJ  # q . (-[En]x E Jr) = (En x q) . E Jr
+        J[:M, 3:] = -En
+        # d(-E A) = [Ea]x E Jr: column k of [Ea]x EJ is Ea x EJ[:, k]
+        J2 = J[M:].reshape(M, 3, 6)
+        for k in range(3):
+            J2[:, :, k] = sw * np.cross(Ea, EJ[:, k])
+        J2[:, :, 3:] = -sw * eye
+        return J
 
     return res, jac
+
+
+def _irls_gauss_newton(res, x0: np.ndarray, jac, f_scale: float, max_steps: int = 10,
+                       xtol: float = 1e-6) -> np.ndarray:
+    """Minimise sum_i rho((r_i(x) / f_scale)^2) (rho the soft-l1 of scipy's least_squares,
+    2 (sqrt(1 + z) - 1)) by Gauss-Newton on the IRLS weights rho'(z) = 1 / sqrt(1 + z): each step
+    solves (J^T W J) dx = -J^T W r; a step that raises the cost is halved (up to 8 times), then
+    the iteration stops. Stops when |dx| < xtol (1 + |x|). Returns x."""
+    def cost(r):
+        return float(np.sum(np.sqrt(1.0 + (r / f_scale) ** 2) - 1.0))
+
+    x = np.asarray(x0, np.float64).copy()
+    r = res(x)
+    c = cost(r)
+    for _ in range(max_steps):
+        J = jac(x)
+        w = 1.0 / np.sqrt(1.0 + (r / f_scale) ** 2)
+        Jw = J * w[:, None]
+        H = Jw.T @ J
+        g = Jw.T @ r
+        H[np.diag_indices_from(H)] += 1e-12 * max(float(np.trace(H)), 1e-30)
+        try:
+            dx = -np.linalg.solve(H, g)
+        except np.linalg.LinAlgError:
+            break
+        step = 1.0
+        for _ in range(8):
+            xn = x + step * dx
+            rn = res(xn)
+            cn = cost(rn)
+            if cn <= c:
+                break
+            step *= 0.5
+        else:
+            break
+        x, r, c = xn, rn, cn
+        if np.linalg.norm(step * dx) < xtol * (1.0 + np.linalg.norm(x)):
+            break
+    return x
 
 
 def fit_rigid_to_points(verts: np.ndarray, normals: np.ndarray, pivot: np.ndarray, cloud: HandCloud,
@@ -253,14 +308,11 @@ def fit_rigid_to_points(verts: np.ndarray, normals: np.ndarray, pivot: np.ndarra
         res, jac = _rigid_residuals(P[ok], (verts[j[ok]] - pivot) @ R.T, normals[j[ok]] @ R.T, pivot, sw)
         t0 = x[3:].copy()
         if not rotate:
-            sol = least_squares(lambda y3: res(np.concatenate([np.zeros(3), y3])), t0,
-                                jac=lambda y3: jac(np.concatenate([np.zeros(3), y3]))[:, 3:], loss="soft_l1",
-                                f_scale=scales[it], max_nfev=30, x_scale=0.01)
-            x = np.concatenate([np.zeros(3), sol.x])
+            y = _irls_gauss_newton(lambda y3: res(np.concatenate([np.zeros(3), y3])), t0,
+                                   lambda y3: jac(np.concatenate([np.zeros(3), y3]))[:, 3:], scales[it])
+            x = np.concatenate([np.zeros(3), y])
         else:
-            sol = least_squares(res, np.concatenate([np.zeros(3), t0]), jac=jac, loss="soft_l1",
-                                f_scale=scales[it], max_nfev=30, x_scale=np.array([0.1, 0.1, 0.1, 0.01, 0.01, 0.01]))
-            x = sol.x
+            x = _irls_gauss_newton(res, np.concatenate([np.zeros(3), t0]), jac, scales[it])
     Rf = Rotation.from_rotvec(x[:3]).as_matrix() @ R
     t = x[3:]
     vw = (verts - pivot) @ Rf.T + pivot + t
@@ -411,7 +463,8 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
     (nearest front-facing surface sample of each point) are re-found, then
     L-BFGS-B minimises
 
-        mean_i rho(n . (p_i - s_i)) + 0.05 |p_i - s_i|^2 terms          (points)
+        mean_i rho(n . (p_i - s_i)) + 0.05 |p_i - s_i|^2 terms          (points; n the normal of
+                                                                   s_i where the round found it)
         + w_s mean_{views, vertices} rho(dist_px(uv) z / f)             (silhouettes)
         + pad_weight mean_vertices rho(max(z, 0))                       (the pad, z = 0)
         + intersection_weight L_insec                                    (self-intersection)
@@ -501,14 +554,15 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
         """The data terms (B,) of every frame (torch, m^2): the per-frame means
         of the module docstring, all frames in one batch of tensor operations.
         `C` the correspondences of `correspond` (points (N, 3), their frame
-        (N,), surface sample (N,), 1 / points of their frame (N,))."""
-        P, bp, J, w = C
+        (N,), surface sample (N,), 1 / points of their frame (N,), the
+        sample's unit normal (N, 3) when the correspondences were found: fixed
+        within a round, as in point-to-plane ICP, which keeps the normals out
+        of the backward pass)."""
+        P, bp, J, w, n = C
         loss = torch.zeros(B, dtype=dt)
         if len(P):
             flat = bp * S + J
             d = P - samples(o.vertices).index_select(0, flat)
-            n = samples(o.normals).index_select(0, flat)
-            n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-9)
             rn = (d * n).sum(-1)
             loss = loss.index_add(0, bp, (rho(rn ** 2) + 0.05 * rho((d ** 2).sum(-1))) * w)
         if silhouette_weight > 0 and views is not None:
@@ -538,8 +592,9 @@ def fit_mano_to_clouds(layer, clouds: list[HandCloud | None], evidence: list[lis
             J.append(j[okc])
         n = np.array([len(p) for p in P])
         bp = np.repeat(np.arange(B), n)
-        C = (torch.as_tensor(np.concatenate(P)).to(dt), torch.as_tensor(bp), torch.as_tensor(np.concatenate(J)),
-             torch.as_tensor(1.0 / n[bp]).to(dt))
+        Jc = np.concatenate(J)
+        C = (torch.as_tensor(np.concatenate(P)).to(dt), torch.as_tensor(bp), torch.as_tensor(Jc),
+             torch.as_tensor(1.0 / n[bp]).to(dt), nrm[torch.as_tensor(bp), torch.as_tensor(Jc)])
         col = None
         if intersection_weight > 0 and collide:
             t0 = time.perf_counter()

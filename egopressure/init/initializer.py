@@ -77,6 +77,7 @@ opens the store around it, and its config is `egopressure.init.config`.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -211,7 +212,21 @@ class Initializer:
 
     # -- the sequence ----------------------------------------------------------------------
     def run(self, frames, out: StageWriter, progress: Progress = NULL_PROGRESS) -> None:
-        import h5py
+        """Initialize every frame of `frames` (a SequenceFrames) into `out`'s file.
+
+        The views of a frame, and the frames' rigid depth fits, are independent: with more than
+        one torch thread (the task's share of the cores) they run in a thread pool of that size
+        (ONNX, OpenCV, k-d trees and most of numpy release the GIL). The output does not depend
+        on it: each item's work is a pure function of its inputs, collected in order."""
+        import torch
+
+        workers = min(torch.get_num_threads(), len(STATIC_TOKENS))
+        if workers > 1:
+            with ThreadPoolExecutor(workers, thread_name_prefix="init") as pool:
+                return self._run(frames, out, progress, pool.map)
+        return self._run(frames, out, progress, map)
+
+    def _run(self, frames, out: StageWriter, progress: Progress, pool_map) -> None:
         import torch
 
         from egopressure.hand.lbs import HandLayer
@@ -265,48 +280,64 @@ class Initializer:
             imgs: dict[int, np.ndarray] = {}
             depths: dict[int, np.ndarray] = {}
             keyed: dict[int, np.ndarray] = {}
-            for v, (tok, cam) in enumerate(zip(STATIC_TOKENS, cams)):
+            for v, tok in enumerate(STATIC_TOKENS):  # reads in this thread; the views' work in the pool
                 bgr = frames.color(t, tok)
                 if bgr is None:
                     continue
+                imgs[v] = bgr
                 depth = frames.depth(t, tok) if (self.detector is None or cfg.depth_refine or
                                                  cfg.mask_depth_support) else None
-                box_keyed = None
                 if depth is not None:
                     depths[v] = depth
-                    if self.detector is None or cfg.mask_depth_support:
-                        with timer.phase("keying"):
-                            box_keyed, keyed[v] = keying_and_support(bgr, depth, cam, self.keying,
-                                                                     cfg.mask_support_grow_px)
+
+            def detect(v):
+                """Keying (and the depth support mask), box and regressor of view v."""
+                bgr, depth, cam = imgs[v], depths.get(v), cams[v]
+                box_keyed = support = None
+                if depth is not None and (self.detector is None or cfg.mask_depth_support):
+                    with timer.phase("keying"):
+                        box_keyed, support = keying_and_support(bgr, depth, cam, self.keying,
+                                                                cfg.mask_support_grow_px)
                 with timer.phase("keying"):
                     b = self.box(bgr, depth, cam, box_keyed)
-                if b is None:
-                    continue
-                imgs[v] = bgr
-                views[v] = self.estimate(bgr, b, side, cam)
+                return support, None if b is None else self.estimate(bgr, b, side, cam)
+
+            for v, (support, view) in zip(list(imgs), pool_map(detect, list(imgs))):
+                if support is not None:
+                    keyed[v] = support
+                if view is not None:
+                    views[v] = view
+            imgs = {v: imgs[v] for v in views}
             has_detection[t, list(views)] = True
             tri = self._triangulate_root(views, cams, P)
             root_uv = {v: project_points(tri.point[None], c.R, c.T, c.color)[0] if tri.ok else
                        views[v].keypoints_2d[0] for v, c in enumerate(cams) if v in views}
-            for v in list(views):
-                self.segment(imgs[v], views[v], root_uv[v], side)
-                if cfg.mask_depth_support and v in keyed and views[v].mask is not None:
-                    views[v].mask = views[v].mask & keyed[v]
+
+            def segment(v):
+                """Segmenter, depth support, GrabCut and the regressor on the mask's box of view v."""
+                view = views[v]
+                self.segment(imgs[v], view, root_uv[v], side)
+                if cfg.mask_depth_support and v in keyed and view.mask is not None:
+                    view.mask = view.mask & keyed[v]
                     if cfg.mask_refine == "grabcut":
                         with timer.phase("grabcut"):
-                            views[v].mask = grabcut_refine(imgs[v], views[v].mask, keyed[v],
-                                                           keying_colour(imgs[v], self.keying),
-                                                           cfg.mask_refine_sure_erode_px, cfg.mask_refine_iterations)
-                if cfg.refine_box_from_mask and views[v].mask is not None and views[v].mask.any():
-                    b2 = box_of_mask(views[v].mask)
+                            view.mask = grabcut_refine(imgs[v], view.mask, keyed[v],
+                                                       keying_colour(imgs[v], self.keying),
+                                                       cfg.mask_refine_sure_erode_px, cfg.mask_refine_iterations)
+                if cfg.refine_box_from_mask and view.mask is not None and view.mask.any():
+                    b2 = box_of_mask(view.mask)
                     if b2 is not None and max(b2[2] - b2[0], b2[3] - b2[1]) >= cfg.min_box_px:
                         new = self.estimate(imgs[v], b2, side, cams[v])
-                        new.mask, new.mask_score = views[v].mask, views[v].mask_score
-                        views[v] = new
-                if not views[v].mask_score >= cfg.min_mask_score:
-                    masks[t, v] = views[v].mask.astype(np.uint8)
-                    mask_score[t, v] = views[v].mask_score
-                    boxes[t, v] = views[v].box
+                        new.mask, new.mask_score = view.mask, view.mask_score
+                        view = new
+                return view
+
+            for v, view in zip(list(views), pool_map(segment, list(views))):
+                views[v] = view
+                if not view.mask_score >= cfg.min_mask_score:
+                    masks[t, v] = view.mask.astype(np.uint8)
+                    mask_score[t, v] = view.mask_score
+                    boxes[t, v] = view.box
                     del views[v]
             mask_views[t, list(views)] = True
             if cfg.refine_box_from_mask and views:
@@ -385,7 +416,8 @@ class Initializer:
         depth_fitted = np.zeros(T, bool)
         if cfg.depth_refine:
             full_pose, transl, root, depth_fitted = self._depth_refine(
-                layer, betas, full_pose, transl, root, clouds, view_pose, views_used, depth_views, masks, cams)
+                layer, betas, full_pose, transl, root, clouds, view_pose, views_used, depth_views, masks, cams,
+                pool_map)
         pose_pca = articulation_to_pca(full_pose[:, 3:], model.hands_components, cfg.pca_components)
         flags = np.where(skipped, FLAG_SKIPPED, np.where(n_used < 2, FLAG_FEW_VIEWS, 0)).astype(np.uint8)
         with torch.no_grad():
@@ -435,12 +467,12 @@ class Initializer:
         out.summary["models"] = {k: file_digest(p) for k, p in resolved_models(cfg).items()}
 
     def _depth_refine(self, layer, betas, full_pose, transl, root, clouds, view_pose, views_used, depth_views,
-                      masks, cams):
+                      masks, cams, pool_map=map):
         """Rigid (optionally articulated) fit of the init hand to each frame's depth cloud
         (`egopressure.init.depth_fit`) and the masks of its `depth_views` (T, V) bool; the regressor
         poses of `views_used` (T, V) are the orientation candidates. Returns full_pose, transl, root
         (the fitted wrist) and the frames fitted (T,) bool. Frames without enough depth points keep
-        their input."""
+        their input. `pool_map`: the map the frames' rigid fits run through (`run`)."""
         import torch
 
         from egopressure.init.depth_fit import ViewEvidence, fit_mano_to_clouds, fit_rigid_to_points, \
@@ -455,10 +487,12 @@ class Initializer:
         b1 = torch.as_tensor(np.asarray(betas, np.float64)[None])
         timer = self.timer
         t_rigid = time.perf_counter()
-        for t in range(T):
+
+        def rigid_fits(t):
+            """Frame t's rigid fits from every candidate orientation, best first ([]: none)."""
             c = clouds[t]
             if c is None or len(c) < cfg.depth_min_points or not np.all(np.isfinite(transl[t])):
-                continue
+                return []
             cands = [full_pose[t]]
             if cfg.depth_orientation_candidates:
                 cands += [view_pose[t, v].astype(np.float64) for v in np.nonzero(views_used[t])[0]
@@ -477,12 +511,14 @@ class Initializer:
                     # MANO's global orientation turns the hand about its root joint, the pivot of the
                     # fit: the rotated hand is the pose with the composed orientation, plus fit.t.
                     fits.append((fit.cost, np.concatenate([go, p[3:]]), transl[t] + fit.t))
-            if not fits:
-                continue
             fits.sort(key=lambda f: f[0])
-            starts[t] = fits
-            full_pose[t], transl[t] = fits[0][1], fits[0][2]
-            fitted[t] = True
+            return fits
+
+        for t, fits in enumerate(pool_map(rigid_fits, range(T))):
+            if fits:
+                starts[t] = fits
+                full_pose[t], transl[t] = fits[0][1], fits[0][2]
+                fitted[t] = True
         timer.add("depth_rigid", time.perf_counter() - t_rigid)
         if cfg.depth_articulated and fitted.any():
             t_art = time.perf_counter()

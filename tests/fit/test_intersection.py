@@ -147,3 +147,30 @@ def test_intersection_penalty_on_the_hand_zero_at_rest_positive_for_a_folded_fin
     loss = mesh_intersection_loss(v, ft, col, sigma_mm=0.5)
     assert len(col) > 0 and (col[:, 0] == 1).all(), "only the folded hand collides"
     assert loss[0].item() == 0.0 and loss[1].item() > 10.0, loss
+
+
+def test_part_box_prefilter_finds_every_pair_the_full_broad_phase_finds():
+    """`detect_collisions` with a part filter tests only the faces in overlaps of part boxes
+    (`PartFilter.candidates`); on random articulations, many with fingers through each other, it
+    reports exactly the kept pairs of the full all-faces broad phase."""
+    from egopressure.hand import HandLayer
+    from egopressure.hand.mesh import self_intersections
+    from egopressure.hand.synthetic import synthetic_hand
+
+    model = synthetic_hand("right")
+    pf = PartFilter(model)
+    faces = np.asarray(model.faces)
+    rng = np.random.default_rng(3)
+    pose = torch.zeros(24, 48, dtype=torch.float64)
+    pose[:, 3:] = torch.as_tensor(rng.normal(0.0, 0.8, (24, 45)))
+    with torch.no_grad():
+        v = HandLayer(model)(torch.zeros(24, 10, dtype=torch.float64), full_pose=pose).vertices
+    col = detect_collisions(v, faces, pf).numpy()
+    n_colliding = 0
+    for b in range(len(v)):
+        full = self_intersections(v[b].numpy(), faces)
+        full = full[pf.keep(full)]
+        got = col[col[:, 0] == b, 1:]
+        assert sorted(map(tuple, got)) == sorted(map(tuple, full)), b
+        n_colliding += len(full) > 0
+    assert n_colliding >= 5, "the random poses must exercise colliding meshes"

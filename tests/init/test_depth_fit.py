@@ -401,3 +401,23 @@ def test_intersection_term_keeps_the_fingers_apart(scene, right_hand):
     assert np.min(starts) > 300, report
     assert np.median(without / starts) > 1.2, report
     assert np.median(with_term / without) < 0.65, report
+
+
+def test_irls_gauss_newton_reaches_least_squares_soft_l1_minimum():
+    """The rigid ICP's solver: on a robust line-and-plane fit with 20 % gross outliers, reweighted
+    Gauss-Newton reaches the minimum that scipy's least_squares(loss="soft_l1") finds."""
+    from scipy.optimize import least_squares
+
+    from egopressure.init.depth_fit import _irls_gauss_newton
+
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(400, 4))
+    x_true = np.array([0.5, -1.0, 2.0, 0.1])
+    b = A @ x_true + rng.normal(0, 0.01, 400)
+    b[rng.choice(400, 80, replace=False)] += rng.normal(0, 3.0, 80)
+    res = lambda x: A @ x - b  # noqa: E731
+    jac = lambda x: A  # noqa: E731
+    ref = least_squares(res, np.zeros(4), jac=jac, loss="soft_l1", f_scale=0.02, xtol=1e-12, ftol=1e-12).x
+    got = _irls_gauss_newton(res, np.zeros(4), jac, 0.02, max_steps=50)
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+    assert np.abs(got - x_true).max() < 0.01
