@@ -181,6 +181,8 @@ def summarize(r: dict, target: str, cal: str, init_mode: str) -> dict:
         out[f"{st}_s_per_frame_cpu"] = cp / max(frames, 1)
     out["annotation_s_per_frame_wall"] = sum(out[f"{s}_s_per_frame_wall"] for s in ("init", "pose", "shape"))
     out["annotation_s_per_frame_cpu"] = sum(out[f"{s}_s_per_frame_cpu"] for s in ("init", "pose", "shape"))
+    out["pose_shape_s_per_frame_wall"] = out["pose_s_per_frame_wall"] + out["shape_s_per_frame_wall"]
+    out["pose_shape_frames_per_s"] = 1.0 / max(out["pose_shape_s_per_frame_wall"], 1e-9)
     cal_w = c.wall.get(f"{cal}/init", 0.0) + c.wall["calibration"]
     out["calibration_s_wall"] = cal_w
     out["annotation_with_calibration_s_per_frame_wall"] = out["annotation_s_per_frame_wall"] + cal_w / max(frames, 1)
@@ -247,6 +249,8 @@ def main(argv=None) -> dict:
         print(f"{st:<8} {out[f'{st}_s_per_frame_wall']:>13.2f} {out[f'{st}_s_per_frame_cpu']:>12.2f}")
     print(f"{'total':<8} {out['annotation_s_per_frame_wall']:>13.2f} {out['annotation_s_per_frame_cpu']:>12.2f}"
           f"   (target <= 3 s/frame wall on 2 cores)")
+    print(f"pose + shape: {out['pose_shape_s_per_frame_wall']:.2f} s/frame wall = "
+          f"{out['pose_shape_frames_per_s']:.2f} annotated frames per second (GPU target >= 5)")
     print(f"calibration (per participant and hand, {int(out['calibration_frames'])} frames fitted): "
           f"{out['calibration_s_wall']:.1f} s wall; amortized over this one sequence "
           f"{out['annotation_with_calibration_s_per_frame_wall']:.2f} s/frame")

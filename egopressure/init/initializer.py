@@ -214,10 +214,11 @@ class Initializer:
     def run(self, frames, out: StageWriter, progress: Progress = NULL_PROGRESS) -> None:
         """Initialize every frame of `frames` (a SequenceFrames) into `out`'s file.
 
-        The views of a frame, and the frames' rigid depth fits, are independent: with more than
-        one torch thread (the task's share of the cores) they run in a thread pool of that size
-        (ONNX, OpenCV, k-d trees and most of numpy release the GIL). The output does not depend
-        on it: each item's work is a pure function of its inputs, collected in order."""
+        The views of a frame, the frames' rigid depth fits and the articulated fit's starts are
+        independent: with more than one torch thread (the task's share of the cores) they run in a
+        thread pool of that size (ONNX, OpenCV, k-d trees, torch and most of numpy release the
+        GIL). The output does not depend on it: each item's work is a pure function of its
+        inputs, collected in order."""
         import torch
 
         workers = min(torch.get_num_threads(), len(STATIC_TOKENS))
@@ -472,7 +473,8 @@ class Initializer:
         (`egopressure.init.depth_fit`) and the masks of its `depth_views` (T, V) bool; the regressor
         poses of `views_used` (T, V) are the orientation candidates. Returns full_pose, transl, root
         (the fitted wrist) and the frames fitted (T,) bool. Frames without enough depth points keep
-        their input. `pool_map`: the map the frames' rigid fits run through (`run`)."""
+        their input. `pool_map`: the map the frames' rigid fits and the articulated fit's starts run
+        through (`run`)."""
         import torch
 
         from egopressure.init.depth_fit import ViewEvidence, fit_mano_to_clouds, fit_rigid_to_points, \
@@ -527,29 +529,35 @@ class Initializer:
             best_cost = np.full(T, np.inf)
             fp_best, tr_best = full_pose.copy(), transl.copy()
             n_starts = cfg.depth_articulated_starts + int(cfg.depth_neutral_start)
-            for k in range(n_starts):
-                # Start k: each frame's k-th best rigid fit (frames with fewer candidates sit out);
-                # the last, with `depth_neutral_start`: the best rigid fit, articulation neutral.
+
+            def articulated_fit(k):
+                """Start k: each frame's k-th best rigid fit (frames with fewer candidates sit out);
+                the last, with `depth_neutral_start`: the best rigid fit, articulation neutral.
+                None where no frame takes part. (The starts are independent: they run in the pool.)"""
                 neutral = cfg.depth_neutral_start and k == n_starts - 1
                 rank = 0 if neutral else k  # which rigid fit the start takes
                 use = np.array([fitted[t] and len(starts[t]) > rank for t in range(T)])
                 if not use.any():
-                    continue
+                    return None
                 fp0, tr0 = full_pose.copy(), transl.copy()
                 for t in np.nonzero(use)[0]:
                     fp0[t], tr0[t] = starts[t][rank][1], starts[t][rank][2]
                     if neutral:
                         fp0[t, 3:] = layer.model.hands_mean
-                cf = fit_mano_to_clouds(layer, [clouds[t] if use[t] else None for t in range(T)], evidence,
-                                        fp0, tr0, betas, layer.model.hands_components,
-                                        n_pca=cfg.pca_components, outer=cfg.depth_articulated_rounds,
-                                        iterations=cfg.depth_articulated_iterations, scale_m=cfg.depth_scale_m,
-                                        scale_start_m=3 * cfg.depth_scale_m, pca_prior=cfg.depth_pca_prior,
-                                        silhouette_weight=cfg.depth_silhouette_weight,
-                                        pad_band_m=cfg.keying_min_height_m + 0.002 if cfg.mask_depth_support
-                                        else 0.0, pad_weight=cfg.depth_pad_weight,
-                                        intersection_weight=cfg.depth_intersection_weight,
-                                        intersection_rounds=cfg.depth_intersection_rounds, timer=timer)
+                return fit_mano_to_clouds(layer, [clouds[t] if use[t] else None for t in range(T)], evidence,
+                                          fp0, tr0, betas, layer.model.hands_components,
+                                          n_pca=cfg.pca_components, outer=cfg.depth_articulated_rounds,
+                                          iterations=cfg.depth_articulated_iterations, scale_m=cfg.depth_scale_m,
+                                          scale_start_m=3 * cfg.depth_scale_m, pca_prior=cfg.depth_pca_prior,
+                                          silhouette_weight=cfg.depth_silhouette_weight,
+                                          pad_band_m=cfg.keying_min_height_m + 0.002 if cfg.mask_depth_support
+                                          else 0.0, pad_weight=cfg.depth_pad_weight,
+                                          intersection_weight=cfg.depth_intersection_weight,
+                                          intersection_rounds=cfg.depth_intersection_rounds, timer=timer)
+
+            for cf in pool_map(articulated_fit, range(n_starts)):  # in start order: ties keep the earlier
+                if cf is None:
+                    continue
                 better = cf.fitted & (cf.cost < best_cost)
                 fp_best[better], tr_best[better], best_cost[better] = cf.full_pose[better], cf.transl[better], \
                     cf.cost[better]

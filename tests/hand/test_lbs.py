@@ -137,6 +137,7 @@ def test_dtype_follows_betas_and_float32_agrees_with_float64():
     np.testing.assert_allclose(out32.vertices.numpy(), out64.vertices.numpy(), atol=2e-6)
 
 
+@pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_runs_on_cuda():
     layer = HandLayer(synthetic_hand("right"))

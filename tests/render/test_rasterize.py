@@ -317,6 +317,7 @@ def test_per_frame_cameras_render_each_frame_with_its_own_crop(hand_trimesh):
     assert torch.equal(frags.pix_to_face[1, :, :, :-8], ref.pix_to_face[0, :, :, 8:])
 
 
+@pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_cuda_matches_cpu(hand_trimesh):
     verts, faces = mesh_tensors(hand_trimesh, torch.float32)
