@@ -48,6 +48,10 @@ tracking:
   interpolation:
     enabled: true
     max_gap_frames: 30
+  prediction:
+    enabled: true
+    tolerance_px: 6.0
+    block_frames: 30
 init:
   backend: builtin
   segmenter_input_size: null

@@ -111,6 +111,24 @@ class InterpolationConfig(ConfigBase):
     """Longest run of untracked frames that is filled; longer runs stay lost."""
 
 
+class PredictionConfig(ConfigBase):
+    """Marker identification from the previous frame's pose (`egopressure.tracking.track`): the
+    markers that frame identified are projected with its pose, and each takes the blob that is
+    its mutual nearest within `tolerance_px`. The labelling is kept only when it labels every one
+    of those markers, and the pose of its PnP passes the reprojection gate with every marker
+    within `IdentificationConfig.verify_tolerance_px`. Anything else goes to the full search, as
+    does the first frame of each block of `block_frames`, so the result does not depend on how
+    many threads share the frames."""
+
+    enabled: bool = True
+    """Try the previous frame's pose before the search (off: every frame is searched)."""
+    tolerance_px: float = Field(6.0, gt=0)
+    """How far (pixels) a blob may lie from its marker projected with the previous pose (head
+    motion between two frames at 30 Hz)."""
+    block_frames: int = Field(30, ge=1)
+    """Frames are tracked in blocks of this many in order; each block starts with a full search."""
+
+
 class TrackingConfig(ConfigBase):
     """Head tracking: the head-mounted camera's pose from the active IR markers."""
 
@@ -122,3 +140,5 @@ class TrackingConfig(ConfigBase):
     """PnP and the reprojection-error gate."""
     interpolation: InterpolationConfig = Field(default_factory=InterpolationConfig)
     """Slerp over frames without a tracked pose."""
+    prediction: PredictionConfig = Field(default_factory=PredictionConfig)
+    """Identification by the previous frame's pose, before the search."""

@@ -9,7 +9,7 @@ release stores ego_R, ego_T (P_cam = R P_world + T, metres).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -41,6 +41,8 @@ class PoseEstimate:
     reprojection_error_px: float
     n_markers: int
     reason: str = ""
+    marker_index: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """(n_markers,) the layout rows the pose was solved from (empty when not ok)."""
 
 
 def _nan_pose(n: int, reason: str, err: float = float("nan")) -> PoseEstimate:
@@ -138,4 +140,4 @@ def estimate_pose(identification: MarkerIdentification, layout: MarkerLayout, ca
     if err > cfg.max_reprojection_error_px:
         nan = _nan_pose(n, f"mean reprojection error {err:.2f} px > {cfg.max_reprojection_error_px} px", err)
         return PoseEstimate(False, R_d, T_d, R, T, err, n, nan.reason)
-    return PoseEstimate(True, R_d, T_d, R, T, err, n)
+    return PoseEstimate(True, R_d, T_d, R, T, err, n, marker_index=np.asarray(identification.marker_index))

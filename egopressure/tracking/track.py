@@ -3,7 +3,16 @@
 Per frame of the head-mounted camera's IR stream: blob detection
 (`blobs`), marker identification (`identify`), PnP with the reprojection-error
 gate (`pose`); then untracked frames between tracked ones are filled by slerp
-(`interpolate`). `track_head` is the stage's algorithm on plain arrays; the
+(`interpolate`).
+
+Frames are tracked in blocks of consecutive frames (`PredictionConfig.block_frames`),
+the blocks in parallel threads. Within a block, each frame first tries the previous
+frame's pose: every marker is projected with it and takes its mutual nearest blob
+(`predict_identification`). That labelling is kept only when it includes every marker
+the previous frame used and its PnP pose passes the gate with each marker within
+`verify_tolerance_px`. Otherwise the frame goes to the full identification, as does
+each block's first frame, so the result does not depend on the number of threads.
+On the synthetic test sequences this labels exactly what the full search labels. `track_head` is the stage's algorithm on plain arrays; the
 store wiring (`run_tracking`) sits on top of it.
 """
 
@@ -16,6 +25,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Protocol
 
+import cv2
 import numpy as np
 
 from egopressure.progress import NULL_PROGRESS, Progress
@@ -23,7 +33,7 @@ from egopressure.rig.camera import CameraCalibration
 from egopressure.rig.markers import MarkerLayout
 from egopressure.tracking.blobs import detect_blobs
 from egopressure.tracking.config import TrackingConfig
-from egopressure.tracking.identify import identify_markers
+from egopressure.tracking.identify import MarkerIdentification, identify_markers
 from egopressure.tracking.interpolate import interpolate_poses
 from egopressure.tracking.pose import PoseEstimate, estimate_pose
 
@@ -91,12 +101,55 @@ class HeadTrack:
 
 
 def track_frame(ir: np.ndarray, layout: MarkerLayout, calibration: CameraCalibration,
-                cfg: TrackingConfig | None = None) -> PoseEstimate:
-    """Blobs -> markers -> pose of one IR frame (H, W) of the head-mounted camera."""
+                cfg: TrackingConfig | None = None, previous: PoseEstimate | None = None) -> PoseEstimate:
+    """Blobs -> markers -> pose of one IR frame (H, W) of the head-mounted camera.
+
+    With `previous` (the preceding frame's estimate, when it was tracked) the markers are first
+    identified by its pose (`predict_identification`); the full identification runs when that
+    gives no accepted pose."""
     cfg = cfg or TrackingConfig()
     blobs = detect_blobs(ir, cfg.blobs)
+    if previous is not None and previous.ok and cfg.prediction.enabled:
+        ident = predict_identification(blobs.centroids, layout, calibration, previous, cfg)
+        if ident is not None:
+            est = estimate_pose(ident, layout, calibration, cfg.pose)
+            if est.ok and _residuals_px(est, ident, layout, calibration).max() <= cfg.identification.verify_tolerance_px:
+                return est
     ident = identify_markers(blobs.centroids, layout, calibration.depth, cfg.identification)
     return estimate_pose(ident, layout, calibration, cfg.pose)
+
+
+def _residuals_px(est: PoseEstimate, ident: MarkerIdentification, layout: MarkerLayout,
+                  calibration: CameraCalibration) -> np.ndarray:
+    """(K,) distances (pixels) of the identified blobs from their markers projected with the pose."""
+    d = calibration.depth
+    rvec, _ = cv2.Rodrigues(np.asarray(est.R_depth, np.float64))
+    uv, _ = cv2.projectPoints(layout.positions[ident.marker_index], rvec, np.asarray(est.T_depth, np.float64),
+                              d.K, d.dist)
+    return np.linalg.norm(uv.reshape(-1, 2) - ident.points_px, axis=1)
+
+
+def predict_identification(points_px: np.ndarray, layout: MarkerLayout, calibration: CameraCalibration,
+                           previous: PoseEstimate, cfg: TrackingConfig) -> MarkerIdentification | None:
+    """Label blobs (n, 2) distorted pixels by every marker projected with `previous`'s pose: a
+    marker takes its mutual nearest blob within `cfg.prediction.tolerance_px`. None unless every
+    marker `previous` identified finds its blob (a marker that vanished, or a new blob in its
+    place, goes to the full search; markers that reappear join)."""
+    P = np.asarray(points_px, np.float64).reshape(-1, 2)
+    if len(P) < max(cfg.identification.min_markers, previous.n_markers):
+        return None
+    d = calibration.depth
+    rvec, _ = cv2.Rodrigues(np.asarray(previous.R_depth, np.float64))
+    uv, _ = cv2.projectPoints(layout.positions, rvec, np.asarray(previous.T_depth, np.float64), d.K, d.dist)
+    dist = np.linalg.norm(uv.reshape(-1, 1, 2) - P[None], axis=2)  # (markers, blobs)
+    blob = dist.argmin(1)
+    mi = np.arange(len(layout))
+    found = (dist.argmin(0)[blob] == mi) & (dist[mi, blob] <= cfg.prediction.tolerance_px)
+    if not found[previous.marker_index].all() or found.sum() < cfg.identification.min_markers:
+        return None
+    mi = mi[found]
+    return MarkerIdentification(ok=True, marker_index=mi, blob_index=blob[found], points_px=P[blob[found]],
+                                ids=tuple(layout.ids[i] for i in mi), method="predicted")
 
 
 def _reason_key(reason: str) -> str:
@@ -144,14 +197,27 @@ def track_head(ir_frames: FrameSource, calibration: CameraCalibration, layout: M
     todo = np.nonzero(fi >= 0)[0]
     reasons["no IR frame"] = int(T - len(todo))
 
-    def one(j: int) -> PoseEstimate:
-        return track_frame(np.asarray(ir_frames[int(fi[j])]), layout, calibration, cfg)
+    def block(js: np.ndarray) -> list[PoseEstimate]:
+        """Consecutive timeline frames, in order: each frame predicted from the one before
+        (`PredictionConfig`), the block's first by the full search."""
+        out, prev = [], None
+        for j in js:
+            est = track_frame(np.asarray(ir_frames[int(fi[j])]), layout, calibration, cfg, prev)
+            out.append(est)
+            prev = est if est.ok else None
+        return out
 
-    chunk = max(len(todo) // 20, 1)
+    bsize = cfg.prediction.block_frames
+    blocks = [todo[i:i + bsize] for i in range(0, len(todo), bsize)]
+    per_round = max(len(blocks) // 20, 1) * max(workers, 1)
+    done = 0
     with ThreadPoolExecutor(max_workers=max(workers, 1)) as pool:
-        for start in range(0, len(todo), chunk):
-            js = todo[start:start + chunk]
-            ests = list(pool.map(one, js)) if workers > 1 else [one(j) for j in js]
+        for start in range(0, len(blocks), per_round):
+            bs = blocks[start:start + per_round]
+            results = list(pool.map(block, bs)) if workers > 1 else [block(b) for b in bs]
+            js = np.concatenate(bs)
+            ests = [e for r in results for e in r]
+            done += len(js)
             for j, est in zip(js, ests):
                 n_markers[j] = est.n_markers
                 err[j] = est.reprojection_error_px
@@ -159,7 +225,7 @@ def track_head(ir_frames: FrameSource, calibration: CameraCalibration, layout: M
                     R[j], Tr[j], tracked[j] = est.R, est.T, True
                 else:
                     reasons[_reason_key(est.reason)] += 1
-            progress.advance("frames", int(min(start + chunk, len(todo))), len(todo))
+            progress.advance("frames", done, len(todo))
     if not reasons["no IR frame"]:
         del reasons["no IR frame"]
     status = np.full(T, TrackStatus.LOST, dtype=np.uint8)

@@ -100,3 +100,38 @@ def test_progress_and_summary(sequence):
 def test_bad_frame_index_names_the_camera(sequence):
     with pytest.raises(ValueError, match="camera 'd'"):
         track_head(sequence.ir[:5], ego_calibration(), default_marker_layout(), frame_index=[0, 1, 9])
+
+
+def test_prediction_from_the_previous_pose_gives_the_full_search_result(sequence, track):
+    """Identification by the previous frame's pose (the default) labels what the full search labels:
+    the same status, markers and poses on every frame; and the result does not depend on the threads."""
+    search = track_head(sequence.ir, ego_calibration(), default_marker_layout(),
+                        cfg=TrackingConfig.model_validate({"prediction": {"enabled": False}}), workers=1)
+    np.testing.assert_array_equal(track.status, search.status)
+    np.testing.assert_array_equal(track.n_markers, search.n_markers)
+    ok = track.tracked
+    np.testing.assert_allclose(track.ego_R[ok], search.ego_R[ok], atol=1e-9)
+    np.testing.assert_allclose(track.ego_T[ok], search.ego_T[ok], atol=1e-9)
+    one = track_head(sequence.ir, ego_calibration(), default_marker_layout(), workers=1)
+    np.testing.assert_array_equal(one.ego_R, track.ego_R)
+
+
+def test_a_wrong_previous_pose_falls_back_to_the_search(sequence):
+    """A previous pose 5 cm off predicts the markers nowhere near their blobs: no predicted
+    labelling, and `track_frame` still finds the frame's pose by the full search."""
+    from dataclasses import replace
+
+    from egopressure.tracking.blobs import detect_blobs
+    from egopressure.tracking.track import predict_identification
+
+    calib, layout, cfg = ego_calibration(), default_marker_layout(), TrackingConfig()
+    t = int(np.flatnonzero(track_head(sequence.ir[:3], calib, layout).tracked)[0])
+    good = track_frame(sequence.ir[t], layout, calib, cfg)
+    assert good.ok
+    blobs = detect_blobs(sequence.ir[t], cfg.blobs).centroids
+    assert predict_identification(blobs, layout, calib, good, cfg) is not None
+    off = replace(good, T_depth=good.T_depth + np.array([0.05, 0.0, 0.0]))
+    assert predict_identification(blobs, layout, calib, off, cfg) is None
+    again = track_frame(sequence.ir[t], layout, calib, cfg, previous=off)
+    assert again.ok
+    np.testing.assert_allclose(again.R, good.R, atol=1e-9)
