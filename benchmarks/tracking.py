@@ -10,7 +10,10 @@ Frames per second are timeline frames per second (for sync, each frame is
 the wall-clock figures depend on what else the (shared) machine runs, the
 CPU-time figures (process time / workers) less so.
 
-    .venv/bin/python benchmarks/tracking.py [--frames 300] [--repeats 3] [--workers 2]
+    .venv/bin/python benchmarks/tracking.py [--frames 300] [--repeats 3] [--workers 2] [--no-prediction]
+
+`--no-prediction` runs the full marker search on every frame: the baseline of the
+identification by the previous frame's pose (`TrackingConfig.prediction`, the default).
 """
 
 from __future__ import annotations
@@ -49,6 +52,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300, help="timeline frames (30 Hz)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--workers", type=int, default=2, help="threads (the target machine has 2 cores)")
+    ap.add_argument("--no-prediction", action="store_true",
+                    help="tracking: the full marker search on every frame (no prediction from the previous pose)")
     args = ap.parse_args()
     F, W = args.frames, args.workers
 
@@ -64,7 +69,10 @@ def main() -> None:
     seq = ego_sequence(F, seed=0)
     gen_track = time.perf_counter() - t
     layout, calib = default_marker_layout(), ego_calibration()
-    trk_wall, trk_cpu, tr = timed(lambda: track_head(seq.ir, calib, layout, workers=W), args.repeats)
+    from egopressure.tracking.config import TrackingConfig
+
+    tcfg = TrackingConfig.model_validate({"prediction": {"enabled": not args.no_prediction}})
+    trk_wall, trk_cpu, tr = timed(lambda: track_head(seq.ir, calib, layout, cfg=tcfg, workers=W), args.repeats)
     ok = tr.status == TrackStatus.TRACKED
     rot = rotation_error_deg(tr.ego_R, seq.R)
     trans = np.linalg.norm(tr.ego_T - seq.T, axis=1) * 1000
@@ -81,6 +89,7 @@ def main() -> None:
         "tracking_median_translation_error_mm": float(np.median(trans[ok])),
         "frames": F,
         "workers": W,
+        "tracking_prediction": not args.no_prediction,
         "repeats": args.repeats,
     }
     rt = 30.0

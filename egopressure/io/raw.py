@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from egopressure.io.k4a import K4aError, K4aRecording
-from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN, CameraCalibration, RigCalibration, token_to_key
+from egopressure.rig.camera import CAMERA_TOKENS, CameraCalibration, RigCalibration, model_view_matrix, token_to_key
 from egopressure.rig.pad import GRID_COLS, GRID_ROWS
 from egopressure.rig.timing import RigTiming
 
@@ -270,14 +270,10 @@ def _mkv_rig(root: Path, calib_json: dict, rig_json: dict, sequences: dict[str, 
         if serial and rec.device.serial and serial != rec.device.serial:
             raise RawSessionError(f"{rec.path}: recorded by device {rec.device.serial!r}, but {cal_path} gives camera "
                                   f"{key!r} SerialNo {serial!r}")
-        w2c = None
-        if "ModelViewMatrix" in block:
-            w2c = np.array(block["ModelViewMatrix"], dtype=np.float64)
-            if w2c.shape != (4, 4):
-                raise RawSessionError(f"{cal_path}: camera {key!r}: ModelViewMatrix must be 4 x 4, got {w2c.shape}")
-            w2c[:3, 3] /= 1000.0
-        elif t != EGO_TOKEN:
-            raise RawSessionError(f"{cal_path}: static camera {key!r}: field 'ModelViewMatrix' is missing")
+        try:
+            w2c = model_view_matrix(t, block)
+        except ValueError as exc:
+            raise RawSessionError(f"{cal_path}: {exc}") from None
         cams[t] = CameraCalibration(t, rec.color_intrinsics, rec.depth_intrinsics, rec.depth_to_color, w2c,
                                     serial or rec.device.serial)
         delay = rec.device.ir_exposure_delay_us

@@ -165,6 +165,22 @@ def undistort_pixels(uv: np.ndarray, intr: Intrinsics) -> np.ndarray:
     return out.reshape(-1, 2)
 
 
+def model_view_matrix(token: str, block: dict) -> np.ndarray | None:
+    """World -> colour (4, 4), metres, from a release calibration block's 'ModelViewMatrix'
+    (translation in millimetres); None for the ego camera without one (it is tracked per
+    frame). Raises ValueError naming the camera when the matrix is not 4 x 4 or a static
+    camera lacks it."""
+    if "ModelViewMatrix" not in block:
+        if token != EGO_TOKEN:
+            raise ValueError(f"static camera {token!r}: calibration field 'ModelViewMatrix' is missing")
+        return None
+    w2c = np.array(block["ModelViewMatrix"], dtype=np.float64)
+    if w2c.shape != (4, 4):
+        raise ValueError(f"camera {token!r}: ModelViewMatrix must be 4 x 4, got {w2c.shape}")
+    w2c[:3, 3] /= 1000.0
+    return w2c
+
+
 @dataclass(frozen=True)
 class CameraCalibration:
     """One RGB-D device of the rig.
@@ -289,14 +305,7 @@ class CameraCalibration:
         if d2c.shape != (4, 4):
             raise ValueError(f"camera {token!r}: DepthToColor must be 4 x 4, got {d2c.shape}")
         d2c[:3, 3] /= 1000.0
-        w2c = None
-        if "ModelViewMatrix" in block:
-            w2c = np.array(block["ModelViewMatrix"], dtype=np.float64)
-            if w2c.shape != (4, 4):
-                raise ValueError(f"camera {token!r}: ModelViewMatrix must be 4 x 4, got {w2c.shape}")
-            w2c[:3, 3] /= 1000.0
-        elif token != EGO_TOKEN:
-            raise ValueError(f"static camera {token!r}: calibration field 'ModelViewMatrix' is missing")
+        w2c = model_view_matrix(token, block)
         depth = color
         if k4a is not None:
             depth = _k4a_depth_intrinsics(token, k4a)
