@@ -55,9 +55,11 @@ class PartFilter:
             ignore[c, parents[c]] = ignore[parents[c], c] = True
         self.ignore = ignore
 
+        # For `candidates`: the faces of each part (sorted by part), and the pairs of parts that may collide.
         self.parts = np.unique(self.part)
         self._order = np.argsort(self.part, kind="stable")
         self._starts = np.searchsorted(self.part[self._order], self.parts)
+        self._faces_of = np.split(self._order, self._starts[1:])
         pp = self.parts
         self._pairs = np.array([(a, b) for a in range(len(pp)) for b in range(a + 1, len(pp))
                                 if not ignore[pp[a], pp[b]]], np.int64).reshape(-1, 2)
@@ -82,11 +84,10 @@ class PartFilter:
         live = np.all(ilo <= ihi, axis=1)
         if not live.any():
             return np.zeros(0, np.int64)
-        part_index = np.searchsorted(self.parts, self.part)  # (F,) index into parts
         out = np.zeros(len(lo), bool)
         for pa, pb, l_, h_ in zip(a[live], b[live], ilo[live], ihi[live]):
             for p in (pa, pb):
-                sel = part_index == p
+                sel = self._faces_of[p]
                 out[sel] |= np.all((lo[sel] <= h_) & (hi[sel] >= l_), axis=1)
         return np.nonzero(out)[0]
 

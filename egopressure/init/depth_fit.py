@@ -23,9 +23,8 @@ with v_j the nearest front-facing vertex of p_i (ICP: correspondences
 re-found each outer iteration; soft-l1 loss whose scale shrinks from
 `scale_start_m` to `scale_end_m`, minimised per iteration by
 iteratively reweighted Gauss-Newton, `_irls_gauss_newton`: the 6 unknowns
-make each step one 6 x 6 solve, where scipy's least_squares spent its
-time in per-evaluation overhead and SVDs, 4x the time for the same
-minimum). Before the
+make each step one 6 x 6 solve, where scipy's least_squares spent most of
+its time in per-evaluation overhead and SVDs). Before the
 first iteration the translation moves the front-facing vertices' median
 onto the points' (the keypoint root may be centimetres off). The robust cost
 of the final correspondences ranks candidate orientations (the stage tries
@@ -159,8 +158,8 @@ class RigidFit:
 
 def _correspond(verts: np.ndarray, normals: np.ndarray, cloud: HandCloud, min_facing: float = 0.0):
     """Per point the nearest vertex facing the point's camera: (index (N,), ok (N,) bool).
-    (One k-d tree per camera over its facing vertices, built unbalanced: a tree is queried
-    once, and the sliding-midpoint build is twice as fast as the balanced one.)"""
+    (One k-d tree per camera over its facing vertices, built unbalanced: each tree is queried
+    once, so the cheaper sliding-midpoint build pays.)"""
     N = len(cloud)
     j = np.zeros(N, np.int64)
     ok = np.zeros(N, bool)

@@ -112,13 +112,13 @@ class InterpolationConfig(ConfigBase):
 
 
 class PredictionConfig(ConfigBase):
-    """Marker identification from the previous frame's pose (`egopressure.tracking.track`): the
-    markers that frame identified are projected with its pose, and each takes the blob that is
-    its mutual nearest within `tolerance_px`. The labelling is kept only when it labels every one
-    of those markers, and the pose of its PnP passes the reprojection gate with every marker
-    within `IdentificationConfig.verify_tolerance_px`. Anything else goes to the full search, as
-    does the first frame of each block of `block_frames`, so the result does not depend on how
-    many threads share the frames."""
+    """Marker identification from the previous frame's pose (`egopressure.tracking.track`): every
+    marker is projected with that pose and takes the blob that is its mutual nearest within
+    `tolerance_px`. The labelling is kept only when it includes every marker the previous frame
+    used, and the pose of its PnP passes the reprojection gate with every marker within
+    `IdentificationConfig.verify_tolerance_px`. Anything else goes to the full search, as does
+    the first frame of each block of `block_frames`, so the result does not depend on how many
+    threads share the frames."""
 
     enabled: bool = True
     """Try the previous frame's pose before the search (off: every frame is searched)."""

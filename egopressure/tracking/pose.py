@@ -55,7 +55,9 @@ def _camera_above_pad(R: np.ndarray, T: np.ndarray) -> bool:
     return bool((-R.T @ T)[2] < 0)
 
 
-def _reprojection(obj: np.ndarray, img: np.ndarray, rvec, tvec, intr: Intrinsics) -> np.ndarray:
+def reprojection_errors_px(obj: np.ndarray, img: np.ndarray, rvec, tvec, intr: Intrinsics) -> np.ndarray:
+    """(K,) distances (pixels) of image points img (K, 2) from object points obj (K, 3)
+    projected with rvec, tvec (world -> camera) and the distortion of `intr`."""
     uv, _ = cv2.projectPoints(obj, rvec, tvec, intr.K, intr.dist)
     return np.linalg.norm(uv.reshape(-1, 2) - img, axis=1)
 
@@ -107,7 +109,7 @@ def solve_pnp(object_points: np.ndarray, image_points: np.ndarray, intr: Intrins
             continue
         rvec, _ = cv2.Rodrigues(R)
         tvec = T.reshape(3, 1).astype(np.float64)
-        err = float(_reprojection(obj, img, rvec, tvec, intr).mean())
+        err = float(reprojection_errors_px(obj, img, rvec, tvec, intr).mean())
         if best is None or err < best[2]:
             best = (rvec, tvec, err)
     if best is None:
@@ -115,7 +117,7 @@ def solve_pnp(object_points: np.ndarray, image_points: np.ndarray, intr: Intrins
     rvec, tvec, err = best
     if cfg.refine:
         rvec, tvec = cv2.solvePnPRefineLM(obj, img, intr.K, intr.dist, rvec, tvec)
-        err = float(_reprojection(obj, img, rvec, tvec, intr).mean())
+        err = float(reprojection_errors_px(obj, img, rvec, tvec, intr).mean())
     R, _ = cv2.Rodrigues(rvec)
     T = tvec.reshape(3)
     if not _camera_above_pad(R, T):

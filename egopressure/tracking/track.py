@@ -12,8 +12,10 @@ frame's pose: every marker is projected with it and takes its mutual nearest blo
 the previous frame used and its PnP pose passes the gate with each marker within
 `verify_tolerance_px`. Otherwise the frame goes to the full identification, as does
 each block's first frame, so the result does not depend on the number of threads.
-On the synthetic test sequences this labels exactly what the full search labels. `track_head` is the stage's algorithm on plain arrays; the
-store wiring (`run_tracking`) sits on top of it.
+On the synthetic test sequences this labels exactly what the full search labels.
+
+`track_head` is the stage's algorithm on plain arrays; the store wiring
+(`run_tracking`) sits on top of it.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from egopressure.tracking.blobs import detect_blobs
 from egopressure.tracking.config import TrackingConfig
 from egopressure.tracking.identify import MarkerIdentification, identify_markers
 from egopressure.tracking.interpolate import interpolate_poses
-from egopressure.tracking.pose import PoseEstimate, estimate_pose
+from egopressure.tracking.pose import PoseEstimate, estimate_pose, reprojection_errors_px
 
 
 class TrackStatus(enum.IntEnum):
@@ -113,7 +115,8 @@ def track_frame(ir: np.ndarray, layout: MarkerLayout, calibration: CameraCalibra
         ident = predict_identification(blobs.centroids, layout, calibration, previous, cfg)
         if ident is not None:
             est = estimate_pose(ident, layout, calibration, cfg.pose)
-            if est.ok and _residuals_px(est, ident, layout, calibration).max() <= cfg.identification.verify_tolerance_px:
+            tol = cfg.identification.verify_tolerance_px
+            if est.ok and _residuals_px(est, ident, layout, calibration).max() <= tol:
                 return est
     ident = identify_markers(blobs.centroids, layout, calibration.depth, cfg.identification)
     return estimate_pose(ident, layout, calibration, cfg.pose)
@@ -122,11 +125,9 @@ def track_frame(ir: np.ndarray, layout: MarkerLayout, calibration: CameraCalibra
 def _residuals_px(est: PoseEstimate, ident: MarkerIdentification, layout: MarkerLayout,
                   calibration: CameraCalibration) -> np.ndarray:
     """(K,) distances (pixels) of the identified blobs from their markers projected with the pose."""
-    d = calibration.depth
     rvec, _ = cv2.Rodrigues(np.asarray(est.R_depth, np.float64))
-    uv, _ = cv2.projectPoints(layout.positions[ident.marker_index], rvec, np.asarray(est.T_depth, np.float64),
-                              d.K, d.dist)
-    return np.linalg.norm(uv.reshape(-1, 2) - ident.points_px, axis=1)
+    return reprojection_errors_px(layout.positions[ident.marker_index], ident.points_px, rvec,
+                                  np.asarray(est.T_depth, np.float64), calibration.depth)
 
 
 def predict_identification(points_px: np.ndarray, layout: MarkerLayout, calibration: CameraCalibration,
