@@ -7,7 +7,7 @@ STAMP := $(VENV)/.setup-stamp
 WORKSPACE ?= demo-workspace
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-fast models serve stop bench clean
+.PHONY: setup demo test test-fast models serve stop bench clean wheelhouse
 
 # The venv is refreshed only when pyproject.toml changed (a quick no-op otherwise).
 $(STAMP): pyproject.toml
@@ -43,6 +43,13 @@ stop:
 # (build time only) and converts its tflite model to models/hand_landmark_full.onnx.
 models: $(STAMP)
 	$(BIN)/python scripts/build_mediapipe_onnx.py models
+
+# Every wheel the image (infra/Dockerfile) installs, for an offline build, into
+# wheelhouse/ with its requirements.lock (scripts/build_wheelhouse.py; needs the
+# package registry, not the venv). WHEELHOUSE_ARGS: e.g. --torch-index URL.
+WHEELHOUSE_ARGS ?=
+wheelhouse:
+	$(PY) scripts/build_wheelhouse.py wheelhouse $(WHEELHOUSE_ARGS)
 
 clean:
 	rm -rf $(WORKSPACE) .pytest_cache

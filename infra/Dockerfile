@@ -1,23 +1,28 @@
 # The project's image: every EgoPressure service runs from it (infra/compose.yaml
-# picks the command). Build from the repository root:
-#   docker build -f infra/Dockerfile -t egopressure .
+# picks the command). It builds with no network: every Python package comes from
+# the wheelhouse that `make wheelhouse` prepares on a machine with registry
+# access (docs/operations.md, "On a lab server"), nothing from apt. From the
+# repository root, with wheelhouse/ there and the base image loaded:
+#   docker build --network none -f infra/Dockerfile -t egopressure .
+# RUN --mount needs BuildKit (Docker's default builder since 23.0). There is
+# deliberately no `# syntax=` line: it would pull a frontend image at build time.
 # Configuration comes from the environment at run time; the image holds no
-# credentials and no lab settings.
+# credentials and no lab settings. Signals and zombies: compose's `init: true`
+# (or `docker run --init`), since no init binary can be fetched offline.
 FROM python:3.11-slim-bookworm
 
-ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 ENV PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PREFECT_SERVER_ANALYTICS_ENABLED=false
 
-# libglib2.0-0: OpenCV; curl: manual health probes; tini: signal forwarding and zombie reaping.
-RUN apt-get update \
- && apt-get install -y --no-install-recommends libglib2.0-0 curl tini \
- && rm -rf /var/lib/apt/lists/*
-
-# torch first, pinned (the project never lets a resolver pick another build; see pyproject.toml).
-RUN pip install --index-url "${TORCH_INDEX}" torch==2.14.1 torchvision==0.29.1
+# Third-party wheels first, so their layer survives code edits: only from the
+# wheelhouse (--no-index) and each checked against the lock's sha256. The lock
+# pins torch==2.14.1 and torchvision==0.29.1; with no index no other build can
+# come in. The wheelhouse is bind-mounted, not copied: it stays out of the image.
+RUN --mount=type=bind,source=wheelhouse,target=/wheelhouse \
+    pip install --no-index --find-links /wheelhouse --require-hashes -r /wheelhouse/requirements.lock
 
 WORKDIR /app
 COPY pyproject.toml README.md ./
@@ -26,12 +31,23 @@ COPY tasks ./tasks
 COPY flows ./flows
 COPY deployments ./deployments
 COPY prefect.yaml ./
-# psycopg2-binary: MLflow's PostgreSQL backend (Prefect brings asyncpg).
-RUN pip install ".[orchestration]" psycopg2-binary==2.9.13
+# The project from this tree (so the services run the build context's code), its
+# build backend from the wheelhouse; its dependencies are all installed already,
+# so a pyproject.toml pin the wheelhouse lacks fails here: rerun `make wheelhouse`.
+# psycopg2-binary (MLflow's PostgreSQL backend; Prefect brings asyncpg) is in the lock.
+RUN --mount=type=bind,source=wheelhouse,target=/wheelhouse \
+    pip install --no-index --find-links /wheelhouse ".[orchestration]" \
+ && pip check \
+ && rm -rf build egopressure.egg-info
+
+# The built-in models are package data (egopressure/models: manifest.json and its
+# .onnx files, trained by `egopressure models build`); the build fails unless they
+# are installed intact, torch is at its pins and every service's imports load.
+RUN --mount=type=bind,source=scripts/check_image.py,target=/tmp/check_image.py \
+    python /tmp/check_image.py --torch 2.14.1 --torchvision 0.29.1
 
 RUN useradd --create-home --uid 1000 egopressure \
  && mkdir -p /data /mlflow-artifacts && chown egopressure /data /mlflow-artifacts
 USER egopressure
 
-ENTRYPOINT ["tini", "--"]
 CMD ["egopressure", "--help"]

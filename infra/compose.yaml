@@ -7,15 +7,22 @@
 #   dask-scheduler    tcp://dask-scheduler:8786, dashboard http://${BIND_ADDRESS}:8787/status
 #   dask-worker       stage tasks (scale with `--scale dask-worker=N`)
 #   prefect-worker    runs the flow runs of the "egopressure" process work pool
-#   deploy            one-shot: registers prefect.yaml's deployments to that pool
+#   inbox-observer    emits egopressure.session.complete when a session lands in the inbox
+#                     (the 60 s inbox-watcher deployment stays the fallback)
+#   deploy            one-shot: applies the failure automations (zombie runs -> Crashed, and
+#                     notifications to EGOPRESSURE_WEBHOOK_URL) and registers prefect.yaml's deployments
 #
 # Configuration is environment only: nothing secret lives in this file or the
 # image. Required: POSTGRES_PASSWORD. Optional (defaults in ${...:-...}):
 # POSTGRES_USER, EGOPRESSURE_DATA (host folder with inbox/, workspace/,
 # config/lab.yaml), BIND_ADDRESS (127.0.0.1: reach the UIs through an SSH
 # tunnel or a reverse proxy; 0.0.0.0 only on a trusted network),
-# DASK_WORKER_PROCS, DASK_WORKER_MEMORY. infra/lab.env.example
-# lists them.
+# DASK_WORKER_PROCS, DASK_WORKER_MEMORY, EGOPRESSURE_WEBHOOK_URL (failure
+# notifications; none: no notifications). infra/lab.env.example lists them.
+#
+# The image builds offline: `make wheelhouse` first (on a machine with registry
+# access), and the base images (python:3.11-slim-bookworm, postgres:16-bookworm)
+# loaded; the build itself runs with no network (build.network: none).
 
 name: egopressure
 
@@ -24,6 +31,8 @@ x-app: &app
   build:
     context: ..
     dockerfile: infra/Dockerfile
+    network: none  # every package comes from wheelhouse/ (`make wheelhouse`); the build reaches nothing
+  init: true  # signal forwarding and zombie reaping (Docker's own init; the image has none)
   restart: unless-stopped
   volumes:
     - ${EGOPRESSURE_DATA:-./data}:/data
@@ -61,6 +70,12 @@ services:
       PREFECT_API_DATABASE_CONNECTION_URL: postgresql+asyncpg://${POSTGRES_USER:-egopressure}:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD in the environment}@postgres:5432/prefect
       PREFECT_SERVER_ANALYTICS_ENABLED: "false"
       PREFECT_UI_API_URL: http://${BIND_ADDRESS:-127.0.0.1}:4200/api
+      PREFECT_UI_URL: http://${BIND_ADDRESS:-127.0.0.1}:4200  # run links in failure notifications
+      PREFECT_SERVER_SERVICES_TRIGGERS_ENABLED: "true"  # automations (triggers + actions)
+      # concurrency-slot leases on disk: a server restart keeps them, a dead run's lease expires
+      PREFECT_SERVER_CONCURRENCY_LEASE_STORAGE: prefect.server.concurrency.lease_storage.filesystem
+      PREFECT_HOME: /data/prefect-server
+      PREFECT_SERVER_DEPLOYMENTS_CONCURRENCY_SLOT_WAIT_SECONDS: "10"  # a queued session starts <= 10 s after a slot frees
     ports:
       - ${BIND_ADDRESS:-127.0.0.1}:4200:4200
     depends_on:
@@ -134,6 +149,7 @@ services:
       <<: *client-env
       PREFECT_WORKER_WEBSERVER_HOST: 127.0.0.1
       PREFECT_WORKER_WEBSERVER_PORT: "8080"
+      PREFECT_FLOWS_HEARTBEAT_FREQUENCY: "30"  # heartbeats for zombie detection (deployments/automations.py)
     depends_on:
       prefect-server:
         condition: service_healthy
@@ -148,15 +164,30 @@ services:
       retries: 5
       start_period: 60s
 
+  inbox-observer:
+    <<: *app
+    # No health probe: it serves no port. Docker restarts it if it exits, and the
+    # inbox-watcher deployment's 60 s scan starts whatever it missed meanwhile.
+    command: ["python", "-m", "deployments.watcher", "--inbox", "/data/inbox", "--workspace", "/data/workspace",
+              "--settle", "10"]
+    working_dir: /app
+    environment:
+      <<: *client-env
+      EGOPRESSURE_WORKSPACE: /data/workspace
+    depends_on:
+      prefect-server:
+        condition: service_healthy
+
   deploy:
     <<: *app
     restart: "no"
-    command: ["prefect", "--no-prompt", "deploy", "--all"]
+    command: ["sh", "-c", "python -m deployments.automations apply && prefect --no-prompt deploy --all"]
     working_dir: /app
     environment:
       <<: *client-env
       EGOPRESSURE_INBOX: /data/inbox
       EGOPRESSURE_WORKSPACE: /data/workspace
+      EGOPRESSURE_WEBHOOK_URL: ${EGOPRESSURE_WEBHOOK_URL:-}
     depends_on:
       prefect-worker:  # it creates the work pool the deployments name
         condition: service_healthy
