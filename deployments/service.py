@@ -10,6 +10,15 @@ dask worker      --nworkers N --nthreads 1   --preload deployments.preload (flow
 deployments      python -m deployments.serve  inbox watcher, process-session, rerun-session, backfill
 ```
 
+Failure handling is Prefect's own (deployments/automations.py): the
+deployments process runs every flow run with heartbeats
+(`PREFECT_FLOWS_HEARTBEAT_FREQUENCY`), and once the server is healthy
+`python -m deployments.automations apply` creates or updates, idempotently, the
+zombie automation (a Running run without heartbeats is set to Crashed) and,
+with `--webhook-url` / `EGOPRESSURE_WEBHOOK_URL`, the notification of flow
+runs that fail or crash. The server gets `PREFECT_UI_URL` for the run links
+in those notifications.
+
 waits until each is healthy, records one PID file per process under the run
 folder (`.run/` by default: pid, the kernel's start time of that pid, the
 command, the log file), and prints the dashboard URLs. `stop` stops exactly
@@ -30,6 +39,8 @@ import time
 import urllib.request
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
+from deployments import automations
 
 BIN = Path(sys.executable).parent
 HOST = "127.0.0.1"
@@ -192,11 +203,39 @@ class StartOptions:
     interval_s: float = 60.0
     settle_s: float = 10.0
     limit: int = 4
+    webhook_url: str | None = None
+    """Where Prefect sends a notification for every flow run that fails or crashes (None: no notifications)."""
+    max_runs: int = 2
+    """process-session runs at once (the deployment's concurrency limit; further runs wait, ENQUEUE)."""
 
 
-def start(svc: Service, o: StartOptions) -> dict[str, str]:
+def automations_command(o: StartOptions) -> list[str]:
+    """The command that creates or updates the server's automations (zombie
+    detection; the failure notification when `o.webhook_url` is set)."""
+    cmd = [sys.executable, "-m", "deployments.automations", "apply"]
+    return cmd + ["--webhook-url", o.webhook_url] if o.webhook_url else cmd
+
+
+def apply_automations(svc: Service, o: StartOptions, client_env: dict[str, str]) -> list[str]:
+    """Run `automations_command` against the started server; its output goes
+    to `<run dir>/logs/automations.log` and is returned, one line each."""
+    svc.log_dir.mkdir(parents=True, exist_ok=True)
+    log = svc.log_dir / "automations.log"
+    env = {**os.environ, **client_env}
+    env.pop(automations.WEBHOOK_ENV, None)  # the option decides, as `o.webhook_url` already read it
+    r = subprocess.run(automations_command(o), env=env, capture_output=True, text=True, timeout=180,
+                       stdin=subprocess.DEVNULL)
+    with open(log, "a") as f:
+        f.write(r.stdout + r.stderr)
+    if r.returncode != 0:
+        raise RuntimeError(f"creating the Prefect automations failed; log {log}:\n{(r.stdout + r.stderr)[-3000:]}")
+    return [line for line in r.stdout.splitlines() if line.strip()]
+
+
+def start(svc: Service, o: StartOptions, report: list[str] | None = None) -> dict[str, str]:
     """Start everything (see the module docstring); on any failure stop what
-    was started and raise. Returns the URLs."""
+    was started and raise. Returns the URLs; the automations' lines are
+    appended to `report` if given."""
     if svc.running():
         raise RuntimeError(f"already running (PID files in {svc.pid_dir}); `make stop` first")
     svc.stop()  # clear stale PID files
@@ -214,7 +253,11 @@ def start(svc: Service, o: StartOptions) -> dict[str, str]:
     api = f"http://{HOST}:{o.prefect_port}/api"
     env = {"PREFECT_HOME": str(data / "prefect"), "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
            "PREFECT_SERVER_API_HOST": HOST, "PREFECT_SERVER_API_PORT": str(o.prefect_port),
-           "PREFECT_UI_API_URL": api}
+           "PREFECT_UI_API_URL": api, "PREFECT_UI_URL": f"http://{HOST}:{o.prefect_port}",
+           "PREFECT_SERVER_SERVICES_TRIGGERS_ENABLED": "true",  # triggers + actions: the automations run there
+           # concurrency-slot leases on disk (PREFECT_HOME): a server restart keeps them, a dead run's lease expires
+           "PREFECT_SERVER_CONCURRENCY_LEASE_STORAGE": "prefect.server.concurrency.lease_storage.filesystem",
+           "PREFECT_SERVER_DEPLOYMENTS_CONCURRENCY_SLOT_WAIT_SECONDS": "10"}  # a queued run starts <= 10 s after
     client_env = {**env, "PREFECT_API_URL": api, "MLFLOW_TRACKING_URI": f"http://{HOST}:{o.mlflow_port}"}
     urls = {"Prefect UI": f"http://{HOST}:{o.prefect_port}", "MLflow UI": f"http://{HOST}:{o.mlflow_port}"}
     try:
@@ -237,14 +280,18 @@ def start(svc: Service, o: StartOptions) -> dict[str, str]:
             overrides.append(f"runtime.dask_address={sched}")
         svc.wait_healthy(prefect, lambda: _http_ok(f"{api}/health"), 180)
         svc.wait_healthy(mlflow, lambda: _http_ok(f"{urls['MLflow UI']}/health"), 180)
+        lines = apply_automations(svc, o, client_env)  # before any flow run can start
+        if report is not None:
+            report.extend(lines)
         cmd = [sys.executable, "-m", "deployments.serve", "--inbox", str(o.inbox.resolve()), "--workspace", str(ws),
-               "--interval", str(o.interval_s), "--settle", str(o.settle_s), "--limit", str(o.limit)]
+               "--interval", str(o.interval_s), "--settle", str(o.settle_s), "--limit", str(o.limit),
+               "--max-runs", str(o.max_runs)]
         if o.config:
             cmd += ["--config", str(o.config.resolve())]
         for item in overrides:
             cmd += ["--set", item]
         t_runner = time.time()
-        runner = svc.spawn("deployments", cmd, client_env)
+        runner = svc.spawn("deployments", cmd, {**client_env, **automations.heartbeat_env()})
         svc.wait_healthy(runner, lambda: _deployments_registered(api, t_runner), 180)
     except BaseException:
         svc.stop()
@@ -285,15 +332,20 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--interval", type=float, default=60.0)
     s.add_argument("--settle", type=float, default=10.0)
     s.add_argument("--limit", type=int, default=4)
+    s.add_argument("--max-runs", type=int, default=2, help="process-session runs at once (further runs queue)")
+    s.add_argument("--webhook-url", default=os.environ.get(automations.WEBHOOK_ENV) or None,
+                   help=f"notify this URL of failed or crashed flow runs (default ${automations.WEBHOOK_ENV})")
     sub.add_parser("stop")
     sub.add_parser("status")
     a = p.parse_args(argv)
     svc = Service(a.run_dir)
     if a.command == "start":
         o = StartOptions(a.inbox, a.workspace, a.config, tuple(a.overrides), a.prefect_port, a.mlflow_port,
-                         a.dask_port, a.dask_dashboard_port, a.dask_workers, a.interval, a.settle, a.limit)
+                         a.dask_port, a.dask_dashboard_port, a.dask_workers, a.interval, a.settle, a.limit,
+                         a.webhook_url, a.max_runs)
+        report: list[str] = []
         try:
-            urls = start(svc, o)
+            urls = start(svc, o, report)
         except (RuntimeError, TimeoutError) as exc:
             print(f"make serve: {exc}", file=sys.stderr)
             return 1
@@ -302,6 +354,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {k:<15} {v}")
         print(f"  inbox           {o.inbox.resolve()}   (drop complete sessions here)")
         print(f"  logs            {svc.log_dir}")
+        for line in report:
+            print(f"  {line}")
         print("For the CLI (egopressure status / rerun / backfill):")
         print(f"  export PREFECT_API_URL=http://{HOST}:{o.prefect_port}/api MLFLOW_TRACKING_URI={urls['MLflow UI']}")
         return 0

@@ -7,13 +7,16 @@ group, so nothing it spawned outlives the test session.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -116,6 +119,7 @@ def prefect_env(home: Path, port: int) -> dict:
         "PREFECT_SERVER_API_HOST": "127.0.0.1",
         "PREFECT_SERVER_API_PORT": str(port),
         "PREFECT_UI_API_URL": f"http://127.0.0.1:{port}/api",
+        "PREFECT_UI_URL": f"http://127.0.0.1:{port}",  # the server renders run links (automations) from it
     }
 
 
@@ -176,3 +180,65 @@ def wait_workers(scheduler: str, n: int, timeout: float = 60) -> None:
 
     with Client(scheduler, timeout=timeout) as c:
         c.wait_for_workers(n, timeout=timeout)
+
+
+class WebhookReceiver:
+    """An HTTP server on 127.0.0.1 (a thread of the test process) that records
+    every request body, standing in for a lab's notification webhook. Use as a
+    context manager, or call `stop()`."""
+
+    def __init__(self, port: int = 0):
+        self.requests: list[dict] = []
+        """One entry per request: `method`, `path`, `body` (str), `json` (parsed, or None)."""
+        self._cond = threading.Condition()
+        receiver = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def _record(self) -> None:
+                raw = self.rfile.read(int(self.headers.get("Content-Length") or 0)).decode(errors="replace")
+                try:
+                    parsed = json.loads(raw) if raw else None
+                except ValueError:
+                    parsed = None
+                with receiver._cond:
+                    receiver.requests.append({"method": self.command, "path": self.path, "body": raw,
+                                              "json": parsed})
+                    receiver._cond.notify_all()
+                self.send_response(200)
+                self.send_header("Content-Length", "0")
+                self.end_headers()
+
+            do_POST = do_PUT = do_PATCH = do_GET = _record
+
+            def log_message(self, *args) -> None:  # keep pytest's output clean
+                pass
+
+        self._server = ThreadingHTTPServer(("127.0.0.1", port), Handler)
+        self.url = f"http://127.0.0.1:{self._server.server_address[1]}/hook"
+        self._thread = threading.Thread(target=self._server.serve_forever, name="webhook-receiver", daemon=True)
+        self._thread.start()
+
+    def wait_for(self, predicate, timeout: float) -> dict | None:
+        """The first recorded request for which `predicate(request)` is true,
+        waiting up to `timeout` seconds for it (None: none came)."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                for req in self.requests:
+                    if predicate(req):
+                        return req
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+
+    def stop(self) -> None:
+        self._server.shutdown()
+        self._server.server_close()
+        self._thread.join(10)
+
+    def __enter__(self) -> "WebhookReceiver":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
