@@ -10,6 +10,11 @@
 # EGOPRESSURE_INBOX and EGOPRESSURE_WORKSPACE. The worker's environment needs
 # PREFECT_API_URL, MLFLOW_TRACKING_URI and EGOPRESSURE_CONFIG (the lab's config
 # YAML: stage settings and runtime.dask_address); infra/compose.yaml sets all.
+# The worker also needs PREFECT_FLOWS_HEARTBEAT_FREQUENCY=30 (flow-run heartbeats), and the
+# server the automations: `python -m deployments.automations apply [--webhook-url URL]`
+# (idempotent; zombie runs -> Crashed, failure notifications), see infra/automations.yaml.
+# Event-driven intake: `python -m deployments.watcher --inbox I --workspace W` emits
+# egopressure.session.complete, which process-session's trigger below turns into a run.
 
 name: egopressure
 prefect-version: 3.9.1
@@ -36,10 +41,29 @@ deployments:
 
   - name: egopressure
     entrypoint: deployments.service_flows.process_session_service
-    description: Process one raw session into the workspace store (stages cached on their keys).
+    description: Process one raw session into the workspace store (stages cached on their keys), at most 2 at once.
     tags: [egopressure]
     parameters:
       workspace: "{{ $EGOPRESSURE_WORKSPACE }}"
+    # What `egopressure serve --max-runs 2` sets (deployments/serve.py, process_session_options): at most
+    # 2 runs Pending or Running at once, server-wide; further runs (inbox, trigger, backfill) wait as
+    # Scheduled "AwaitingConcurrencySlot" and start when a slot frees.
+    concurrency_limit:
+      limit: 2
+      collision_strategy: ENQUEUE
+    # deployments/watcher.py session_complete_trigger: a run per egopressure.session.complete event of this
+    # workspace (EGOPRESSURE_WORKSPACE must be the absolute path the emitter resolves). The event comes from the
+    # inbox observer (`python -m deployments.watcher`); the watcher's scan stays the fallback.
+    triggers:
+      - type: event
+        name: "process-session on egopressure.session.complete ({{ $EGOPRESSURE_WORKSPACE }})"
+        enabled: true
+        expect: [egopressure.session.complete]
+        match:
+          prefect.resource.id: "egopressure.session.*"
+          egopressure.workspace: "{{ $EGOPRESSURE_WORKSPACE }}"
+        parameters:
+          session_dir: "{{ event.payload.session_dir }}"
     work_pool:
       name: egopressure
 
@@ -54,10 +78,9 @@ deployments:
 
   - name: egopressure
     entrypoint: deployments.service_flows.backfill
-    description: Re-process every session of the workspace with a new config version, max_concurrent at once.
+    description: Re-process every session of the workspace with a new config version (all submitted at once; process-session's limit queues them).
     tags: [egopressure]
     parameters:
       workspace: "{{ $EGOPRESSURE_WORKSPACE }}"
-      max_concurrent: 2
     work_pool:
       name: egopressure

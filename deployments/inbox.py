@@ -20,6 +20,12 @@ entry. Hashing a large session costs a read of its files, so the ledger also
 remembers which stat snapshot (path, names, sizes, mtimes) gave which content
 key, and an unchanged folder is never hashed twice.
 
+`SettleTracker` applies the same rule to a stream of file-system notices
+(the watchdog observer of `deployments.watcher`): a folder that changed is
+looked at again `settle_seconds` later, and it is ready only when conditions
+1-3 hold and two looks `settle_seconds` apart saw the same snapshot, exactly
+what `find_sessions` requires of a scanned folder.
+
 Pure Python: no Prefect here, so all of it is testable as plain functions.
 """
 
@@ -151,6 +157,90 @@ def find_sessions(inbox: str | os.PathLike, settle_seconds: float = 10.0, skip=l
     return sorted(found, key=lambda c: c.path.name)
 
 
+class SettleTracker:
+    """The readiness rule of `find_sessions` for folders that file-system
+    notices name, without a scan: `notice(folder, now)` when something under
+    it changed, then `check(folder, now)` for each folder `due(now)` returns.
+
+    A folder is ready when `check_ready` passes (marker, file count, no file
+    modified for `settle_seconds`) and the snapshot equals the one the
+    previous check took at least `settle_seconds` earlier (the scan's second
+    look). A folder that is not ready is looked at again when it could be:
+    when its newest file is `settle_seconds` old, or after the second look's
+    wait; one without its marker or with files missing waits for the next
+    notice (the copy's next file). Times are seconds on one clock (`now`)."""
+
+    def __init__(self, settle_seconds: float, skip=lambda snap: False):
+        if settle_seconds < 0:
+            raise ValueError(f"settle_seconds must be >= 0, got {settle_seconds}")
+        self.settle_seconds = float(settle_seconds)
+        self.skip = skip
+        """`skip(snapshot)`: True if this folder state was already started (the ledger)."""
+        self._due: dict[Path, float] = {}
+        self._looked: dict[Path, tuple[Snapshot, float]] = {}
+
+    def notice(self, session_dir: str | os.PathLike, now: float) -> None:
+        """Something under `session_dir` changed at `now`: look again once it
+        can have settled (an earlier first look no longer counts)."""
+        d = Path(session_dir)
+        self._looked.pop(d, None)
+        self._due[d] = now + self.settle_seconds
+
+    def due(self, now: float) -> list[Path]:
+        """The folders whose next look is due at `now`, oldest first."""
+        return sorted((d for d, t in self._due.items() if t <= now), key=lambda d: (self._due[d], str(d)))
+
+    def next_due(self) -> float | None:
+        """When the earliest look is due (None: nothing is waiting)."""
+        return min(self._due.values(), default=None)
+
+    def retry(self, session_dir: str | os.PathLike, at: float) -> None:
+        """Look at `session_dir` again at `at` (after a ready folder could not
+        be handed on, e.g. the ledger was locked by a scan)."""
+        self._due[Path(session_dir)] = at
+
+    def check(self, session_dir: str | os.PathLike, now: float) -> Candidate:
+        """Look at `session_dir` now. Returns a ready Candidate once (then the
+        folder is forgotten until its next notice), else a not-ready one with
+        the reason, having scheduled the next look where one can help."""
+        d = Path(session_dir)
+        self._due.pop(d, None)
+        if not d.is_dir():
+            self._looked.pop(d, None)
+            return Candidate(d, Snapshot(str(d), ()), False, "folder is gone")
+        snap = snapshot(d)
+        if self.skip(snap):
+            self._looked.pop(d, None)
+            return Candidate(d, snap, False, "already started")
+        ok, reason = check_ready(d, snap, self.settle_seconds, now)
+        if not ok:
+            self._looked.pop(d, None)
+            if reason.startswith("a file changed"):  # young files: look when they are settle_seconds old
+                self._due[d] = max(now, snap.newest_mtime_s + self.settle_seconds)
+            return Candidate(d, snap, False, reason)
+        first = self._looked.get(d)
+        if first is not None and first[0] == snap and now - first[1] >= self.settle_seconds:
+            del self._looked[d]
+            return Candidate(d, snap, True)
+        self._looked[d] = (snap, now)
+        self._due[d] = now + self.settle_seconds
+        return Candidate(d, snap, False, "settling" if first is None or first[0] == snap
+                         else "files changed while settling")
+
+
+def session_folder_of(inbox: str | os.PathLike, path: str | os.PathLike) -> Path | None:
+    """The session folder (a direct child of `inbox`) that `path` lies in,
+    None for the inbox itself, a path outside it or a hidden folder."""
+    root = Path(inbox).resolve()
+    try:
+        rel = Path(os.path.abspath(path)).relative_to(root)
+    except ValueError:
+        return None
+    if not rel.parts or rel.parts[0].startswith("."):
+        return None
+    return root / rel.parts[0]
+
+
 def content_key(session_dir: str | os.PathLike) -> str:
     """Hash of every file's relative name and bytes (32 hex characters)."""
     root = Path(session_dir)
@@ -175,6 +265,16 @@ class LedgerEntry:
     recoveries: int = 0
     """How often the watcher put this run back to Scheduled after the
     orchestration lost it (`deployments.watcher.recover_lost_runs`)."""
+    event_id: str = ""
+    """The `egopressure.session.complete` event announced for this content
+    (`deployments.watcher.emit_session_complete`); set on a *claim*, an entry
+    written before the event whose `flow_run_id` is empty until the run the
+    deployment trigger created is found (`deployments.watcher.resolve_claims`)."""
+
+    @property
+    def claimed(self) -> bool:
+        """True while the entry is a claim whose triggered run is not known yet."""
+        return not self.flow_run_id
 
     @property
     def key(self) -> str:

@@ -4,6 +4,15 @@ for scheduled and triggered runs and executes each in a subprocess. The
 inbox watcher has a runner of its own (one scan at a time); process-session,
 rerun-session and backfill share the other (`--limit` runs at a time).
 
+process-session carries a deployment concurrency limit (`--max-runs`,
+collision strategy ENQUEUE): the server lets at most that many of its runs
+be Pending or Running at once, wherever they come from (inbox, trigger,
+backfill); the others wait as Scheduled ("AwaitingConcurrencySlot") and
+start when a slot frees. It also carries the trigger on
+`egopressure.session.complete` (`deployments.watcher.session_complete_trigger`),
+and this process runs the inbox observer that emits it (`--no-events`: the
+60 s scan alone).
+
 ```
 PREFECT_API_URL=http://127.0.0.1:4200/api MLFLOW_TRACKING_URI=http://127.0.0.1:5000 \
     egopressure serve --inbox /data/inbox --workspace /data/ws --config lab.yaml --interval 60
@@ -39,9 +48,22 @@ class ServiceSettings:
     settle_s: float = 10.0
     """A session's files must be unchanged this long before it is started."""
     limit: int = 4
-    """Session, re-run and backfill runs executed at once (the watcher has its
-    own slot); a backfill holds one slot while its runs go, so keep it above
-    the backfill's max_concurrent."""
+    """Session, re-run and backfill runs this process executes at once (the
+    watcher has its own slot); a backfill holds one while its runs go, so keep
+    it above `max_runs` + 1."""
+    max_runs: int = 2
+    """process-session runs at once, server-wide: the deployment's concurrency
+    limit (collision strategy ENQUEUE: further runs wait as Scheduled)."""
+    events: bool = True
+    """Run the inbox observer (watchdog) that announces complete sessions as
+    `egopressure.session.complete` events, and the deployment trigger on them;
+    False: the polling scan alone."""
+
+    def __post_init__(self) -> None:
+        if int(self.max_runs) < 1:
+            raise ValueError(f"--max-runs (ServiceSettings.max_runs) must be at least 1, got {self.max_runs}")
+        if int(self.limit) < 1:
+            raise ValueError(f"--limit (ServiceSettings.limit) must be at least 1, got {self.limit}")
 
 
 def resolved_config_path(s: ServiceSettings) -> Path:
@@ -70,6 +92,29 @@ imports its flow from here, so `process-session` gets the service's task
 runner, which a file-path entrypoint of the bare flow would not."""
 
 
+def process_session_options(s: ServiceSettings) -> dict:
+    """The concurrency limit and trigger of the process-session deployment,
+    as keyword arguments of `RunnerDeployment.from_entrypoint` /
+    `flow.to_deployment` (prefect.yaml spells out the same)."""
+    from prefect.client.schemas.objects import ConcurrencyLimitConfig, ConcurrencyLimitStrategy
+
+    from deployments.watcher import session_complete_trigger
+
+    return {"concurrency_limit": ConcurrencyLimitConfig(limit=int(s.max_runs),
+                                                        collision_strategy=ConcurrencyLimitStrategy.ENQUEUE),
+            "triggers": [session_complete_trigger(s.workspace)] if s.events else []}
+
+
+def start_intake(s: ServiceSettings):
+    """Start the inbox observer (`deployments.watcher.InboxObserver`) of the
+    settings, None if `events` is off. The caller stops it."""
+    if not s.events:
+        return None
+    from deployments.watcher import InboxObserver
+
+    return InboxObserver(s.inbox, s.workspace, s.settle_s).start()
+
+
 def build_deployments(s: ServiceSettings) -> tuple[list, list]:
     """The RunnerDeployments (see `deployments.service_flows`): the watcher,
     and the three that process sessions."""
@@ -84,7 +129,9 @@ def build_deployments(s: ServiceSettings) -> tuple[list, list]:
                               parameters={"inbox": inbox, **common, "settle_seconds": s.settle_s},
                               description=f"every {s.interval_s:g} s: one process-session run per new complete "
                                           f"session in {inbox}"),
-        "process-session": dict(parameters=common, description="process one raw session into the workspace store"),
+        "process-session": dict(parameters=common, **process_session_options(s),
+                                description=f"process one raw session into the workspace store, at most "
+                                            f"{s.max_runs} at once (further runs wait)"),
         "rerun-session": dict(parameters=common,
                               description="re-process a session with --set overrides; only changed stages run"),
         "backfill": dict(parameters=common,
@@ -129,10 +176,14 @@ def serve_forever(s: ServiceSettings) -> None:
     os.environ[CONFIG_ENV] = str(resolved_config_path(s))
     Path(s.inbox).mkdir(parents=True, exist_ok=True)
     watch, work = build_deployments(s)
+    observer = start_intake(s)
     try:
         asyncio.run(_serve(watch, work, s.limit))
     except KeyboardInterrupt:
         pass
+    finally:
+        if observer is not None:
+            observer.stop()
 
 
 def parse_args(argv: list[str] | None = None) -> ServiceSettings:
@@ -143,9 +194,17 @@ def parse_args(argv: list[str] | None = None) -> ServiceSettings:
     p.add_argument("--set", dest="overrides", action="append", default=[])
     p.add_argument("--interval", type=float, default=60.0)
     p.add_argument("--settle", type=float, default=10.0)
-    p.add_argument("--limit", type=int, default=4)
+    p.add_argument("--limit", type=int, default=4, help="runs this process executes at once (default 4)")
+    p.add_argument("--max-runs", type=int, default=2,
+                   help="process-session runs at once, server-wide (the deployment's concurrency limit; default 2)")
+    p.add_argument("--no-events", dest="events", action="store_false",
+                   help="no inbox observer and no event trigger: the polling scan alone")
     a = p.parse_args(argv)
-    return ServiceSettings(a.inbox, a.workspace, a.config, a.overrides, a.interval, a.settle, a.limit)
+    try:
+        return ServiceSettings(a.inbox, a.workspace, a.config, a.overrides, a.interval, a.settle, a.limit,
+                               a.max_runs, a.events)
+    except ValueError as exc:
+        p.error(str(exc))
 
 
 if __name__ == "__main__":

@@ -9,7 +9,8 @@ process-session/egopressure  one raw session -> every stage of every sequence
 rerun-session/egopressure    one session again with `--set stage.key=value`
                              overrides: only stages whose key changed execute
 backfill/egopressure         every session of the workspace with a new config,
-                             at most `max_concurrent` runs at once
+                             all submitted at once; process-session's
+                             deployment concurrency limit queues them
 ```
 
 The service config (a YAML file named by `EGOPRESSURE_CONFIG`, defaults if
@@ -24,7 +25,6 @@ All four are served by `deployments.serve` or deployed from `prefect.yaml`.
 from __future__ import annotations
 
 import os
-import time
 from pathlib import Path
 from typing import Any
 
@@ -128,43 +128,39 @@ def backfill_targets(workspace: str | Path, sessions: list[str] | None) -> list[
 
 @flow(name="backfill", log_prints=True)
 def backfill(workspace: str, overrides: list[str] | None = None, config: dict[str, Any] | None = None,
-             sessions: list[str] | None = None, max_concurrent: int = 2, deployment: str = PROCESS_DEPLOYMENT,
-             poll_seconds: float = 2.0) -> list[dict]:
+             sessions: list[str] | None = None, deployment: str = PROCESS_DEPLOYMENT,
+             timeout_seconds: float = 24 * 3600.0) -> list[dict]:
     """Re-process every session of the workspace (or `sessions`) with a new
     config version (`config` + `overrides`), as `process-session` deployment
-    runs, at most `max_concurrent` at once. Each run is tagged `backfill` and
-    `config:<version>`. Fails, after all runs finished, if any run failed."""
+    runs, all submitted at once: the deployment's concurrency limit (ENQUEUE,
+    `egopressure serve --max-runs`) decides how many run at a time, and the
+    server queues the rest. Each run is tagged `backfill` and
+    `config:<version>`. Waits for all of them (at most `timeout_seconds`),
+    then writes the `backfill-<version>` artifact, and fails if any run did
+    not complete, naming each."""
     logger = get_run_logger()
     cfg = resolve_config(config, overrides)
     version = config_version(cfg)[:12]
     cfg_json = cfg.model_dump(mode="json")
-    queue = backfill_targets(workspace, sessions)
-    logger.info(f"backfill of {len(queue)} session(s) with config version {version}, "
-                f"at most {max_concurrent} at once")
-    max_concurrent = max(1, int(max_concurrent))
-    started: dict[str, Path] = {}
-    in_flight: set[str] = set()
-    finished: dict[str, Any] = {}
-    while queue or in_flight:
-        while queue and len(in_flight) < max_concurrent:
-            sdir = queue.pop(0)
-            fr = _start_backfill_run(deployment, sdir, workspace, cfg_json, version)
-            started[str(fr.id)] = sdir
-            in_flight.add(str(fr.id))
-            logger.info(f"started {fr.name} ({len(in_flight)} in flight)")
-        time.sleep(poll_seconds)
-        for i in list(in_flight):
-            fr = api.read_flow_run(i)
-            if fr.state is not None and fr.state.type.value in api.TERMINAL:
-                in_flight.discard(i)
-                finished[i] = fr
+    targets = backfill_targets(workspace, sessions)
+    logger.info(f"backfill of {len(targets)} session(s) with config version {version}, all submitted at once "
+                "(the process-session deployment's concurrency limit queues them)")
+    started = {}
+    for sdir in targets:
+        fr = _start_backfill_run(deployment, sdir, workspace, cfg_json, version)
+        started[str(fr.id)] = sdir
+        logger.info(f"submitted {fr.name} ({fr.state.name if fr.state else '?'})")
+    finished = wait_for_runs(list(started), timeout_seconds)
     rows = []
     for i, sdir in started.items():
         fr = finished[i]
         states = [t.state for t in api.task_states(i)]
-        rows.append({"session": session_id_of(sdir), "flow_run": fr.name, "state": fr.state.name,
+        done = fr.state is not None and fr.state.is_final()
+        rows.append({"session": session_id_of(sdir), "flow_run": fr.name,
+                     "state": fr.state.name if done else f"not finished after {timeout_seconds:g} s "
+                                                         f"({fr.state.name if fr.state else '?'})",
                      "ran": sum(s == "Completed" for s in states), "cached": states.count("Cached"),
-                     "message": fr.state.message or ""})
+                     "message": (fr.state.message or "") if done else ""})
     lines = ["| session | flow run | state | tasks ran | tasks cached |", "|---|---|---|---|---|"]
     lines += [f"| {r['session']} | {r['flow_run']} | {r['state']} | {r['ran']} | {r['cached']} |" for r in rows]
     create_markdown_artifact(markdown=f"# Backfill, config version {version}\n\n"
@@ -176,6 +172,34 @@ def backfill(workspace: str, overrides: list[str] | None = None, config: dict[st
                            + "; ".join(f"{r['session']} ({r['flow_run']}): {r['state']} {r['message']}"
                                        for r in failed))
     return rows
+
+
+def wait_for_runs(flow_run_ids: list[str], timeout_seconds: float) -> dict[str, Any]:
+    """Wait for every flow run at once (`prefect.flow_runs.wait_for_flow_run`,
+    concurrently: each follows its run's state events) and return
+    {id: flow run}; a run still going after `timeout_seconds` is returned as
+    it is then (its state not final)."""
+    import asyncio
+    from uuid import UUID
+
+    from prefect.client.orchestration import get_client
+    from prefect.exceptions import FlowRunWaitTimeout
+    from prefect.flow_runs import wait_for_flow_run
+
+    async def one(client, i: str):
+        try:
+            return await wait_for_flow_run(UUID(i), timeout=int(timeout_seconds), client=client)
+        except FlowRunWaitTimeout:
+            return await client.read_flow_run(UUID(i))
+
+    async def all_of():
+        async with get_client() as client:
+            runs = await asyncio.gather(*(one(client, i) for i in flow_run_ids))
+        return dict(zip(flow_run_ids, runs))
+
+    from prefect.utilities.asyncutils import run_coro_as_sync
+
+    return run_coro_as_sync(all_of())
 
 
 def _start_backfill_run(deployment: str, session_dir: Path, workspace: str, cfg_json: dict, version: str):
