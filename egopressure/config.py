@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from egopressure.assets import AssetsConfig
 from egopressure.configbase import ConfigBase, canonical_json, content_hash
@@ -47,11 +47,20 @@ class ConfigError(ValueError):
     """A config source is invalid; the message names the key."""
 
 
+STAGE_TIMEOUT_S: dict[str, float | None] = {"default": 3600.0, "init": 5 * 3600.0, "calibration": 5 * 3600.0,
+                                             "pose": 5 * 3600.0, "shape": 5 * 3600.0}
+"""Default `runtime.stage_timeout_s`: an hour for the light stages, five for the fitting ones."""
+
+
 class RuntimeConfig(ConfigBase):
     """How to run: never part of any stage key."""
 
     dask_address: str | None = None
-    """Address of an existing Dask scheduler (tcp://host:8786); None starts a LocalCluster."""
+    """Address of an existing Dask scheduler (tcp://host:8786, or tls://host:8786 with
+    `dask_tls`); None starts a LocalCluster."""
+    dask_tls: str | None = None
+    """Folder with the Dask client's TLS credentials for a tls:// `dask_address`: ca.pem,
+    cert.pem, key.pem (`python -m deployments.slurm --tls-dir` writes them); None: no TLS."""
     n_workers: int = 2
     """LocalCluster workers."""
     threads_per_worker: int = 1
@@ -65,11 +74,40 @@ class RuntimeConfig(ConfigBase):
     mlflow_experiment: str = "egopressure"
     """MLflow experiment name."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
-    """Torch device for the fitting and learning stages."""
+    """Torch device for the fitting and learning stages. cuda: the fitting stages also ask
+    Dask for resource GPU=1 (they run only on workers started with `--resources GPU=N`);
+    auto and cpu ask for nothing (auto: a task uses the GPU its worker sees, if any)."""
     torch_threads: int | None = None
-    """torch.set_num_threads per task; None: cores / workers."""
+    """torch.set_num_threads per task; None: each task takes its Dask worker's share of the
+    cores it may use (CPU affinity / the task slots of the workers on that host, at least 1)."""
     task_retries: int = 1
     """Prefect retries per stage task (a lost worker is retried)."""
+    stage_timeout_s: dict[str, float | None] = Field(default_factory=lambda: dict(STAGE_TIMEOUT_S))
+    """Wall seconds one attempt of a stage task may run before Prefect fails it (then retried,
+    `task_retries`), by stage name; `default` for the stages not named; null: no limit. The
+    defaults allow a 30 s sequence (900 frames) at 5 s per frame on a CPU."""
+
+    @field_validator("stage_timeout_s", mode="after")
+    @classmethod
+    def _over_the_defaults(cls, given: dict[str, float | None]) -> dict[str, float | None]:
+        """Setting one stage's timeout keeps the others' defaults (null removes one)."""
+        return {**STAGE_TIMEOUT_S, **given}
+
+    @model_validator(mode="after")
+    def _known_stage_timeouts(self) -> "RuntimeConfig":
+        from egopressure.stages.registry import STAGES
+
+        for name, seconds in self.stage_timeout_s.items():
+            if name != "default" and name not in STAGES:
+                raise ValueError(f"runtime.stage_timeout_s.{name}: no such stage (stages: {', '.join(STAGES)}; "
+                                 "or `default`)")
+            if seconds is not None and not seconds > 0:
+                raise ValueError(f"runtime.stage_timeout_s.{name}: {seconds} s; a timeout must be > 0 s, or null")
+        return self
+
+    def stage_timeout(self, stage: str) -> float | None:
+        """The timeout of stage `stage`, seconds (None: none)."""
+        return self.stage_timeout_s.get(stage, self.stage_timeout_s.get("default"))
 
 
 SHARED_SECTIONS: dict[str, tuple[str, ...]] = {

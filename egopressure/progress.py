@@ -59,6 +59,33 @@ class _Prefixed(Progress):
         self.parent.flush()
 
 
+class Tee(Progress):
+    """Sends everything to each of `sinks` (e.g. MLflow and a Prefect progress artifact)."""
+
+    def __init__(self, *sinks: Progress):
+        self.sinks = sinks
+
+    def metric(self, name: str, value: float, step: int | None = None) -> None:
+        for s in self.sinks:
+            s.metric(name, value, step)
+
+    def advance(self, what: str, done: int, total: int) -> None:
+        for s in self.sinks:
+            s.advance(what, done, total)
+
+    def message(self, text: str) -> None:
+        for s in self.sinks:
+            s.message(text)
+
+    def artifact(self, path: str, kind: str = "") -> None:
+        for s in self.sinks:
+            s.artifact(path, kind)
+
+    def flush(self) -> None:
+        for s in self.sinks:
+            s.flush()
+
+
 @dataclass
 class RecordingProgress(Progress):
     """Keeps everything it is told; for tests and for summaries."""

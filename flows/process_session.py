@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 from prefect import flow, get_run_logger, tags
-from prefect.artifacts import create_markdown_artifact
 
 from egopressure.config import PipelineConfig, config_to_yaml, validate_config
 from egopressure.fit.calibration import calibration_plan
@@ -27,8 +26,8 @@ from egopressure.status import save_run_config, workspace_config
 from flows.failures import ORCHESTRATION_LOST, failed_on_its_own
 from flows.monitoring import publish_run_views, session_tags, tag_current_flow_run
 from flows.qa_publish import publish_qa
-from flows.runtime import (RunRecord, artifact_location, make_task_runner, torch_threads, tracking_uri,
-                           workspace_dirs)
+from flows.runtime import (RunRecord, artifact_location, make_task_runner, submit_stage, torch_threads,
+                           tracking_uri, workspace_dirs)
 from tasks.stages import STAGE_TASKS
 from tasks.mlflow_records import MlflowProgress, create_run, end_run
 
@@ -52,9 +51,10 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
                         artifact_location=artifact_location(uri, ws))
     _log_config(parent, cfg)
     save_run_config(ws, cfg, f"{session.session_id}-{parent.run_id[:8]}")  # what `egopressure status` compares with
-    threads = torch_threads(cfg.runtime)
+    threads, host_threads = cfg.runtime.torch_threads, torch_threads(cfg.runtime)  # None: sized on the worker
 
-    tasks = {name: t.with_options(result_storage=ws.results_dir, retries=cfg.runtime.task_retries)
+    tasks = {name: t.with_options(result_storage=ws.results_dir, retries=cfg.runtime.task_retries,
+                                  timeout_seconds=cfg.runtime.stage_timeout(name))
              for name, t in STAGE_TASKS.items()}
     sections = {name: cfg.section(entry.section).model_dump(mode="json") for name, entry in STAGES.items()}
     record = RunRecord()
@@ -80,7 +80,8 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
                     continue
                 upstream = {k: f[k] if k in f else calibration_chain.get(k, inputs.get(k)) for k in entry.upstream}
                 device = {"device": cfg.runtime.device} if entry.device else {}
-                f[stage] = tasks[stage].submit(upstream=upstream, cfg=sections[stage], **common, **device)
+                f[stage] = submit_stage(tasks[stage], entry, cfg.runtime, upstream=upstream, cfg=sections[stage],
+                                        host_threads=host_threads, **common, **device)  # GPU=1 if cuda
         chains[name] = f
 
     failed = []
@@ -96,6 +97,9 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
                 error = str(exc)
                 if fut.state is not None and not fut.state.is_final():  # Pending / NotReady: it never ran
                     error = f"not run (state {state}; a stage it depends on failed, or the API was unreachable): {exc}"
+                if isinstance(exc, TimeoutError):
+                    error = (f"timed out after runtime.stage_timeout_s.{stage_name} = "
+                             f"{cfg.runtime.stage_timeout(stage_name):g} s per attempt ({exc})")
                 stage_errors += failed_on_its_own(fut.state, exc)
                 record.add(name, stage_name, state, None, error=error)
                 logger.error(f"{name}: stage {stage_name}: {error}")
@@ -111,9 +115,7 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
             logger.info(f"QA report: {qa_page}")
     except Exception as exc:  # noqa: BLE001
         logger.error(f"QA report of session {session.session_id} failed: {type(exc).__name__}: {exc}")
-    publish_run_views(session.session_id, record.rows, ws.reports_dir, parent)  # quality table, HTML report
-    create_markdown_artifact(markdown=f"# process_session {session.session_id}\n\n{record.markdown()}",
-                             key="process-session-stages", description="stages run / cached per sequence")
+    publish_run_views(session.session_id, record.rows, ws.reports_dir, parent)  # table artifacts, HTML report
     end_run(parent, "FAILED" if failed else "FINISHED")
     if failed:
         errors = "; ".join(f"{r['sequence']}/{r['stage']}: {r['error']}" for r in record.rows if r["error"])

@@ -13,6 +13,7 @@ then returns a fresh key and the stage recomputes. No algorithm lives here.
 
 from __future__ import annotations
 
+import logging
 import os
 import uuid
 from dataclasses import dataclass
@@ -24,10 +25,12 @@ from prefect.cache_policies import CachePolicy
 from egopressure.config import PipelineConfig
 from egopressure.configbase import content_hash
 from egopressure.io.store import SequenceStore
+from egopressure.progress import Tee
 from egopressure.stages.contract import RawRef, StageRef, StageResult
 from egopressure.stages.registry import STAGES
 from egopressure.stages.registry import stage as stage_entry
 from tasks.mlflow_records import MlflowProgress, MlflowTarget
+from tasks.progress_artifacts import ProgressArtifact, progress_key
 
 
 def as_ref(value: Any) -> StageRef | RawRef:
@@ -92,15 +95,76 @@ def _record_exists(task_ctx, key: str) -> bool:
         return True  # unknown: do not trust a cache hit
 
 
-def _set_torch_threads(n: int | None) -> None:
+def _set_torch_threads(n: int | None, host_threads: int | None = None) -> int | None:
+    """Set torch's intra-op threads (process-wide) for one task and return the
+    count: `n` (runtime.torch_threads) when given; else, on a Dask worker, that
+    worker's share of its cores (`_worker_torch_threads`); else `host_threads`
+    (the flow host's rule, `flows.runtime.torch_threads`); None: left as is."""
     if n is None:
-        return
+        n = _worker_torch_threads()
+    if n is None:
+        n = host_threads
+    if n is None:
+        return None
     try:
         import torch
     except ImportError:
-        return
+        return n
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
+    return n
+
+
+def _worker_torch_threads() -> int | None:
+    """Torch threads for a task on the Dask worker running it: the cores this
+    process may use (CPU affinity, which the worker processes of a host or of a
+    SLURM job share) divided by the task slots that share them, at least 1; None
+    outside a Dask worker. The slots are the nthreads of every worker the
+    scheduler lists on this worker's host, so several worker processes per host
+    (`dask worker --nworkers 2`) and an in-process LocalCluster (every worker in
+    one process, where torch's thread count is process-wide) split the cores
+    instead of each taking them all; workers of other jobs on a shared node are
+    counted too (fewer threads, never too many)."""
+    try:
+        from distributed import get_worker
+
+        worker = get_worker()
+    except (ImportError, ValueError):  # ValueError: not inside a Dask task
+        return None
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // _host_task_slots(worker))
+
+
+def _host_task_slots(worker) -> int:
+    """Task slots (nthreads) of the workers on `worker`'s host, from its
+    scheduler; at least those of the workers in this process (the fallback when
+    the scheduler does not answer within 10 s)."""
+    from distributed import Worker
+    from distributed.utils import sync
+
+    in_process = sum(w.state.nthreads for w in list(Worker._instances) if w.status.name in ("running", "paused"))
+    own = max(worker.state.nthreads, in_process)
+    try:
+        info = sync(worker.loop, worker.scheduler.identity, n_workers=-1, callback_timeout=10)["workers"]
+    except Exception:  # noqa: BLE001 - a sizing hint: never fail the stage over it
+        return own
+    host = info.get(worker.address, {}).get("host")
+    on_host = sum(int(w.get("nthreads", 0)) for w in info.values() if host is not None and w.get("host") == host)
+    return max(own, on_host)
+
+
+class _WorkerThreadTimeoutNotice(logging.Filter):
+    """Drops Prefect's warning, on every stage task run in a Dask worker thread,
+    that a timeout there cannot interrupt a blocking call: the stages' work is
+    Python and numpy/torch loops, which the timeout does interrupt between two
+    operations, and `runtime.stage_timeout_s` is a backstop against a hung stage,
+    not a deadline to the second (docs/operations.md)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "but the task is running in a worker thread" not in record.getMessage()
+
+
+logging.getLogger("prefect.task_runs").addFilter(_WorkerThreadTimeoutNotice())
 
 
 def make_stage_task(name: str, retries: int = 1, timeout_seconds: float | None = None):
@@ -118,15 +182,17 @@ def make_stage_task(name: str, retries: int = 1, timeout_seconds: float | None =
     )
     def stage_task(store_root: str, sequence: str, upstream: dict[str, Any], cfg: dict,
                    mlflow: MlflowTarget | None = None, torch_threads: int | None = None,
-                   device: str = "auto") -> StageResult:
+                   device: str = "auto", host_threads: int | None = None) -> StageResult:
         logger = get_run_logger()
-        _set_torch_threads(torch_threads)
+        _set_torch_threads(torch_threads, host_threads)  # None, None: sized to the Dask worker it runs on
         store = SequenceStore.at(store_root, sequence)  # sequence: its id <session>/<sequence>
         progress = MlflowProgress(mlflow, logger)
         refs = as_refs(name, upstream)
+        stage_progress = Tee(progress, ProgressArtifact(progress_key(name, sequence), strip_prefix=name))
         extra = {"device": None if device == "auto" else device} if entry.device else {}
         try:
-            result = entry.run(store, **refs, cfg=stage_config(name, cfg), progress=progress.child(name), **extra)
+            result = entry.run(store, **refs, cfg=stage_config(name, cfg), progress=stage_progress.child(name),
+                               **extra)
             if result.computed:
                 progress.params(cfg, prefix=f"{name}.")
                 for k, v in result.metrics.items():

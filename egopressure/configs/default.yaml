@@ -250,6 +250,7 @@ assets:
     detector: null
 runtime:
   dask_address: null
+  dask_tls: null
   n_workers: 2
   threads_per_worker: 1
   processes: null
@@ -258,3 +259,9 @@ runtime:
   device: auto
   torch_threads: null
   task_retries: 1
+  stage_timeout_s:
+    default: 3600.0
+    init: 18000.0
+    calibration: 18000.0
+    pose: 18000.0
+    shape: 18000.0
