@@ -16,7 +16,7 @@ import typer
 from rich.table import Table
 
 from deployments.cli_common import (ConfigOpt, PresetOpt, SetOpt, console, load_cli_config, print_run_table,
-                                    set_env_defaults)
+                                    set_env_defaults, with_live_progress)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="EgoPressure: raw capture sessions -> annotated hand-pressure datasets.")
@@ -32,7 +32,8 @@ def process(session: Path = typer.Argument(..., help="Raw session folder."),
     from flows.process_session import run_process_session
 
     t0 = time.perf_counter()
-    rows = run_process_session(session, workspace, cfg)
+    rows = with_live_progress(f"process {session.name}", [session],
+                              lambda: run_process_session(session, workspace, cfg))
     print_run_table(rows, f"process {session.name} ({time.perf_counter() - t0:.1f} s)")
 
 

@@ -5,6 +5,7 @@ module, not each other."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 from typing import Optional
@@ -37,6 +38,24 @@ def load_cli_config(config: Optional[Path], overrides: list[str], preset: Option
     except ConfigError as exc:
         console.print(f"[red]config error:[/red] {exc}")
         raise typer.Exit(2) from None
+
+
+def with_live_progress(title: str, session_dirs: list, run, root: str | None = None):
+    """`run()` (which starts process-session runs) with the live table of
+    sequences x stages on the console (`deployments.live`); returns what `run`
+    returns. The plan comes from the sessions' JSON files; if one is unreadable,
+    the table just shows what the runs report (the run names the bad file)."""
+    from prefect import tags
+
+    from deployments.live import LiveProgress, session_plan
+
+    try:
+        plan = session_plan(session_dirs)
+    except Exception:  # noqa: BLE001  (the flow's own error is the one to show)
+        plan = {}
+    with LiveProgress(console, title, plan=plan, root=root) as live:
+        with tags(live.tag) if root is None else contextlib.nullcontext():
+            return run()
 
 
 def print_run_table(rows: list[dict], title: str = "what ran") -> None:

@@ -98,7 +98,7 @@ def register(app: typer.Typer) -> None:
               timeout: float = typer.Option(3600.0, help="Seconds to wait for the run.")):
         """Re-process a session with config overrides: only the stages whose
         key changed execute; prints which ran and which were cached."""
-        from deployments.cli_common import load_cli_config, print_run_table, set_env_defaults
+        from deployments.cli_common import load_cli_config, print_run_table, set_env_defaults, with_live_progress
         from egopressure.config import ConfigError, load_config
 
         try:
@@ -113,8 +113,9 @@ def register(app: typer.Typer) -> None:
             from deployments.service_flows import rerun_session, resolve_session
 
             cfg = load_cli_config(config, [], None)
-            rows = rerun_session(str(resolve_session(session, workspace)), str(workspace.resolve()), list(set_),
-                                 cfg.model_dump(mode="json"))
+            session_dir = resolve_session(session, workspace)
+            rows = with_live_progress(f"rerun {session}", [session_dir], lambda: rerun_session(
+                str(session_dir), str(workspace.resolve()), list(set_), cfg.model_dump(mode="json")))
             print_run_table(rows, f"rerun {session}")
             return
         _api_or_exit(console, "rerun", RERUN_DEPLOYMENT)
@@ -127,7 +128,8 @@ def register(app: typer.Typer) -> None:
             params["config"] = load_cli_config(config, [], None).model_dump(mode="json")
         fr = run_deployment(RERUN_DEPLOYMENT, parameters=params, timeout=0, as_subflow=False)
         console.print(f"started {RERUN_DEPLOYMENT} run {fr.name}; waiting ...")
-        fr = api.wait_for_flow_runs([fr.id], timeout=timeout)[0]
+        fr = with_live_progress(f"rerun {session}", _session_dirs([session], workspace), root=str(fr.id),
+                                run=lambda: api.wait_for_flow_runs([fr.id], timeout=timeout)[0])
         _print_task_table(console, fr, api)
         if fr.state.name != "Completed":
             raise typer.Exit(1)
@@ -139,12 +141,12 @@ def register(app: typer.Typer) -> None:
                  set_: list[str] = typer.Option([], "--set", "-s", help="Override key.path=value (repeatable)."),
                  session: list[str] = typer.Option([], "--session",
                                                    help="Only these sessions (default: all in the ledger)."),
-                 max_concurrent: int = typer.Option(2, "--max-concurrent", "-j", help="Runs at once."),
                  save: bool = typer.Option(False, "--save", help=SAVE_HELP),
                  timeout: float = typer.Option(24 * 3600.0, help="Seconds to wait.")):
-        """Re-process every session of the workspace with a new config version,
-        in parallel (at most --max-concurrent runs), on the served deployments."""
-        from deployments.cli_common import load_cli_config
+        """Re-process every session of the workspace with a new config version
+        on the served deployments: all submitted at once; the process-session
+        deployment's concurrency limit (`serve --max-runs`) queues them."""
+        from deployments.cli_common import load_cli_config, with_live_progress
         from egopressure.config import ConfigError, load_config
 
         try:
@@ -160,14 +162,15 @@ def register(app: typer.Typer) -> None:
 
         from deployments import prefect_api as api
 
-        params = {"workspace": str(workspace.resolve()), "overrides": list(set_), "max_concurrent": max_concurrent}
+        params = {"workspace": str(workspace.resolve()), "overrides": list(set_)}
         if session:
             params["sessions"] = list(session)
         if config is not None:
             params["config"] = load_cli_config(config, [], None).model_dump(mode="json")
         fr = run_deployment(BACKFILL_DEPLOYMENT, parameters=params, timeout=0, as_subflow=False)
         console.print(f"started {BACKFILL_DEPLOYMENT} run {fr.name}; waiting ...")
-        fr = api.wait_for_flow_runs([fr.id], timeout=timeout)[0]
+        fr = with_live_progress(f"backfill {fr.name}", _session_dirs(session, workspace), root=str(fr.id),
+                                run=lambda: api.wait_for_flow_runs([fr.id], timeout=timeout)[0])
         t = Table(title=f"backfill {fr.name}: {fr.state.name}")
         for col in ("flow run", "session", "state", "tasks"):
             t.add_column(col)
@@ -179,6 +182,17 @@ def register(app: typer.Typer) -> None:
         if fr.state.name != "Completed":
             console.print(f"[red]{fr.state.message}[/red]")
             raise typer.Exit(1)
+
+
+def _session_dirs(sessions: list[str], workspace: Path) -> list[Path]:
+    """The session folders a served run will process, for the live table's plan
+    (none where this machine cannot resolve them: the table then shows what the runs report)."""
+    from deployments.service_flows import backfill_targets
+
+    try:
+        return backfill_targets(workspace, list(sessions) or None)
+    except Exception:  # noqa: BLE001  (a plan is a nicety; the run resolves its sessions itself)
+        return []
 
 
 SAVE_HELP = ("Also keep the overrides in WORKSPACE/service-config.yaml: the service's later inbox sessions, "

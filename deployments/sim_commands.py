@@ -83,7 +83,7 @@ def demo(workspace: Path = typer.Argument(Path("demo-workspace"), help="Workspac
          preset: str = typer.Option("demo", "--sim-preset", help="Simulator preset of the demo session."),
          set_: list[str] = typer.Option([], "--set", "-s", help="Pipeline config override (repeatable).")):
     """Simulate the demo session (once), process it end to end, print what ran."""
-    from deployments.cli_common import load_cli_config, print_run_table, set_env_defaults
+    from deployments.cli_common import load_cli_config, print_run_table, set_env_defaults, with_live_progress
     from egopressure.synth.config import sim_preset
     from egopressure.synth.session import simulate_session
 
@@ -106,7 +106,7 @@ def demo(workspace: Path = typer.Argument(Path("demo-workspace"), help="Workspac
     console.print("[bold]2/3 processing[/bold] (Prefect flow on a local Dask cluster; MLflow in the workspace)")
     from flows.process_session import run_process_session
 
-    rows = run_process_session(session, workspace, cfg)
+    rows = with_live_progress("demo", [session], lambda: run_process_session(session, workspace, cfg))
     t2 = time.perf_counter()
     print_run_table(rows, f"demo: simulate {t1 - t0:.0f} s, process {t2 - t1:.0f} s")
     from egopressure.qa.report import write_report

@@ -6,10 +6,13 @@ its HTML report.
   started (deployment, CLI, test), so the Prefect UI filters runs by any of
   them. `session_tags` reads only the small JSON files of the session, so a
   session whose images are corrupt still gets tagged.
+- Tables: per session, two Prefect table artifacts keyed by session (the
+  stages table `stages-<session>`, the quality table `quality-<session>`),
+  whose descriptions link the MLflow run and the HTML report.
 - Quality table: per sequence, the summary metrics of the QA stage, or of the
   last stage of the pipeline while there is no QA stage (generic over
   `egopressure.stages.registry.STAGES`). It is published three ways: a Prefect
-  markdown artifact (`quality-<session>`), MLflow metrics on the session's
+  table artifact (`quality-<session>`), MLflow metrics on the session's
   run (`quality/<metric>` = mean over sequences; the per-sequence values are
   on the nested sequence runs as `<stage>/<metric>`), and MLflow artifacts
   `quality/summary.md` and `quality/summary.json`.
@@ -219,16 +222,60 @@ def html_files_named_in(rows: Sequence[Mapping]) -> list[Path]:
 # -- publishing ----------------------------------------------------------------
 
 
+def quality_rows(rows: Sequence[Mapping]) -> list[dict]:
+    """The quality table as a Prefect table artifact's rows: sequence, status,
+    then one key per metric (None where a sequence has no value, or NaN)."""
+    _, names, per_seq = quality_table(rows)
+    status = _sequence_status(rows)
+    out = []
+    for seq in sorted(status):
+        vals = per_seq.get(seq, {})
+        out.append({"sequence": seq, "status": status[seq],
+                    **{n: (None if n not in vals or math.isnan(vals[n]) else round(vals[n], 6)) for n in names}})
+    return out
+
+
+def stage_rows(rows: Sequence[Mapping]) -> list[dict]:
+    """The stages table as a Prefect table artifact's rows: what ran, what was cached, what failed."""
+    return [{"sequence": r["sequence"], "stage": r["stage"], "status": r["status"], "key": r["key"][:12],
+             "error": (r.get("error") or "")[:300]} for r in rows]
+
+
+def mlflow_run_url(target) -> str | None:
+    """The MLflow UI page of run `target` (an `MlflowTarget`) when MLflow is a
+    server (http/https); None for a local store, which has no UI of its own."""
+    uri = getattr(target, "tracking_uri", "") or ""
+    if not uri.startswith(("http://", "https://")):
+        return None
+    from tasks.mlflow_records import mlflow_client
+
+    experiment = mlflow_client(uri).get_run(target.run_id).info.experiment_id
+    return f"{uri.rstrip('/')}/#/experiments/{experiment}/runs/{target.run_id}"
+
+
+def links_markdown(session_id: str, report: Path, mlflow_target=None) -> str:
+    """Markdown links from a session's artifacts to its MLflow run and HTML report."""
+    parts = [f"Session `{session_id}`."]
+    if mlflow_target is not None:
+        url = mlflow_run_url(mlflow_target)
+        parts.append(f"[MLflow run]({url})" if url else
+                     f"MLflow run `{mlflow_target.run_id}` in `{mlflow_target.tracking_uri}`")
+    parts.append(f"[HTML report]({Path(report).resolve().as_uri()})")
+    return " · ".join(parts)
+
+
 def publish_run_views(session_id: str, rows: Sequence[Mapping], reports_dir: Path, mlflow_target=None) -> Path:
-    """Publish the quality table (Prefect artifact, MLflow metrics and
-    artifacts) and write the HTML report. Returns the report's path. Called
-    at the end of `process_session`, also when sequences failed."""
-    from prefect.artifacts import create_markdown_artifact
+    """Publish the session's two table artifacts (`stages-<session>`: what ran
+    per sequence and stage; `quality-<session>`: the quality table), each
+    linking to the MLflow run and the HTML report, the quality table to MLflow
+    (metrics and artifacts), and write the HTML report. Keyed by session, so
+    the Prefect UI keeps every session's latest tables side by side. Returns
+    the report's path. Called at the end of `process_session`, also when
+    sequences failed."""
+    from prefect.artifacts import create_table_artifact
     from prefect.context import FlowRunContext
 
     md = quality_markdown(session_id, rows)
-    create_markdown_artifact(markdown=md, key=artifact_key("quality", session_id),
-                             description=f"per-sequence quality of session {session_id}")
     ctx = FlowRunContext.get()
     run_info = {}
     if ctx is not None and ctx.flow_run is not None:
@@ -238,6 +285,15 @@ def publish_run_views(session_id: str, rows: Sequence[Mapping], reports_dir: Pat
     tmp = report.with_name(report.name + ".tmp")
     tmp.write_text(html_report(session_id, rows, run_info), encoding="utf-8")
     tmp.replace(report)
+    try:
+        links = links_markdown(session_id, report, mlflow_target)
+    except Exception as exc:  # noqa: BLE001  (an unreachable MLflow must not cost the tables)
+        links = f"Session `{session_id}` (no MLflow link: {type(exc).__name__}: {exc})"
+    stage, _, _ = quality_table(rows)
+    create_table_artifact(table=stage_rows(rows), key=artifact_key("stages", session_id),
+                          description=f"**Stages run / cached / failed per sequence.** {links}")
+    create_table_artifact(table=quality_rows(rows), key=artifact_key("quality", session_id),
+                          description=f"**Quality: metrics of stage `{stage}` per sequence.** {links}")
     if mlflow_target is not None:
         _log_quality_to_mlflow(mlflow_target, md, rows, [report, *html_files_named_in(rows)])
     return report
@@ -263,5 +319,5 @@ def _log_quality_to_mlflow(target, md: str, rows: Sequence[Mapping], html_files:
         progress.artifact(str(f), "reports")
 
 
-__all__ = ["QUALITY_STAGE", "artifact_key", "html_report", "publish_run_views", "quality_markdown",
-           "quality_table", "session_id_of", "session_tags", "table_stage", "tag_current_flow_run"]
+__all__ = ["QUALITY_STAGE", "artifact_key", "html_report", "links_markdown", "mlflow_run_url", "publish_run_views",
+           "quality_markdown", "quality_rows", "quality_table", "stage_rows", "session_id_of", "session_tags", "table_stage", "tag_current_flow_run"]

@@ -343,3 +343,31 @@ def test_full_disk_or_unwritable_store_fails_clearly_and_publishes_nothing(lab, 
             leftovers = [p for p in store.rglob("*") if p.is_file()]
             logs = "\n".join(w.tail(5) for w in lab.workers.values())
             assert leftovers == [], f"{leftovers}; worker logs:\n{logs}"
+
+
+# -- a stage that runs past its configured timeout ----------------------------------------
+
+
+def test_a_stage_past_its_configured_timeout_fails_naming_the_setting_and_keeps_upstream(lab, tmp_path):
+    """`runtime.stage_timeout_s.init` below what init takes on the tiny session: init fails in each
+    attempt (retried once), the error names the setting, no init output is published and nothing
+    downstream runs, while ingest, sync and tracking are published as usual."""
+    from deployments import prefect_api as api
+    from egopressure.io.store import Workspace
+    from flows.process_session import run_process_session
+
+    session = lab.session("s241", 241, into=tmp_path)
+    ws = tmp_path / "ws"
+    cfg = load_config(lab.config_path, ["runtime.stage_timeout_s.init=0.5", "runtime.task_retries=1"])
+    with pytest.raises(RuntimeError) as err:
+        run_process_session(session, ws, cfg)
+    assert "timed out after runtime.stage_timeout_s.init = 0.5 s per attempt" in str(err.value), err.value
+    store = Workspace(ws)
+    for seq in store.sequences():
+        done = set(store.sequence(seq).stages())
+        assert {"ingest", "sync", "tracking"} <= done and not done & {"init", "calibration", "pose", "shape"}, \
+            (seq, done)
+    assert _tmp_files(ws / "store") == []  # an attempt stopped mid-write leaves no temporary file
+    run = api.flow_runs(tags=["session:lab-241"], flow_name="process-session", limit=1)[0]
+    init_runs = [t for t in api.task_states(run.id) if t.name.startswith("init-")]
+    assert init_runs and all(t.state == "Failed" and t.run_count == 2 for t in init_runs), init_runs

@@ -121,3 +121,54 @@ def test_quality_report_page(lab, integration, browser, shots):
     _assert_not_error(text, f"the report {page}")
     print(f"report screenshot: {page} ({'QA report' if qa else 'session report: no QA report exists yet'})")
     assert out.stat().st_size > 10_000
+
+
+def test_prefect_session_table_artifact(lab, integration, browser, shots):
+    """The Prefect UI's page of the session's stages table (a table artifact keyed by session)."""
+    from flows.monitoring import artifact_key
+
+    key = artifact_key("stages", "lab-101")
+    seqs = lab.sequences(101)
+    out = shots / "prefect-session-table.png"
+    text = _shoot(browser, f"{lab.prefect.url}/artifacts/key/{key}", [key, f"lab-101/{seqs[0]}", "MLflow run"], out)
+    _assert_not_error(text, "the Prefect artifact page")
+    assert all(f"lab-101/{s}" in text for s in seqs) and "ran" in text
+    assert out.stat().st_size > 20_000
+
+
+def test_prefect_automations_page(lab, browser, shots):
+    """The failure automations (deployments/automations.py) in the Prefect UI,
+    applied to the lab's server for this test and removed afterwards."""
+    from deployments import automations
+    from services import WebhookReceiver
+
+    receiver = WebhookReceiver()
+    try:
+        automations.apply(receiver.url)
+        out = shots / "prefect-automations.png"
+        text = _shoot(browser, f"{lab.prefect.url}/automations",
+                      [automations.ZOMBIE_AUTOMATION, automations.NOTIFY_AUTOMATION], out)
+        _assert_not_error(text, "the Prefect automations page")
+        assert out.stat().st_size > 20_000
+    finally:
+        for name in (automations.ZOMBIE_AUTOMATION, automations.NOTIFY_AUTOMATION):
+            automations.remove_automation(name)
+        receiver.stop()
+
+
+def test_mlflow_loss_curves(lab, integration, browser, shots):
+    """A sequence run's per-step pose losses as charts on the MLflow run's metrics tab."""
+    from mlflow.tracking import MlflowClient
+
+    mlf = MlflowClient(lab.mlflow.url)
+    exp = mlf.get_experiment_by_name("egopressure")
+    runs = mlf.search_runs([exp.experiment_id], filter_string="tags.session = 'lab-101'", max_results=50)
+    with_losses = [(r, k) for r in runs for k in r.data.metrics
+                   if k.endswith("/loss_total") and len(mlf.get_metric_history(r.info.run_id, k)) > 1]
+    assert with_losses, "no run of session lab-101 has a per-step loss series"
+    run, metric = with_losses[0]
+    out = shots / "mlflow-loss-curves.png"
+    text = _shoot(browser, f"{lab.mlflow.url}/#/experiments/{exp.experiment_id}/runs/{run.info.run_id}/model-metrics",
+                  [metric], out)
+    _assert_not_error(text, "the MLflow metrics page")
+    assert out.stat().st_size > 20_000

@@ -9,10 +9,12 @@ never through the flows' own return values."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
 import time
+from datetime import timedelta
 from pathlib import Path
 
 import pytest
@@ -111,7 +113,7 @@ def test_inbox_sessions_processed_once_with_tags_tasks_and_mlflow(lab, integrati
     from deployments.inbox import Ledger
     from deployments.names import PROCESS_DEPLOYMENT
     from egopressure.io.store import Workspace
-    from flows.monitoring import table_stage
+    from flows.monitoring import artifact_key, table_stage
 
     # Another inbox scan after both runs ended started nothing new.
     done = max(r.end_time for r in integration.values())
@@ -154,13 +156,26 @@ def test_inbox_sessions_processed_once_with_tags_tasks_and_mlflow(lab, integrati
                 t = tasks[f"{st}-{sid}/{s}"]
                 assert t.state == "Completed" and f"sequence:{s}" in t.tags, t
 
-        # artifacts: the stage table and the quality table of the last (or QA) stage
+        # artifacts, keyed by session: the stages table and the quality table of the last (or QA) stage,
+        # both linking the session's MLflow run and HTML report; a progress artifact per stage task
         arts = {a.key: a for a in api.artifacts(fr.id)}
-        assert {"process-session-stages", f"quality-{sid}"} <= set(arts)
-        quality = arts[f"quality-{sid}"].data
+        assert {f"stages-{sid}", f"quality-{sid}"} <= set(arts)
+        assert arts[f"stages-{sid}"].type == arts[f"quality-{sid}"].type == "table"
+        quality = json.loads(arts[f"quality-{sid}"].data)
         stage = table_stage([{"stage": st} for st in STAGES])
-        assert f"`{stage}`" in quality and all(s in quality for s in seqs)
-        assert "cached" not in arts["process-session-stages"].data
+        assert f"`{stage}`" in arts[f"quality-{sid}"].description
+        assert sorted(r["sequence"] for r in quality) == sorted(f"{sid}/{s}" for s in seqs)
+        assert all(r["status"] == "ran" for r in quality)
+        assert any(isinstance(v, float) for r in quality for v in r.values())  # the metrics themselves
+        stages_table = json.loads(arts[f"stages-{sid}"].data)
+        assert {(r["sequence"], r["stage"], r["status"]) for r in stages_table} == {
+            (f"{sid}/{s}", st, "ran") for s in seqs for st in seq_stages(lab.workspace, s)}
+        for key in (f"stages-{sid}", f"quality-{sid}"):
+            desc = arts[key].description
+            assert f"{lab.mlflow.url}/#/experiments/" in desc and f"reports/{sid}.html" in desc, desc
+        progress = [a for a in api.artifacts(fr.id) if a.type == "progress"]
+        assert {a.key for a in progress} >= {artifact_key("progress", f"init-{sid}/{s}") for s in seqs}
+        assert all(float(a.data) == 100.0 for a in progress), [(a.key, a.data) for a in progress]
 
         # the ledger started it exactly once, and knows the flow run
         entries = [e for e in ledger.entries() if e.session_id == sid]
@@ -235,12 +250,14 @@ def test_rerun_with_override_executes_only_changed_stages(lab, integration):
 
 def test_backfill_reprocesses_every_session_within_limit(lab, integration):
     from deployments import prefect_api as api
+    from deployments.names import PROCESS_DEPLOYMENT
+    from deployments.serve import ServiceSettings
     from deployments.service_flows import config_version
     from egopressure.config import load_config
 
     target = cheapest_stage(integration["lab-101"].id)
     override = harmless_override(target, factor=1.02)  # a new config version (the re-run test used 1.01)
-    p = _cli(lab, "backfill", "-w", str(lab.workspace), "--set", override, "--max-concurrent", "1",
+    p = _cli(lab, "backfill", "-w", str(lab.workspace), "--set", override,
              *[a for sid in SESSIONS for a in ("--session", sid)], timeout=400)
     assert p.returncode == 0, p.stdout + p.stderr
     fills = api.flow_runs(flow_name="backfill")
@@ -253,9 +270,15 @@ def test_backfill_reprocesses_every_session_within_limit(lab, integration):
         # the changed stage and its dependents ran again, everything upstream came from the cache
         for t in api.task_states(c.id):
             assert t.state == ("Completed" if t.name.split("-", 1)[0] in downstream(target) else "Cached"), t
-    # --max-concurrent 1: the runs did not overlap
-    a, b = sorted(children, key=lambda c: c.start_time)
-    assert a.end_time <= b.start_time
+    # submitted at once, bounded by the process-session deployment's limit (serve --max-runs, ENQUEUE)
+    with api.client() as c:
+        dep = c.read_deployment_by_name(PROCESS_DEPLOYMENT)
+    default_max_runs = ServiceSettings.__dataclass_fields__["max_runs"].default  # the lab's runner keeps it
+    assert dep.global_concurrency_limit is not None and dep.global_concurrency_limit.limit == default_max_runs
+    assert getattr(dep.concurrency_options.collision_strategy, "value", None) == "ENQUEUE"
+    starts = sorted(c.start_time for c in children)
+    assert starts[-1] - starts[0] < timedelta(seconds=60)  # no run waited for another to finish
+    assert "backfill" in p.stdout and "ran" in p.stdout  # the live table's lines (not a terminal: one per change)
 
 
 def test_prefect_yaml_deploys_to_a_work_pool(lab, tmp_path):
@@ -270,6 +293,7 @@ def test_prefect_yaml_deploys_to_a_work_pool(lab, tmp_path):
     for d in spec["deployments"]:
         d["name"] = "yaml-check"
         d["work_pool"]["name"] = "yaml-check-pool"
+        d.pop("triggers", None)  # else the lab's session events would start runs in the check pool too
     pf = tmp_path / "prefect.yaml"
     pf.write_text(yaml.safe_dump(spec, sort_keys=False))
     env = {**os.environ, **lab.env, "EGOPRESSURE_CODE_DIR": str(repo), "EGOPRESSURE_INBOX": str(lab.inbox),

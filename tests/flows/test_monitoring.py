@@ -4,8 +4,9 @@ table, the HTML report; plain functions, no server."""
 import json
 
 from egopressure.stages.registry import STAGES
-from flows.monitoring import (QUALITY_STAGE, artifact_key, html_files_named_in, html_report, quality_markdown,
-                              quality_table, session_id_of, session_tags, table_stage)
+from flows.monitoring import (QUALITY_STAGE, artifact_key, html_files_named_in, html_report, links_markdown,
+                              quality_markdown, quality_rows, quality_table, session_id_of, session_tags, stage_rows,
+                              table_stage)
 from tiny_session import write_tiny_session
 
 
@@ -83,3 +84,33 @@ def test_html_files_named_in_stage_summaries(tmp_path):
     rows[1]["summary"] = {"again": str(report)}
     assert html_files_named_in(rows) == [report]
     assert json.dumps(rows)  # rows stay JSON-able (they are the flow's result)
+
+
+def test_quality_rows_are_table_artifact_rows_with_every_sequence_and_no_nan():
+    stages = [s for s in STAGES if s != QUALITY_STAGE] + [QUALITY_STAGE]
+    rows = _rows(stages, failed={("s2", QUALITY_STAGE)})
+    rows[len(stages) - 1]["metrics"]["share"] = float("nan")  # s1's QA row
+    table = quality_rows(rows)
+    assert [r["sequence"] for r in table] == ["s1", "s2"]
+    assert table[0]["status"] == "ran" and table[1]["status"] == "failed"
+    assert table[0]["share"] is None and table[1]["share"] is None  # NaN and missing: null, valid JSON
+    m = f"m{len(stages) - 1}"
+    assert table[0][m] == float(len(stages)) and table[1][m] is None
+    json.dumps(table, allow_nan=False)
+
+
+def test_stage_rows_keep_status_and_error_of_every_stage_task():
+    rows = _rows(["ingest", "sync"], seqs=("s1",), failed={("s1", "sync")})
+    assert stage_rows(rows) == [
+        {"sequence": "s1", "stage": "ingest", "status": "ran", "key": rows[0]["key"][:12], "error": ""},
+        {"sequence": "s1", "stage": "sync", "status": "failed", "key": rows[1]["key"][:12], "error": "boom"}]
+
+
+def test_links_point_to_the_report_file_and_name_a_local_mlflow_run(tmp_path):
+    from tasks.mlflow_records import MlflowTarget
+
+    report = tmp_path / "reports" / "s.html"
+    md = links_markdown("s", report, MlflowTarget("sqlite:///x/mlflow.db", "abc123"))
+    assert f"[HTML report]({report.as_uri()})" in md
+    assert "`abc123`" in md and "sqlite:///x/mlflow.db" in md  # no UI link for a local store
+    assert "MLflow" not in links_markdown("s", report)
