@@ -11,7 +11,8 @@ worker processes with the stage modules already imported.
 
 Timed, median over `--repeats`, each into a fresh workspace (no cache hits):
 - direct: every stage of every sequence called as a plain function, one after
-  the other, in this process: the work itself;
+  the other, in this process, on one torch thread: the work itself, with the
+  budget of one single-thread worker;
 - 1 worker / 2 workers: `run_process_session` against the cluster, whole flow
   run (MLflow runs, task runs, result records, artifacts, HTML report).
 
@@ -83,8 +84,24 @@ def build_session(root: Path, n_sequences: int) -> Path:
 
 def run_direct(session_dir: Path, store_root: Path) -> float:
     """Every stage of every sequence as plain functions, serially, in the
-    flow's order (calibration sequences first, their betas to the others)."""
+    flow's order (calibration sequences first, their betas to the others),
+    on one torch thread: the budget of the one single-thread worker that the
+    overhead is measured against (on 2 threads the stages' own thread pools
+    would make the work itself faster, and that gap would read as overhead)."""
     from egopressure.config import load_config
+
+    import torch
+
+    cfg = load_config(overrides=["ingest.workers=1"], preset=PRESET)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the budget of one single-thread worker (`run_flow`: runtime.torch_threads=1)
+    try:
+        return _run_direct(session_dir, store_root, cfg)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run_direct(session_dir: Path, store_root: Path, cfg) -> float:
     from egopressure.fit.calibration import calibration_plan
     from egopressure.io.raw import read_raw_session
     from egopressure.io.store import SequenceStore
@@ -92,7 +109,6 @@ def run_direct(session_dir: Path, store_root: Path) -> float:
     from egopressure.stages.qa import groundtruth_for
     from egopressure.stages.registry import STAGES, stages_for
 
-    cfg = load_config(overrides=["ingest.workers=1"], preset=PRESET)
     t0 = time.perf_counter()
     session = read_raw_session(session_dir)
     plan = calibration_plan({n: s.meta for n, s in session.sequences.items()})
@@ -188,6 +204,11 @@ def main(argv: list[str] | None = None) -> int:
         run_direct(session, root / "warm-direct")  # imports and page cache, untimed
         for r in range(a.repeats):
             times["direct"].append(run_direct(session, root / f"direct-{r}"))
+        import dask
+
+        from flows.runtime import WORKER_PROFILE_INTERVAL
+
+        dask.config.set({"distributed.worker.profile.interval": WORKER_PROFILE_INTERVAL})  # the platform's workers
         with temporary_settings({PREFECT_API_URL: api}):
             for n, label in ((1, "1 worker"), (2, "2 workers")):
                 with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",

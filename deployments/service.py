@@ -269,6 +269,8 @@ def start(svc: Service, o: StartOptions, report: list[str] | None = None) -> dic
             "--port", str(o.mlflow_port), "--workers", "1"], MLFLOW_SERVER_ENV, urls["MLflow UI"])
         overrides = list(o.overrides)
         if o.dask_workers:
+            from flows.runtime import DASK_WORKER_ENV
+
             sched = f"tcp://{HOST}:{o.dask_port}"
             svc.spawn("dask-scheduler", [str(BIN / "dask"), "scheduler", "--host", HOST, "--port", str(o.dask_port),
                                          "--dashboard-address", f"{HOST}:{o.dask_dashboard_port}"], {}, sched)
@@ -276,7 +278,8 @@ def start(svc: Service, o: StartOptions, report: list[str] | None = None) -> dic
             svc.wait_healthy(svc.records()[-1], lambda: _tcp_open(o.dask_port), 60)
             svc.spawn("dask-workers", [str(BIN / "dask"), "worker", sched, "--nworkers", str(o.dask_workers),
                                        "--nthreads", "1", "--host", HOST, "--no-dashboard",
-                                       "--preload", "deployments.preload"], client_env)  # imports paid once, at start
+                                       "--preload", "deployments.preload"],
+                      {**client_env, **DASK_WORKER_ENV})  # imports paid once, at start
             overrides.append(f"runtime.dask_address={sched}")
         svc.wait_healthy(prefect, lambda: _http_ok(f"{api}/health"), 180)
         svc.wait_healthy(mlflow, lambda: _http_ok(f"{urls['MLflow UI']}/health"), 180)

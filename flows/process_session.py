@@ -5,6 +5,14 @@ run in parallel on the Dask task runner; within a sequence the stages chain.
 Each stage is a cached task keyed by its stage key, so a re-run computes only
 what a config or input change affects. One MLflow run per flow run, one nested
 run per sequence.
+
+The flow run carries the session's tags (session, participants, sequences);
+its stage task runs carry none, not even the tags of a `prefect.tags` block
+around the flow call: Prefect asks the server for a concurrency slot of
+every tag of every task run before it starts (`tag:<tag>` limits), whether
+or not a limit exists, and that request cost 0.6 s per task on 2 cores, the
+largest part of the orchestration's overhead (docs/performance.md). A task
+run's name, `<stage>-<session>/<sequence>`, says which sequence it is.
 """
 
 from __future__ import annotations
@@ -13,7 +21,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from prefect import flow, get_run_logger, tags
+from prefect import flow, get_run_logger
+from prefect.context import TagsContext
 
 from egopressure.config import PipelineConfig, config_to_yaml, validate_config
 from egopressure.fit.calibration import calibration_plan
@@ -73,7 +82,7 @@ def process_session(session_dir: str, workspace: str, config: dict[str, Any] | N
         raw = raw_ref(session, name)
         inputs = {"raw": raw, "groundtruth": groundtruth_for(raw=raw)}  # what no stage of the sequence produces
         calibration_chain = chains.get(plan[name], {}) if plan[name] not in (None, name) else {}
-        with tags(f"sequence:{name}", f"participant:{seq.meta.participant_id}"):
+        with TagsContext(current_tags=set()):  # untagged task runs: see the module docstring
             f = {}
             for stage, entry in STAGES.items():  # the DAG is the registry's upstream declarations
                 if not entry.applies_to(plan[name] == name):

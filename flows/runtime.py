@@ -53,6 +53,17 @@ def prefect_server_configured() -> bool:
     return bool(PREFECT_API_URL.value())
 
 
+WORKER_PROFILE_INTERVAL = "100ms"
+"""Dask's statistical profiler in the workers samples every thread's stack at
+this interval (Dask's default: 10 ms). At 10 ms it cost 8 of 50 CPU seconds of a
+single-thread worker running 26 stage tasks (the stacks of Prefect's engine
+and torch are deep); at 100 ms the dashboard's profile page keeps working for
+a tenth of that. `DASK_WORKER_ENV` carries it to `dask worker` processes."""
+
+DASK_WORKER_ENV = {"DASK_DISTRIBUTED__WORKER__PROFILE__INTERVAL": WORKER_PROFILE_INTERVAL}
+"""Environment of the `dask worker` processes the platform starts (make serve, compose)."""
+
+
 def make_task_runner(rt: RuntimeConfig) -> DaskTaskRunner:
     """A DaskTaskRunner: an existing scheduler if `rt.dask_address` is set
     (over TLS with `rt.dask_tls`'s credentials), else a LocalCluster. Worker
@@ -70,6 +81,9 @@ def make_task_runner(rt: RuntimeConfig) -> DaskTaskRunner:
         kwargs["host"] = "127.0.0.1"  # loopback only; in-process clusters use inproc://
     if rt.device == "cuda":
         kwargs["resources"] = {GPU_RESOURCE: rt.threads_per_worker}
+    # The LocalCluster starts when the flow does, after this returns: set globally, not in a `with`
+    # (a nanny hands its worker process this process's config).
+    dask.config.set({"distributed.worker.profile.interval": WORKER_PROFILE_INTERVAL})
     return DaskTaskRunner(cluster_kwargs=kwargs)
 
 

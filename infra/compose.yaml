@@ -128,6 +128,7 @@ services:
               "--preload", "deployments.preload"]
     environment:
       <<: *client-env
+      DASK_DISTRIBUTED__WORKER__PROFILE__INTERVAL: 100ms  # flows/runtime.py WORKER_PROFILE_INTERVAL
     depends_on:
       dask-scheduler:
         condition: service_healthy

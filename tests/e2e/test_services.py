@@ -148,13 +148,13 @@ def test_inbox_sessions_processed_once_with_tags_tasks_and_mlflow(lab, integrati
                 *(f"sequence:{s}" for s in seqs)} <= set(fr.tags)
         assert len(api.tag_value(fr.tags, "content")) == 1
 
-        # one task run per stage and sequence, each Completed, tagged with its sequence
+        # one task run per stage and sequence, each Completed, untagged (no per-task concurrency-slot request)
         tasks = {t.name: t for t in api.task_states(fr.id)}
         assert set(tasks) == {f"{st}-{sid}/{s}" for s in seqs for st in seq_stages(lab.workspace, s)}
         for s in seqs:
             for st in seq_stages(lab.workspace, s):
                 t = tasks[f"{st}-{sid}/{s}"]
-                assert t.state == "Completed" and f"sequence:{s}" in t.tags, t
+                assert t.state == "Completed" and t.tags == (), t
 
         # artifacts, keyed by session: the stages table and the quality table of the last (or QA) stage,
         # both linking the session's MLflow run and HTML report; a progress artifact per stage task
