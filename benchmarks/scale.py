@@ -23,11 +23,18 @@ average is printed beside them.
 
 Prints a table, then as the last line one JSON object of the figures.
 
-Measured 2026-12-14, `--sequences 4 --repeats 1` (two participants, each a
-calibration routine + an index press; every stage at the quick preset), load
-average 2.2 on 2 cores: direct 64.7 s, 1 worker 69.1 s, 2 workers 33.2 s:
-speed-up 2.08x, orchestration overhead 1.11 s per sequence. A single repeat:
-the ratio above 2 is noise (the 1-worker run also waits on each calibration).
+Measured 2026-12-24, `--sequences 4 --repeats 1` (two participants, each a
+calibration routine + an index press; every stage at the quick preset), idle
+2-core machine, one run each (docs/performance.md, "Orchestration overhead"):
+
+| code | direct s | 1 worker s | 2 workers s | speed-up | overhead s/seq |
+|---|---|---|---|---|---|
+| before (direct on 2 threads, as the issue measured) | 124.8* | 159.6* | 110.4* | 1.45 | 8.7 |
+| before, direct on 1 thread (the fair baseline) | 33.5 | 58.5 | 39.3 | 1.49 | 6.25 |
+| untagged task runs, 100 ms worker profiler | 29.0 | 50.4 | 37.3 | 1.35 | 5.37 |
+
+(* the issue's figures, an older HEAD with heavier stages.) Neither target
+is met; the breakdown of what is left is in docs/performance.md.
 """
 
 from __future__ import annotations
