@@ -150,7 +150,7 @@ def save_webhook_block(url: str) -> UUID:
         raise ValueError(f"webhook URL {url!r} (--webhook-url / {WEBHOOK_ENV}) must start with http:// or https://")
     block = CustomWebhookNotificationBlock(name=WEBHOOK_BLOCK, url=url, method="POST",
                                            json_data={"subject": "{{subject}}", "body": "{{body}}"})
-    return block.save(WEBHOOK_BLOCK, overwrite=True)
+    return block.save(WEBHOOK_BLOCK, overwrite=True, _sync=True)  # sync even where a loop runs (Playwright's)
 
 
 def apply_automation(automation: AutomationCore) -> str:

@@ -221,7 +221,7 @@ SERVE_STAND_IN = textwrap.dedent('''
 
     if __name__ == "__main__":
         s = ServiceSettings(Path(sys.argv[1]), Path(sys.argv[2]), settle_s=float(sys.argv[3]),
-                            max_runs=int(sys.argv[4]))
+                            max_runs=int(sys.argv[4]), events=True)
         observer = start_intake(s)
         serve(stand_in.to_deployment(name="egopressure", parameters={"workspace": str(s.workspace.resolve())},
                                      **process_session_options(s)), limit=8)

@@ -93,7 +93,7 @@ def test_live_board_follows_a_flow_through_the_api(prefect_server):
     def stage_task(stage: str, sequence: str, fail: bool = False) -> None:
         art = ProgressArtifact(progress_key(stage, sequence), strip_prefix=stage, min_interval_s=0.0)
         art.advance(f"{stage}/frames", 3, 10)
-        assert gate.wait(60)
+        assert gate.wait(240)
         art.advance(f"{stage}/frames", 10, 10)
         if fail:
             raise RuntimeError("boom")
@@ -121,13 +121,17 @@ def test_live_board_follows_a_flow_through_the_api(prefect_server):
 
         t = threading.Thread(target=contextvars.copy_context().run, args=(go,))  # the server's settings
         t.start()
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 180  # a busy server records task runs late (its event pipeline)
         while live.board.cells.get(("sess/press", "init")) is None or \
                 live.board.cells[("sess/press", "init")].text() != "running 3/10":
             assert time.monotonic() < deadline, (live.board.cells, live.errors)
             time.sleep(0.2)
         gate.set()
-        t.join(60)
+        t.join(120)
+        deadline = time.monotonic() + 120
+        while {c.status for c in live.board.cells.values()} != {"ran", "failed"}:
+            assert time.monotonic() < deadline, live.board.cells
+            time.sleep(0.3)
     assert live.board.cells[("sess/press", "init")].status == "ran"
     assert live.board.cells[("sess/press", "pose")].status == "failed"
     lines = out.getvalue().splitlines()

@@ -183,5 +183,9 @@ def test_a_retired_worker_is_replaced_by_a_new_job():
                 replace_retired(cluster)
             time.sleep(0.5)
         names = {w["name"] for w in cluster.scheduler_info["workers"].values()}
+        settle = time.monotonic() + 30  # a job that replace_retired has just submitted must have its pid,
+        while any(getattr(job, "job_id", 0) is None for job in cluster.workers.values()) \
+                and time.monotonic() < settle:  # or dask_jobqueue's close fails on it (int(None))
+            time.sleep(0.2)
     assert len(addresses) >= 2, "the retired worker was not replaced"
     assert names <= {"LocalCluster-0"}  # the same planned job, submitted again

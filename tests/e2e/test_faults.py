@@ -349,9 +349,11 @@ def test_full_disk_or_unwritable_store_fails_clearly_and_publishes_nothing(lab, 
 
 
 def test_a_stage_past_its_configured_timeout_fails_naming_the_setting_and_keeps_upstream(lab, tmp_path):
-    """`runtime.stage_timeout_s.init` below what init takes on the tiny session: init fails in each
-    attempt (retried once), the error names the setting, no init output is published and nothing
-    downstream runs, while ingest, sync and tracking are published as usual."""
+    """`runtime.stage_timeout_s.init` far below what init takes on the gesture sequence: its init fails in
+    each attempt (retried once), the error names the setting, no init output of that sequence is published
+    and nothing downstream of it runs, while ingest, sync and tracking are published as usual. (A stage
+    inside a C call at the deadline runs to the end of that call: the calibration sequence's shorter init
+    may finish, docs/operations.md "Known issues".)"""
     from deployments import prefect_api as api
     from egopressure.io.store import Workspace
     from flows.process_session import run_process_session
@@ -361,13 +363,15 @@ def test_a_stage_past_its_configured_timeout_fails_naming_the_setting_and_keeps_
     cfg = load_config(lab.config_path, ["runtime.stage_timeout_s.init=0.5", "runtime.task_retries=1"])
     with pytest.raises(RuntimeError) as err:
         run_process_session(session, ws, cfg)
-    assert "timed out after runtime.stage_timeout_s.init = 0.5 s per attempt" in str(err.value), err.value
+    message = str(err.value)
+    gesture = next(n for n in lab.sequences(241) if "calibration" not in n)
+    assert f"{gesture}/init: timed out after runtime.stage_timeout_s.init = 0.5 s per attempt" in message, message
     store = Workspace(ws)
     for seq in store.sequences():
-        done = set(store.sequence(seq).stages())
-        assert {"ingest", "sync", "tracking"} <= done and not done & {"init", "calibration", "pose", "shape"}, \
-            (seq, done)
+        assert {"ingest", "sync", "tracking"} <= set(store.sequence(seq).stages()), seq
+    done = set(store.sequence(f"lab-241/{gesture}").stages())
+    assert not done & {"init", "pose", "shape", "qa", "export"}, done
     assert _tmp_files(ws / "store") == []  # an attempt stopped mid-write leaves no temporary file
     run = api.flow_runs(tags=["session:lab-241"], flow_name="process-session", limit=1)[0]
-    init_runs = [t for t in api.task_states(run.id) if t.name.startswith("init-")]
-    assert init_runs and all(t.state == "Failed" and t.run_count == 2 for t in init_runs), init_runs
+    (init_run,) = [t for t in api.task_states(run.id) if t.name == f"init-lab-241/{gesture}"]
+    assert init_run.state == "Failed" and init_run.run_count == 2, init_run

@@ -125,12 +125,19 @@ def test_quality_report_page(lab, integration, browser, shots):
 
 def test_prefect_session_table_artifact(lab, integration, browser, shots):
     """The Prefect UI's page of the session's stages table (a table artifact keyed by session)."""
+    from prefect.client.schemas.filters import ArtifactCollectionFilter, ArtifactCollectionFilterKey
+
+    from deployments import prefect_api as api
     from flows.monitoring import artifact_key
 
     key = artifact_key("stages", "lab-101")
+    with api.client() as c:  # the latest version's page shows the table (the key's page lists the versions)
+        (latest,) = c.read_latest_artifacts(artifact_filter=ArtifactCollectionFilter(
+            key=ArtifactCollectionFilterKey(any_=[key])))
     seqs = lab.sequences(101)
     out = shots / "prefect-session-table.png"
-    text = _shoot(browser, f"{lab.prefect.url}/artifacts/key/{key}", [key, f"lab-101/{seqs[0]}", "MLflow run"], out)
+    text = _shoot(browser, f"{lab.prefect.url}/artifacts/artifact/{latest.latest_id}",
+                  [f"lab-101/{seqs[0]}", "MLflow run"], out)
     _assert_not_error(text, "the Prefect artifact page")
     assert all(f"lab-101/{s}" in text for s in seqs) and "ran" in text
     assert out.stat().st_size > 20_000
@@ -168,7 +175,21 @@ def test_mlflow_loss_curves(lab, integration, browser, shots):
     assert with_losses, "no run of session lab-101 has a per-step loss series"
     run, metric = with_losses[0]
     out = shots / "mlflow-loss-curves.png"
-    text = _shoot(browser, f"{lab.mlflow.url}/#/experiments/{exp.experiment_id}/runs/{run.info.run_id}/model-metrics",
-                  [metric], out)
+    page = browser.new_page()
+    try:  # the metrics tab groups charts by the name's first part: search for the series to show its chart
+        page.goto(f"{lab.mlflow.url}/#/experiments/{exp.experiment_id}/runs/{run.info.run_id}/model-metrics",
+                  wait_until="domcontentloaded", timeout=90_000)
+        search = page.get_by_placeholder("Search metric charts")
+        search.wait_for(state="visible", timeout=90_000)
+        search.fill(metric)
+        page.get_by_text(metric.rsplit("/", 1)[-1], exact=False).first.wait_for(state="visible", timeout=90_000)
+        page.wait_for_timeout(2000)  # the chart's lines
+        page.screenshot(path=str(out), full_page=True)
+        text = page.inner_text("body")
+    except Exception:
+        page.screenshot(path=str(out.with_name(out.stem + "-failed.png")), full_page=True)
+        raise
+    finally:
+        page.close()
     _assert_not_error(text, "the MLflow metrics page")
     assert out.stat().st_size > 20_000
