@@ -374,4 +374,4 @@ def test_a_stage_past_its_configured_timeout_fails_naming_the_setting_and_keeps_
     assert _tmp_files(ws / "store") == []  # an attempt stopped mid-write leaves no temporary file
     run = api.flow_runs(tags=["session:lab-241"], flow_name="process-session", limit=1)[0]
     (init_run,) = [t for t in api.task_states(run.id) if t.name == f"init-lab-241/{gesture}"]
-    assert init_run.state == "Failed" and init_run.run_count == 2, init_run
+    assert init_run.state == "TimedOut" and init_run.run_count == 2, init_run  # Prefect's name for it

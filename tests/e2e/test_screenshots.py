@@ -137,9 +137,9 @@ def test_prefect_session_table_artifact(lab, integration, browser, shots):
     seqs = lab.sequences(101)
     out = shots / "prefect-session-table.png"
     text = _shoot(browser, f"{lab.prefect.url}/artifacts/artifact/{latest.latest_id}",
-                  [f"lab-101/{seqs[0]}", "MLflow run"], out)
+                  [seqs[0], "MLflow run"], out)
     _assert_not_error(text, "the Prefect artifact page")
-    assert all(f"lab-101/{s}" in text for s in seqs) and "ran" in text
+    assert all(s in text for s in seqs) and "ran" in text
     assert out.stat().st_size > 20_000
 
 

@@ -164,12 +164,12 @@ def test_inbox_sessions_processed_once_with_tags_tasks_and_mlflow(lab, integrati
         quality = json.loads(arts[f"quality-{sid}"].data)
         stage = table_stage([{"stage": st} for st in STAGES])
         assert f"`{stage}`" in arts[f"quality-{sid}"].description
-        assert sorted(r["sequence"] for r in quality) == sorted(f"{sid}/{s}" for s in seqs)
+        assert sorted(r["sequence"] for r in quality) == sorted(seqs)  # the session is the artifact's key
         assert all(r["status"] == "ran" for r in quality)
         assert any(isinstance(v, float) for r in quality for v in r.values())  # the metrics themselves
         stages_table = json.loads(arts[f"stages-{sid}"].data)
         assert {(r["sequence"], r["stage"], r["status"]) for r in stages_table} == {
-            (f"{sid}/{s}", st, "ran") for s in seqs for st in seq_stages(lab.workspace, s)}
+            (s, st, "ran") for s in seqs for st in seq_stages(lab.workspace, s)}
         for key in (f"stages-{sid}", f"quality-{sid}"):
             desc = arts[key].description
             assert f"{lab.mlflow.url}/#/experiments/" in desc and f"reports/{sid}.html" in desc, desc
