@@ -86,7 +86,12 @@ def test_live_board_follows_a_flow_through_the_api(prefect_server):
     then one ran and one failed; the non-terminal console prints one line per
     change; a board that follows the flow run as root sees the same."""
     from prefect import flow, tags, task
+    from prefect.events.worker import EventsWorker
 
+    # Task runs reach the server as events, through a process-wide EventsWorker that keeps the API URL it
+    # was created with (its cache key has none): after a test that ran flows against a server of its own
+    # (tests/deployments/test_automations.py), events would go there. Start a fresh one for this server.
+    EventsWorker.drain_all(timeout=10, at_exit=False)
     gate = threading.Event()
 
     @task(task_run_name="{stage}-{sequence}")
