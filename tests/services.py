@@ -242,3 +242,21 @@ class WebhookReceiver:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def refuses(address: str, security) -> bool:
+    """True when a client with `security` cannot open a connection to `address`
+    (one attempt of at most 3 s, on a private event loop: no Client loop thread)."""
+    import asyncio
+
+    from distributed.comm import connect
+
+    async def attempt() -> None:
+        comm = await connect(address, timeout="3s", **security.get_connection_args("client"))
+        await comm.close()
+
+    try:
+        asyncio.run(attempt())
+    except (OSError, TypeError):  # TypeError: no TLS context at all
+        return True
+    return False

@@ -13,28 +13,11 @@ import yaml
 from deployments.slurm import cluster_kwargs, lifetime_args, publish, slurm_cluster, walltime_seconds
 from egopressure.config import RuntimeConfig
 from flows.runtime import client_security
+from services import refuses
 
 ROOT = Path(__file__).resolve().parents[2]
 LAB_YAML = ROOT / "infra" / "slurm" / "slurm.yaml"
 LOCAL = {"interface": None, "scheduler_options": {"host": "127.0.0.1", "port": 0, "dashboard_address": None}}
-
-
-def refuses(address: str, security) -> bool:
-    """True when a client with `security` cannot open a connection to `address`
-    (one attempt of at most 3 s, on a private event loop: no Client loop thread)."""
-    import asyncio
-
-    from distributed.comm import connect
-
-    async def attempt() -> None:
-        comm = await connect(address, timeout="3s", **security.get_connection_args("client"))
-        await comm.close()
-
-    try:
-        asyncio.run(attempt())
-    except (OSError, TypeError):  # TypeError: no TLS context at all
-        return True
-    return False
 
 
 @pytest.mark.parametrize("walltime, seconds", [

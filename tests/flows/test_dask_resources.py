@@ -16,28 +16,11 @@ import pytest
 from egopressure.config import ConfigError, RuntimeConfig
 from egopressure.stages.registry import STAGES
 from flows.runtime import GPU_RESOURCE, client_security, make_task_runner, stage_annotations, submit_stage
+from services import refuses
 
 DEVICE_STAGES = [n for n, e in STAGES.items() if e.device]
 OTHER_STAGES = [n for n, e in STAGES.items() if not e.device]
 CORES = len(os.sched_getaffinity(0))
-
-
-def refuses(address: str, security) -> bool:
-    """True when a client with `security` cannot open a connection to `address`
-    (one attempt of at most 3 s, on a private event loop: no Client loop thread)."""
-    import asyncio
-
-    from distributed.comm import connect
-
-    async def attempt() -> None:
-        comm = await connect(address, timeout="3s", **security.get_connection_args("client"))
-        await comm.close()
-
-    try:
-        asyncio.run(attempt())
-    except (OSError, TypeError):  # TypeError: no TLS context at all
-        return True
-    return False
 
 
 def test_only_fitting_stages_ask_for_the_gpu_and_only_with_cuda():
