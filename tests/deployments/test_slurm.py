@@ -143,8 +143,11 @@ def test_print_job_script_from_the_command_line(tmp_path, capsys):
 @pytest.mark.services
 def test_a_retired_worker_is_replaced_by_a_new_job():
     """dask_jobqueue's LocalCluster runs the job script as a local process instead of
-    sbatch: a worker with a 3 s lifetime retires, and `replace_retired` starts its job
-    again (without it the cluster would stay empty: the plan does not change)."""
+    sbatch: a worker with a 10 s lifetime retires, and `replace_retired` starts its job
+    again (without it the cluster would stay empty: the plan does not change). The
+    lifetime is well above a worker's start on a loaded 2-core machine: a worker
+    whose lifetime ends before it registers dies in its nanny, and dask_jobqueue
+    keeps that job without a pid."""
     import time
 
     import dask
@@ -154,11 +157,11 @@ def test_a_retired_worker_is_replaced_by_a_new_job():
 
     with dask.config.set({"distributed.deploy.lost-worker-timeout": "1s"}), \
             LocalCluster(cores=1, processes=1, memory="1GB", interface=None,
-                         worker_extra_args=["--lifetime", "3s", "--lifetime-stagger", "0s"],
+                         worker_extra_args=["--lifetime", "10s", "--lifetime-stagger", "0s"],
                          scheduler_options={"host": "127.0.0.1", "dashboard_address": None}) as cluster:
         cluster.scale(jobs=1)
         addresses: set[str] = set()
-        deadline = time.monotonic() + 90
+        deadline = time.monotonic() + 120
         while len(addresses) < 2 and time.monotonic() < deadline:
             workers = cluster.scheduler_info["workers"]
             addresses |= set(workers)
@@ -170,5 +173,9 @@ def test_a_retired_worker_is_replaced_by_a_new_job():
         while any(getattr(job, "job_id", 0) is None for job in cluster.workers.values()) \
                 and time.monotonic() < settle:  # or dask_jobqueue's close fails on it (int(None))
             time.sleep(0.2)
+        unstarted = [name for name, job in cluster.workers.items() if getattr(job, "job_id", 0) is None]
+        for name in unstarted:  # a job whose start failed has no pid to kill on close
+            del cluster.workers[name]
+    assert not unstarted, f"jobs {unstarted} did not start (see the worker's stderr above)"
     assert len(addresses) >= 2, "the retired worker was not replaced"
     assert names <= {"LocalCluster-0"}  # the same planned job, submitted again
