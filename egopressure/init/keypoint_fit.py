@@ -60,7 +60,6 @@ def fit_mano_to_keypoints(model: HandModel | HandLayer, keypoints: np.ndarray, w
     tk, tw = torch.as_tensor(kp), torch.as_tensor(w)
     art0 = torch.as_tensor(fp0[:, 3:])
     norm = max(float(w.sum()), 1e-9)
-    n_b = 10 if fit_betas else 0
 
     def unpack(x: np.ndarray):
         t = torch.as_tensor(x)

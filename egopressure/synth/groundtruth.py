@@ -52,9 +52,13 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import h5py
 import numpy as np
+
+if TYPE_CHECKING:
+    from egopressure.stages.contract import RawRef
 
 GT_FORMAT = "egopressure-synth-gt/1"
 _COMP = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
@@ -178,7 +182,7 @@ def _py(v):
     return v
 
 
-def groundtruth_ref(session_dir: str | os.PathLike, sequence: str) -> "RawRef":
+def groundtruth_ref(session_dir: str | os.PathLike, sequence: str) -> RawRef:
     """The ground-truth file of `sequence` as an upstream input (content-keyed)."""
     from egopressure.io.raw import hash_files
     from egopressure.stages.contract import RawRef

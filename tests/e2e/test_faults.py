@@ -142,7 +142,6 @@ def _settled(lab, session_id: str, timeout: float = 480.0):
 
 def test_prefect_server_restart_while_watching_loses_and_repeats_nothing(lab):
     from deployments import prefect_api as api
-    from deployments.inbox import Ledger
 
     lab.session("s211", 211)
     deadline = time.monotonic() + 240

@@ -144,7 +144,7 @@ def test_shape_stage_writes_the_annotation_layout(annotated):
         v = f["vertices"][()]
         joints = f["joint_position"][()]
         n = f["normals"][()]
-        pm, pr = f["pressure_map"][()], f["pressure_map_range"][()]
+        pm = f["pressure_map"][()]
         vis = f["visible_vertices"][()]
         losses = f["losses"][()]
     assert (ann == pose_ann).all() and ann.sum() >= 8

@@ -1,5 +1,4 @@
 import numpy as np
-import pytest
 
 from egopressure.init.triangulation import project, projection_matrix, triangulate_dlt, triangulate_robust
 from egopressure.rig.camera import look_at
