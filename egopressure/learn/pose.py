@@ -20,9 +20,13 @@ interface). Here:
   pose" baselines and PressureFormer's V_hand read. The hand box is the box of
   the annotated mesh's projection (as HaMeR is evaluated with given boxes);
   nothing else of the annotation enters the prediction;
-- `annotated_pose_views`, `finetune_pose_regressor`, `evaluate_pose_regressor`:
+- `annotated_pose_views`, `finetune_pose_regressor`, `evaluate_pose_regressor`
+  (`evaluate_pose_predictor` for any predictor, e.g. the shipped ONNX):
   fine-tuning on the annotated dataset and MPJPE / Procrustes-aligned
-  reconstruction error (PA-MPJPE) of the 21 joints, root (wrist) aligned, mm.
+  reconstruction error (PA-MPJPE) of the 21 joints, root (wrist) aligned, mm;
+- `load_shipped_regressor`: the PyTorch side of the shipped
+  `pose_regressor.onnx` from the state_dict its build keeps in its cache,
+  checked against the ONNX file (the benchmark's `--baseline shipped`).
 
 Crop conventions are the init stage's (`egopressure.init.crops.CropWindow`,
 left hands mirrored, `crop_to_camera`).
@@ -31,6 +35,7 @@ left hands mirrored, `crop_to_camera`).
 from __future__ import annotations
 
 import copy
+import json
 import os
 import time
 from dataclasses import dataclass
@@ -279,21 +284,33 @@ def load_regressor(path: str | os.PathLike):
     return net.eval()
 
 
-def pretrain_pose_regressor(cache_dir: str | os.PathLike, settings: RegressorSettings | None = None,
-                            progress: Progress = NULL_PROGRESS, workers: int = 1) -> Path:
-    """The pretrained regressor (cached in `cache_dir/pose-regressor-<key>.pt`):
-    InitNet trained on `settings.pretrain_views` generic simulated views."""
-    from egopressure.init.training.build import TrainSettings, train_init_net
+def generic_pose_views(cache_dir: str | os.PathLike, settings: RegressorSettings | None = None,
+                       progress: Progress = NULL_PROGRESS, workers: int = 1):
+    """The generic simulated training views of the pretraining
+    (`settings.pretrain_views` of `generate_training_views`, seed
+    `settings.seed`; rendered once, cached under `cache_dir/views`)."""
     from egopressure.init.training.synthdata import TrainingSpec, generate_training_views
 
     s = settings or RegressorSettings()
+    spec = TrainingSpec(n_views=s.pretrain_views, seed=s.seed)
+    return generate_training_views(spec, workers=workers, progress=progress, cache_dir=Path(cache_dir) / "views")
+
+
+def pretrain_pose_regressor(cache_dir: str | os.PathLike, settings: RegressorSettings | None = None,
+                            progress: Progress = NULL_PROGRESS, workers: int = 1) -> Path:
+    """The pretrained regressor (cached in `cache_dir/pose-regressor-<key>.pt`):
+    InitNet trained on `settings.pretrain_views` generic simulated views
+    (`generic_pose_views`)."""
+    from egopressure.init.training.build import TrainSettings, train_init_net
+
+    s = settings or RegressorSettings()
     cache = Path(cache_dir)
-    path = cache / f"pose-regressor-{_settings_key(s)}.pt"
+    # keyed on the pretraining's settings only: one pretrained net serves every fine-tuning budget
+    path = cache / f"pose-regressor-{_settings_key(s.model_copy(update={'finetune_steps': 0, 'finetune_lr': 0.0}))}.pt"
     if path.is_file():
         return path
     t0 = time.perf_counter()
-    spec = TrainingSpec(n_views=s.pretrain_views, seed=s.seed)
-    views = generate_training_views(spec, workers=workers, progress=progress, cache_dir=cache / "views")
+    views = generic_pose_views(cache, s, progress, workers)
     t_render = time.perf_counter() - t0
     ts = TrainSettings(steps=s.pretrain_steps, batch=s.batch, lr=s.lr, width=s.width, crop_scale=s.crop_scale,
                        threads=s.threads)
@@ -319,10 +336,14 @@ def camera_frame_mano(full_pose_world: np.ndarray, betas: np.ndarray, transl_wor
 
 
 def annotated_pose_views(sequences, cameras=CAMERA_TOKENS, participants=None, frame_stride: int = 1,
-                         max_views: int | None = None):
+                         max_views: int | None = None, frames=None):
     """`egopressure.init.training.synthdata.TrainingView`s from annotated stores: the
     full colour image, the annotated mesh's silhouette, its box, the projected
-    joints, and the annotation's MANO parameters in the camera frame."""
+    joints, and the annotation's MANO parameters in the camera frame.
+
+    `frames`: timeline frame indices to take (e.g. `range(0, 10)`; a held-out
+    split by frame), None = every `frame_stride`-th annotated frame."""
+    keep = None if frames is None else {int(t) for t in frames}
     from egopressure.hand.loader import load_hand_model
     from egopressure.init.training.synthdata import TrainingView
     from egopressure.io.release import hand_silhouette
@@ -336,7 +357,7 @@ def annotated_pose_views(sequences, cameras=CAMERA_TOKENS, participants=None, fr
             side = fr.meta.hand_side
             faces = np.asarray(load_hand_model("synthetic", side).faces)
             for t in range(0, len(fr), frame_stride):
-                if not ann.has_annotation[t]:
+                if not ann.has_annotation[t] or (keep is not None and t not in keep):
                     continue
                 for token in cameras:
                     if not fr.has(t, token):
@@ -407,17 +428,71 @@ def pose_errors(pred_joints: np.ndarray, gt_joints: np.ndarray) -> dict[str, flo
     return {"mpjpe_mm": float(mpjpe * 1000), "pa_mpjpe_mm": float(pa * 1000), "samples": float(len(pred))}
 
 
-@torch.no_grad()
-def evaluate_pose_regressor(net, views, crop_scale: float = 1.3) -> dict[str, float]:
-    """MPJPE / PA-MPJPE (mm) of `net`'s 21 joints on `views` (un-augmented crops)."""
-    pred = InitNetPosePredictor(net, crop_scale, digest="eval")
+def evaluate_pose_predictor(predictor: PosePredictor, views) -> dict[str, float]:
+    """MPJPE / PA-MPJPE (mm) of any `PosePredictor`'s 21 joints on `views`
+    (`TrainingView`s; the views' boxes, un-augmented crops)."""
+    if not views:
+        raise ValueError("evaluate_pose_predictor: no views to evaluate on")
     out_p, out_g = [], []
     for v in views:
         intr = Intrinsics(v.fx, v.fy, v.cx, v.cy, v.image.shape[1], v.image.shape[0])
-        p = pred.predict(v.image, v.box, v.side, intr)
+        p = predictor.predict(v.image, v.box, v.side, intr)
         out_p.append(p.joints)
         out_g.append(np.asarray(v.keypoints_cam, np.float64))
     return pose_errors(np.stack(out_p), np.stack(out_g))
+
+
+@torch.no_grad()
+def evaluate_pose_regressor(net, views, crop_scale: float = 1.3) -> dict[str, float]:
+    """MPJPE / PA-MPJPE (mm) of a torch InitNet's 21 joints on `views` (un-augmented crops)."""
+    return evaluate_pose_predictor(InitNetPosePredictor(net, crop_scale, digest="eval"), views)
+
+
+def load_shipped_regressor(weights: str | os.PathLike, model_dir: str | os.PathLike | None = None, views=(),
+                           tol_m: float = 1e-4):
+    """The PyTorch side of the shipped `pose_regressor.onnx` (eval mode).
+
+    The repository ships only the ONNX export; `build_models` keeps the
+    trained InitNet's state_dict in its cache (`<cache>/init_net-seed<seed>.pt`,
+    e.g. `.cache/init-views/` of `egopressure models build`). `weights` is
+    that file; the width comes from `model_dir/manifest.json`
+    (`training.width`; `model_dir` defaults to the built-in models). With
+    `views`, the net's joints must match the ONNX model's on each of them
+    within `tol_m` metres, else ValueError (weights of another build)."""
+    from egopressure.init.training.build import BUILTIN_MODEL_DIR
+    from egopressure.init.training.nets import InitNet
+
+    model_dir = Path(model_dir) if model_dir is not None else BUILTIN_MODEL_DIR
+    manifest = model_dir / "manifest.json"
+    try:
+        width = float(json.loads(manifest.read_text(encoding="utf-8"))["training"]["width"])
+    except (OSError, KeyError, ValueError) as e:
+        raise ValueError(f"{manifest}: no training.width ({e})") from e
+    path = Path(weights)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such weights file (the shipped regressor's state_dict is written by "
+                                f"`egopressure models build --cache DIR` as DIR/init_net-seed<seed>.pt)")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(state, dict) and "state_dict" in state:
+        state = state["state_dict"]
+    net = InitNet(width)
+    net._width = width
+    try:
+        net.load_state_dict(state)
+    except RuntimeError as e:
+        raise ValueError(f"{path}: not an InitNet(width={width}) state_dict ({manifest}): {e}") from e
+    net.eval()
+    if views:
+        onnx_pred = OnnxPosePredictor(model_dir / "pose_regressor.onnx")
+        torch_pred = InitNetPosePredictor(net, onnx_pred.crop_scale, digest="check")
+        for v in views:
+            intr = Intrinsics(v.fx, v.fy, v.cx, v.cy, v.image.shape[1], v.image.shape[0])
+            d = np.abs(torch_pred.predict(v.image, v.box, v.side, intr).joints
+                       - onnx_pred.predict(v.image, v.box, v.side, intr).joints).max()
+            if d > tol_m:
+                raise ValueError(f"{path}: its joints differ from {model_dir / 'pose_regressor.onnx'}'s by "
+                                 f"{d * 1000:.2f} mm (> {tol_m * 1000:.2f}): not the weights of the shipped build")
+    return net
 
 
 def predictor_from(path: str | os.PathLike, crop_scale: float = 1.3) -> PosePredictor:
@@ -430,5 +505,6 @@ def predictor_from(path: str | os.PathLike, crop_scale: float = 1.3) -> PosePred
 
 __all__ = ["HandPrediction", "InitNetPosePredictor", "OnnxPosePredictor", "PosePredictionConfig", "PosePredictor",
            "RegressorSettings", "STAGE", "annotated_pose_views", "annotation_box", "camera_frame_mano",
-           "evaluate_pose_regressor", "finetune_pose_regressor", "load_regressor", "mano_forward", "pose_errors",
+           "evaluate_pose_predictor", "evaluate_pose_regressor", "finetune_pose_regressor", "generic_pose_views",
+           "load_regressor", "load_shipped_regressor", "mano_forward", "pose_errors",
            "predictor_from", "pretrain_pose_regressor", "procrustes_align", "run_pose_prediction", "save_regressor"]

@@ -19,7 +19,7 @@ from egopressure.learn.pose import (
     run_pose_prediction,
 )
 
-SEQ = "p_001_index_press_high_right"
+SEQ = "p_001_index_press_high_right"  # the sequence of the `store` fixture (tests/learn/conftest.py)
 
 
 def test_procrustes_and_pose_errors():
@@ -47,17 +47,6 @@ def test_camera_frame_mano_is_exact():
     jc, vc = mano_forward("right", pc, betas, tc)
     np.testing.assert_allclose(vc[0], v[0] @ R.T + T, atol=1e-12)
     np.testing.assert_allclose(jc[0], j[0] @ R.T + T, atol=1e-12)
-
-
-@pytest.fixture(scope="module")
-def store(sim_session_dir):
-    from egopressure.io.store import Workspace
-    from egopressure.learn.datasets import annotated_sequences
-    from egopressure.synth.gt_store import build_groundtruth_workspace
-
-    ws = sim_session_dir.parent / "gt-workspace"
-    build_groundtruth_workspace(sim_session_dir, ws, sequences=[SEQ])
-    return Workspace(ws), annotated_sequences(ws, [SEQ])[0]
 
 
 def test_pose_prediction_stage_and_predicted_keypoints(store, tmp_path):
@@ -119,3 +108,36 @@ def test_annotated_views_finetune_and_evaluate(store):
     assert np.isfinite([before["mpjpe_mm"], after["mpjpe_mm"], after["pa_mpjpe_mm"]]).all()
     assert after["mpjpe_mm"] != before["mpjpe_mm"]  # the copy was trained, the original not
     assert evaluate_pose_regressor(net, views) == before
+
+
+def test_load_shipped_regressor_checks_the_weights_against_the_onnx(store, tmp_path):
+    """The PyTorch side of a build's pose_regressor.onnx: the build's state_dict
+    loads and matches its own ONNX export; another net's weights, a missing
+    file or a manifest without the width are refused by name."""
+    import json
+
+    from egopressure.init.training.nets import InitNet, export_onnx
+    from egopressure.learn.pose import evaluate_pose_predictor, load_shipped_regressor, predictor_from
+
+    _, seq = store
+    views = annotated_pose_views([seq], cameras=("1", "d"), frame_stride=4)[:3]
+    torch.manual_seed(3)
+    built = InitNet(0.25).eval()
+    model_dir = tmp_path / "models"
+    export_onnx(built, model_dir)
+    (model_dir / "manifest.json").write_text(json.dumps({"training": {"width": 0.25}}))
+    torch.save(built.state_dict(), tmp_path / "init_net-seed0.pt")
+
+    net = load_shipped_regressor(tmp_path / "init_net-seed0.pt", model_dir, views=views)
+    onnx_errors = evaluate_pose_predictor(predictor_from(model_dir / "pose_regressor.onnx"), views)
+    assert evaluate_pose_regressor(net, views)["mpjpe_mm"] == pytest.approx(onnx_errors["mpjpe_mm"], abs=0.01)
+
+    torch.manual_seed(4)
+    torch.save(InitNet(0.25).state_dict(), tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not the weights of the shipped build"):
+        load_shipped_regressor(tmp_path / "other.pt", model_dir, views=views)
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_shipped_regressor(tmp_path / "missing.pt", model_dir)
+    (model_dir / "manifest.json").write_text("{}")
+    with pytest.raises(ValueError, match="training.width"):
+        load_shipped_regressor(tmp_path / "init_net-seed0.pt", model_dir)
