@@ -6,6 +6,7 @@ Examples::
 
     egopressure train pressure_vision_net -w ws --preset cpu --set train.max_steps=200 --set data.crop_size=64
     egopressure evaluate ws/training/<key> -w ws
+    egopressure evaluate models:/egopressure-pvnet/3 -w ws   # a registered version (the workspace's MLflow)
     egopressure export-release -w ws            # -> ws/release/<session>/, a release root per session
     egopressure import-release slice/ -w ws2    # a downloaded release slice -> ws2/store/slice/<sequence>/
 """
@@ -73,10 +74,13 @@ def register(app: typer.Typer) -> None:
         if sequence:
             dataset["sequences"] = list(sequence)
         out = run_train(model_spec, dataset, ov)
-        _metrics_table(console, f"train {model} -> {out['work_dir']} (MLflow run {out['run_id']})", out["test_metrics"])
+        _metrics_table(console, f"train {model} -> {out['work_dir']} (MLflow run {out['run_id']}"
+                                + (f", model {out['model_uri']})" if out.get("model_uri") else ")"), out["test_metrics"])
 
     @app.command()
-    def evaluate(checkpoint: Path = typer.Argument(..., help="A checkpoint file or a training folder."),
+    def evaluate(checkpoint: str = typer.Argument(..., help="A checkpoint file, a training folder, or a registered "
+                                                            "model: models:/egopressure-pvnet/<version> "
+                                                            "(models:/<name>@<alias>)."),
                  workspace: Path = typer.Option(Path("workspace"), "--workspace", "-w"),
                  set_: list[str] = typer.Option([], "--set", "-s", help="Override: split.eval_cameras=[1,6,7] ...")):
         """Evaluate a checkpoint on the test participants (contact IoU, volumetric IoU, MAE, temporal accuracy, UV)."""
@@ -87,8 +91,8 @@ def register(app: typer.Typer) -> None:
         dataset = {"workspace": str(workspace), **ov.pop("data", {})}
         if "split" in ov:
             dataset["split"] = ov.pop("split")
-        out = run_evaluate(str(checkpoint), dataset, ov)
-        _metrics_table(console, f"evaluate {out['checkpoint']}", out["metrics"])
+        out = run_evaluate(checkpoint, dataset, ov)
+        _metrics_table(console, f"evaluate {out.get('model_uri') or out['checkpoint']}", out["metrics"])
 
     @app.command("export-release")
     def export_release(workspace: Path = typer.Option(Path("workspace"), "--workspace", "-w"),

@@ -13,8 +13,10 @@ tracking read none of it and are not re-run by a change here.
 from __future__ import annotations
 
 import hashlib
+import re
 from functools import lru_cache
 from pathlib import Path
+from typing import Callable
 
 from pydantic import Field
 
@@ -45,7 +47,8 @@ class ModelFiles(ConfigBase):
     segmenter_decoder: str | None = None
     """SAM-format prompt decoder ONNX (None: models/segmenter_decoder.onnx)."""
     regressor: str | None = None
-    """HaMeR-format regressor ONNX (None: models/pose_regressor.onnx)."""
+    """HaMeR-format regressor ONNX, or a registered model version (`models:/egopressure-regressor/3`,
+    see `model_path`); None: models/pose_regressor.onnx."""
     landmarks: str | None = None
     """MediaPipe hand_landmark_full ONNX (None: models/hand_landmark_full.onnx, from `make models`)."""
     detector: str | None = None
@@ -104,5 +107,38 @@ def file_digest(path: str | Path) -> str:
     return _sha256_cached(str(p.resolve()), st.st_size, st.st_mtime_ns)
 
 
+# -- model URIs -----------------------------------------------------------------------------------------------
+
+_URI_RESOLVERS: dict[str, Callable[[str], Path]] = {}
+_URI = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]+:/")  # a scheme of two letters or more (not a drive letter)
+
+
+def register_uri_resolver(prefix: str, resolve: Callable[[str], Path]) -> None:
+    """Let `model_path` turn strings starting with `prefix` (e.g. "models:/")
+    into local files with `resolve`. The library does not talk to registries
+    itself: the orchestration layer registers its resolver
+    (`tasks.model_registry` registers MLflow's on import)."""
+    _URI_RESOLVERS[prefix] = resolve
+
+
+def model_path(spec: str | Path) -> Path:
+    """The local file a model setting names: a path as it is, or a model URI
+    (`models:/<name>/<version>`) through the resolver registered for it, which
+    downloads the version once.
+
+    Raises:
+        ValueError: a URI whose scheme no resolver handles (the message says
+            which module registers one)."""
+    s = str(spec)
+    for prefix, resolve in _URI_RESOLVERS.items():
+        if s.startswith(prefix):
+            return Path(resolve(s))
+    if _URI.match(s):
+        known = ", ".join(sorted(_URI_RESOLVERS)) or "none"
+        raise ValueError(f"model {s!r}: no resolver for this URI (registered: {known}); `import tasks.model_registry` "
+                         f"registers the MLflow registry's models:/ URIs")
+    return Path(s)
+
+
 __all__ = ["AssetsConfig", "Box", "DEFAULT_OBSTACLE_BOXES", "ModelFiles", "SYNTHETIC_HAND", "file_digest",
-           "hand_model_files", "sha256_file"]
+           "hand_model_files", "model_path", "register_uri_resolver", "sha256_file"]

@@ -19,7 +19,17 @@ one MLflow run tagged `train_key=<key>`:
 - every checkpoint is logged as an artifact under `checkpoints/`; when the
   local folder is gone, the latest one is downloaded from the run first;
 - at the end: the test metrics (`test/<name>` at the last step), the table
-  (`results/table.json`, `results/table.md`) and the resolved config.
+  (`results/table.json`, `results/table.md`) and the resolved config;
+- while it trains, MLflow's system metrics (`system/cpu_utilization_percentage`,
+  memory, disk, network, GPU with pynvml) every `system_metrics_interval_s`;
+- last, the trained model: logged into the run (`mlflow.pytorch.log_model`,
+  with its signature, an input example of 2 training samples, and the step
+  checkpoint + experiment.json) and registered as a version of
+  `egopressure-pvnet` / `egopressure-pressureformer` (`tasks.model_registry`)
+  tagged with the training key, the data keys and the test metrics. A failed
+  registration is a warning, never a failed training: the manifest then has
+  `model_version` None (and `model_uri` the logged model's, if that part
+  worked).
 """
 
 from __future__ import annotations
@@ -37,7 +47,8 @@ from prefect.cache_policies import CachePolicy
 
 from egopressure.codeversion import closure_hash
 from egopressure.configbase import canonical_json, content_hash
-from tasks.mlflow_records import MlflowProgress, MlflowTarget, create_run, end_run, mlflow_client
+from tasks.mlflow_records import (MlflowProgress, MlflowTarget, create_run, end_run, mlflow_client,
+                                   start_system_metrics, stop_system_metrics)
 
 LEARN_CODE = ("egopressure.learn.experiment", "egopressure.learn.datasets", "egopressure.learn.models",
               "egopressure.learn.statistics")
@@ -193,6 +204,11 @@ class TrainManifest:
     data: dict = field(default_factory=dict)
     resumed_from: str | None = None
     steps: int = 0
+    model_uri: str | None = None
+    """`models:/<name>/<version>` of the registered model (or the logged model's
+    `models:/<id>` when only the registration failed); None: not logged."""
+    model_version: str | None = None
+    """The registered version; None when not registered."""
 
 
 def _set_threads(n: int | None) -> None:
@@ -202,11 +218,58 @@ def _set_threads(n: int | None) -> None:
         torch.set_num_threads(int(n))
 
 
+def model_tags(key: str, cfg, data: dict, sequences: list, test_metrics: dict[str, float], run_id: str
+               ) -> dict[str, str]:
+    """The registered version's tags: the training key, the dataset key, every
+    sequence's stage keys (JSON {sequence: {stage: key}}), the model kind and
+    run, and the test metrics (`test/<name>`)."""
+    stages = {s.name: {r.stage: r.key for r in (s.ingest, s.sync, s.tracking, s.shape, s.pose_prediction)
+                       if r is not None} for s in sequences}
+    tags = {"train_key": key, "data_key": str(data.get("key", "")), "model": cfg.model.name, "run_id": run_id,
+            "data_stage_keys": canonical_json(stages)}
+    tags.update({f"test/{k}": repr(float(v)) for k, v in test_metrics.items()})
+    return tags
+
+
+def register_trained_model(target: MlflowTarget, cfg, key: str, result, data, sequences: list, logger: Any,
+                           register: bool = True) -> tuple[str | None, str | None]:
+    """Log (and register) the trained model of `result` (`tasks.model_registry.log_pressure_model`);
+    (model_uri, version), or (None, None) with a warning naming the reason when
+    that fails: the training's result is kept either way."""
+    from egopressure.learn.datasets import collate
+    from tasks.model_registry import RegistrationError, log_pressure_model
+
+    if result.checkpoint is None:
+        logger.warning(f"train {key[:12]}: no checkpoint: the model is not logged to MLflow")
+        return None, None
+    try:
+        n = min(2, len(data.train))
+        batch = collate([data.train[i] for i in range(n)])  # a real training batch: input example + signature
+        reg = log_pressure_model(target, cfg, result.checkpoint, result.files["experiment"], batch,
+                                 model_tags(key, cfg, result.data, sequences, result.test_metrics, target.run_id),
+                                 register=register, step=result.fit.step)
+    except RegistrationError as e:  # logged into the run; the registry failed
+        logger.warning(f"train {key[:12]}: the model was not registered in MLflow's registry: {e}")
+        return e.logged.model_uri, None
+    except Exception as e:  # noqa: BLE001 - the registry must never cost the training
+        logger.warning(f"train {key[:12]}: the model was not {'registered' if register else 'logged'} in MLflow "
+                       f"({target.tracking_uri}): {type(e).__name__}: {e}")
+        return None, None
+    finally:
+        data.train.close()
+    logger.info(f"train {key[:12]}: model {reg.model_uri}" + ("" if reg.version else " (logged, not registered)"))
+    return reg.model_uri, reg.version
+
+
 @task(name="train-model", cache_policy=TrainCachePolicy(), persist_result=True, retries=0)
 def train_model(workspace: str, sequences: list[str] | None, experiment: dict, tracking_uri: str,
                 mlflow_experiment: str = "egopressure-train", torch_threads: int | None = None,
-                run_name: str | None = None) -> TrainManifest:
-    """Train (or resume) one experiment (see the module docstring)."""
+                run_name: str | None = None, register_model: bool = True, log_system_metrics: bool = True,
+                system_metrics_interval_s: float = 10.0) -> TrainManifest:
+    """Train (or resume) one experiment (see the module docstring).
+    `register_model`: log and register the trained model; `log_system_metrics`:
+    sample system metrics every `system_metrics_interval_s` seconds while it trains."""
+    from egopressure.learn.datasets import build_datasets
     from egopressure.learn.experiment import run_training
 
     logger = get_run_logger()
@@ -230,20 +293,28 @@ def train_model(workspace: str, sequences: list[str] | None, experiment: dict, t
         MlflowProgress(target).params(cfg.model_dump(mode="json"))
     progress = CheckpointedMlflowProgress(target, logger, resumed=run is not None)
     seqs = load_sequences(workspace, sequences, cfg.data.keypoints == "predicted" or cfg.data.mesh == "predicted")
+    monitor = start_system_metrics(target, resumed=run is not None,
+                                   interval_s=system_metrics_interval_s) if log_system_metrics else None
     try:
-        result = run_training(cfg, seqs, work, progress, resume=True)
+        data = build_datasets(seqs, cfg.data, cfg.split)
+        result = run_training(cfg, seqs, work, progress, resume=True, data=data)
         progress.flush()
         _log_results(progress, cfg.model.name, result.test_metrics, {"key": key, "data": result.data})
         progress.artifact(result.files["experiment"], "config")
         progress.artifact(result.files["metrics"], "results")
+        model_uri, model_version = register_trained_model(target, cfg, key, result, data, seqs, logger,
+                                                          register=register_model)
+        stop_system_metrics(monitor)
         end_run(target, "FINISHED")
     except BaseException:
+        stop_system_metrics(monitor)
         progress.flush()  # what is logged stays; the run remains RUNNING/FAILED for the next attempt
         end_run(target, "FAILED")
         raise
     return TrainManifest(key, target.run_id, tracking_uri, str(work),
                          str(result.checkpoint) if result.checkpoint else None, result.test_metrics, result.data,
-                         str(result.fit.resumed_from) if result.fit.resumed_from else None, result.fit.step)
+                         str(result.fit.resumed_from) if result.fit.resumed_from else None, result.fit.step,
+                         model_uri, model_version)
 
 
 def _file_digest(path: Path) -> str:
@@ -294,8 +365,9 @@ class EvalCachePolicy(CachePolicy):
 @task(name="evaluate-model", cache_policy=EvalCachePolicy(), persist_result=True, retries=0)
 def evaluate_model(checkpoint: str, workspace: str, sequences: list[str] | None, experiment: dict,
                    tracking_uri: str, mlflow_experiment: str = "egopressure-evaluate",
-                   torch_threads: int | None = None) -> dict:
-    """Evaluate a checkpoint on the test participants; one MLflow run with the metrics and the table."""
+                   torch_threads: int | None = None, model_uri: str | None = None) -> dict:
+    """Evaluate a checkpoint on the test participants; one MLflow run with the metrics and the table.
+    `model_uri`: the registered model the checkpoint came from (a tag of the run; not in the cache key)."""
     from egopressure.learn.experiment import run_evaluation
 
     logger = get_run_logger()
@@ -305,7 +377,8 @@ def evaluate_model(checkpoint: str, workspace: str, sequences: list[str] | None,
     key = evaluation_key(checkpoint, workspace, sequences, experiment)
     art = (Path(workspace).resolve() / "mlartifacts").as_uri() if tracking_uri.startswith("sqlite:") else None
     target = create_run(tracking_uri, mlflow_experiment, f"evaluate {cfg.model.name} {path.name}",
-                        tags={"eval_key": key, "checkpoint": str(path), "model": cfg.model.name, "flow": "evaluate"},
+                        tags={"eval_key": key, "checkpoint": str(path), "model": cfg.model.name, "flow": "evaluate",
+                              **({"model_uri": model_uri} if model_uri else {})},
                         artifact_location=art)
     progress = MlflowProgress(target, logger)
     progress.params(cfg.model_dump(mode="json"))
@@ -320,7 +393,7 @@ def evaluate_model(checkpoint: str, workspace: str, sequences: list[str] | None,
         end_run(target, "FAILED")
         raise
     logger.info(f"evaluate {path.name}: " + ", ".join(f"{k}={v:.4f}" for k, v in metrics.items()))
-    return {"key": key, "run_id": target.run_id, "checkpoint": str(path), "metrics": metrics}
+    return {"key": key, "run_id": target.run_id, "checkpoint": str(path), "metrics": metrics, "model_uri": model_uri}
 
 
 @task(name="dataset-statistics", persist_result=False, retries=0)
@@ -363,5 +436,6 @@ def import_release_task(release_root: str, sequence: str, workspace: str, cfg: d
 
 __all__ = ["CheckpointedMlflowProgress", "EvalCachePolicy", "TrainCachePolicy", "TrainManifest",
            "dataset_statistics_task", "evaluate_model", "evaluation_key", "find_run",
-           "import_release_task", "learn_code_version", "restore_checkpoints_from_mlflow", "results_table",
+           "import_release_task", "learn_code_version", "model_tags", "register_trained_model",
+           "restore_checkpoints_from_mlflow", "results_table",
            "train_model", "training_dir", "training_key"]

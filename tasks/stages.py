@@ -29,7 +29,8 @@ from egopressure.progress import Tee
 from egopressure.stages.contract import RawRef, StageRef, StageResult
 from egopressure.stages.registry import STAGES
 from egopressure.stages.registry import stage as stage_entry
-from tasks.mlflow_records import MlflowProgress, MlflowTarget
+from tasks.mlflow_records import MlflowProgress, MlflowTarget, StageProgress
+from tasks import model_registry  # noqa: F401  (registers models:/ URIs for assets.models.*: egopressure.assets.model_path)
 from tasks.progress_artifacts import ProgressArtifact, progress_key
 
 
@@ -188,15 +189,16 @@ def make_stage_task(name: str, retries: int = 1, timeout_seconds: float | None =
         store = SequenceStore.at(store_root, sequence)  # sequence: its id <session>/<sequence>
         progress = MlflowProgress(mlflow, logger)
         refs = as_refs(name, upstream)
-        stage_progress = Tee(progress, ProgressArtifact(progress_key(name, sequence), strip_prefix=name))
+        # one prefix, growing steps, each summary once (StageProgress)
+        stage_progress = StageProgress(Tee(progress, ProgressArtifact(progress_key(name, sequence),
+                                                                      strip_prefix=name)), name)
         extra = {"device": None if device == "auto" else device} if entry.device else {}
         try:
-            result = entry.run(store, **refs, cfg=stage_config(name, cfg), progress=stage_progress.child(name),
-                               **extra)
+            result = entry.run(store, **refs, cfg=stage_config(name, cfg), progress=stage_progress, **extra)
             if result.computed:
                 progress.params(cfg, prefix=f"{name}.")
                 for k, v in result.metrics.items():
-                    progress.metric(f"{name}/{k}", v)
+                    stage_progress.metric(k, v)
             logger.info(f"{name} {sequence}: {'computed' if result.computed else 'up to date'} key={result.key[:12]}"
                         f" (pid {os.getpid()})")
             return result

@@ -12,7 +12,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from egopressure.assets import AssetsConfig
+from egopressure.assets import AssetsConfig, model_path
 from egopressure.configbase import ConfigBase
 
 BUILTIN_DIR = Path(__file__).resolve().parents[1] / "models"
@@ -149,7 +149,7 @@ def resolved_models(cfg: InitConfig | None) -> dict[str, Path]:
     if cfg.backend == "mediapipe":
         files["landmarks"] = Path(m.landmarks or d / MEDIAPIPE_ONNX)
     else:
-        files["regressor"] = Path(m.regressor or d / "pose_regressor.onnx")
+        files["regressor"] = model_path(m.regressor) if m.regressor else d / "pose_regressor.onnx"
     if m.detector is not None:
         files["detector"] = Path(m.detector)
     return {**files, **cfg.assets.hand_model_files()}

@@ -46,6 +46,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
+from egopressure.assets import model_path
 from egopressure.configbase import ConfigBase, canonical_json, content_hash
 from egopressure.io.frames import SequenceFrames
 from egopressure.io.release_schema import read_shape_annotation
@@ -496,8 +497,9 @@ def load_shipped_regressor(weights: str | os.PathLike, model_dir: str | os.PathL
 
 
 def predictor_from(path: str | os.PathLike, crop_scale: float = 1.3) -> PosePredictor:
-    """A predictor from a file: `.onnx` (HaMeR interface) or a `save_regressor` torch file."""
-    p = Path(path)
+    """A predictor from a file: `.onnx` (HaMeR interface) or a `save_regressor` torch file; or a
+    registered model version (`models:/egopressure-regressor/3`: `egopressure.assets.model_path`)."""
+    p = model_path(path)
     if p.suffix == ".onnx":
         return OnnxPosePredictor(p, crop_scale)
     return InitNetPosePredictor(load_regressor(p), crop_scale, digest=content_hash(p.read_bytes()))

@@ -209,3 +209,85 @@ def test_resumed_progress_sends_each_step_once(tmp_path):
     assert [s for s, _ in loss] == list(range(1, 10))
     assert dict(loss)[6] == pytest.approx(1 / 6) and dict(loss)[7] == 107.0
     assert sorted((m.step, m.value) for m in c.get_metric_history(target.run_id, "val/iou")) == [(3, 0.5), (9, 0.7)]
+
+
+# -- the model registry -----------------------------------------------------------------------------------
+
+
+def test_trained_model_is_registered_and_evaluates_from_the_registry(prefect_server, workspace, tmp_path,
+                                                                       monkeypatch):
+    """`train` logs the model (signature, input example, checkpoint) and registers
+    it with its keys and test metrics; system metrics are sampled while it
+    trains; `models:/egopressure-pvnet/1` resolves to the training's
+    checkpoint, evaluates to its test metrics and shares its evaluation cache."""
+    import mlflow
+    import mlflow.pytorch
+    import torch
+    from mlflow.models import Model
+
+    from flows.evaluate import evaluate
+    from flows.train import train
+    from tasks.mlflow_records import tracking_uri_scope
+    from tasks.model_registry import FILE_TAG, ModelNotFoundError, resolve_model
+
+    monkeypatch.setenv("EGOPRESSURE_MODEL_CACHE", str(tmp_path / "model-cache"))
+    uri = f"sqlite:///{workspace / 'mlflow.db'}"
+    config = {**smoke_config(max_steps=2), "runtime": {"system_metrics_interval_s": 0.2}}
+    out = train({"name": "pressure_vision_net", "preset": "cpu"}, smoke_dataset(workspace), config)
+    assert out["model_uri"] == "models:/egopressure-pvnet/1" and out["model_version"] == "1"
+
+    c = _client(workspace)
+    mv = c.get_model_version("egopressure-pvnet", "1")
+    assert mv.run_id == out["run_id"]
+    assert mv.tags["train_key"] == out["key"] and mv.tags["data_key"] == out["data"]["key"]
+    assert float(mv.tags["test/contact_iou"]) == pytest.approx(out["test_metrics"]["contact_iou"], nan_ok=True)
+    stage_keys = json.loads(mv.tags["data_stage_keys"])
+    assert [set(v) for k, v in stage_keys.items() if k.endswith(SEQ)] == [{"ingest", "sync", "tracking", "shape"}]
+    assert mv.tags[FILE_TAG].startswith("extra_files/step-")
+    logged = c.get_logged_model(mv.source[len("models:/"):])  # the version's source: the run's logged model
+    assert logged.source_run_id == out["run_id"] and logged.tags[FILE_TAG] == mv.tags[FILE_TAG]
+    assert logged.experiment_id == c.get_run(out["run_id"]).info.experiment_id
+    assert logged.artifact_location.startswith((workspace / "mlartifacts").resolve().as_uri())
+    assert any(k.startswith("system/cpu_utilization") for k in c.get_run(out["run_id"]).data.metrics)
+
+    path = resolve_model(out["model_uri"], uri)
+    assert path.read_bytes() == Path(out["checkpoint"]).read_bytes()
+    mlmodel = Model.load(str(path.parent.parent / "MLmodel"))
+    assert tuple(mlmodel.signature.inputs.inputs[0].shape) == (-1, 3, 32, 32)  # a batch of RGB crops
+    assert mlmodel.saved_input_example_info is not None
+    with tracking_uri_scope(uri):
+        loaded = mlflow.pytorch.load_model(out["model_uri"])  # what a user does: the pt2 graph, no pickle
+    assert tuple(loaded(torch.rand(3, 3, 32, 32)).shape[:2]) == (3, 9)  # 9 force classes per pixel
+    assert (path.parent / "experiment.json").is_file()
+    assert resolve_model(out["model_uri"], uri) == path  # cached by name + version
+    assert resolve_model(out["checkpoint"]) == Path(out["checkpoint"])  # paths pass through
+
+    ev = evaluate(out["model_uri"], {"workspace": str(workspace)})
+    for k in ("contact_iou", "mae_kpa", "temporal_accuracy"):
+        assert ev["metrics"][k] == pytest.approx(out["test_metrics"][k], nan_ok=True)
+    assert c.get_run(ev["run_id"]).data.tags["model_uri"] == out["model_uri"]
+    assert evaluate(out["work_dir"], {"workspace": str(workspace)})["run_id"] == ev["run_id"]  # one content key
+
+    with pytest.raises(ModelNotFoundError, match=r"models:/egopressure-pvnet/7.*version 7"):
+        resolve_model("models:/egopressure-pvnet/7", uri)
+
+
+def test_a_registry_failure_keeps_the_training_result(prefect_server, workspace, monkeypatch):
+    """The registry is down (a registry URI nobody listens on): the training
+    still finishes, its run is FINISHED, the manifest returns with its
+    checkpoint and metrics, the model is logged but has no version."""
+    from flows.train import train
+    from services import free_port
+
+    monkeypatch.setenv("MLFLOW_REGISTRY_URI", f"http://127.0.0.1:{free_port()}")
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_TIMEOUT", "5")
+    config = {**smoke_config(max_steps=2), "runtime": {"log_system_metrics": False}}
+    out = train({"name": "pressure_vision_net", "preset": "cpu"}, smoke_dataset(workspace), config)
+    assert out["model_version"] is None and out["model_uri"].startswith("models:/m-")  # logged, not registered
+    assert Path(out["checkpoint"]).is_file() and "contact_iou" in out["test_metrics"]
+    monkeypatch.delenv("MLFLOW_REGISTRY_URI")
+    c = _client(workspace)  # the workspace's own registry
+    assert c.get_run(out["run_id"]).info.status == "FINISHED"
+    assert c.search_registered_models() == []
+    assert c.get_logged_model(out["model_uri"][len("models:/"):]).source_run_id == out["run_id"]
