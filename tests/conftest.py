@@ -25,11 +25,27 @@ def _prefect_logging_on_the_session_streams() -> None:
 _prefect_logging_on_the_session_streams()
 
 
+E2E_GROUPS = {"test_services.py": "e2e-services", "test_screenshots.py": "e2e-services"}
+"""xdist groups of tests/e2e: the service's own tests and the screenshots of what
+they processed in one, every other e2e module in "e2e-lab" (each group starts
+its own lab on the worker that runs it)."""
+
+
+@pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(session, config, items):
     """tests/e2e last: its lab (servers, workers, a watcher) is stopped right
-    after its last test, and nothing after it may meet the settings it left."""
+    after its last test, and nothing after it may meet the settings it left.
+
+    Under pytest-xdist (`make test`: `-n 2 --dist loadgroup
+    --no-loadscope-reorder`) every module is one group, sent whole to one
+    worker (its module fixtures are built once), in collection order; the
+    two e2e groups come last, so no worker runs anything else after one."""
     e2e = ROOT / "tests" / "e2e"
     items.sort(key=lambda it: e2e in Path(str(it.fspath)).parents)  # stable: order kept within each part
+    for it in items:
+        path = Path(str(it.fspath))
+        group = E2E_GROUPS.get(path.name, "e2e-lab") if e2e in path.parents else str(path.relative_to(ROOT))
+        it.add_marker(pytest.mark.xdist_group(group))
 
 
 def pytest_sessionfinish(session, exitstatus):

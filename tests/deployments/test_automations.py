@@ -60,7 +60,7 @@ def test_the_file_is_what_the_code_builds():
         "infra/automations.yaml is stale: run `python -m deployments.automations write`"
     (loaded,) = auto.load_file(auto.DEFAULT_FILE)
     built = auto.zombie_automation()
-    assert loaded.model_dump(mode="json") == built.model_dump(mode="json")
+    assert loaded.model_dump() == built.model_dump()  # python mode: set fields (after, expect) compare as sets
     assert loaded.trigger.posture == "Proactive" and loaded.trigger.within.total_seconds() == auto.ZOMBIE_WITHIN_SECONDS
     assert loaded.actions[0].state.value == "CRASHED"
 

@@ -11,6 +11,7 @@ extra step (.ci/run may still preinstall it to save the minute)."""
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -20,7 +21,8 @@ import pytest
 pytestmark = [pytest.mark.services, pytest.mark.slow]
 
 CHROMIUM = Path("/usr/bin/chromium")
-ERROR_MARKERS = ("404", "Page not found", "Something went wrong", "Internal Server Error", "Unable to load")
+ERROR_MARKERS = (re.compile(r"(?<![\w.:/-])404(?![\w.:/-])"),  # "404" on its own, not inside a key or a figure
+                 "Page not found", "Something went wrong", "Internal Server Error", "Unable to load")
 
 
 @pytest.fixture(scope="session")
@@ -81,7 +83,7 @@ def _shoot(browser, url: str, must_show: list[str], out: Path, timeout_s: float 
 
 
 def _assert_not_error(text: str, what: str) -> None:
-    bad = [m for m in ERROR_MARKERS if m in text]
+    bad = [getattr(m, "pattern", m) for m in ERROR_MARKERS if (m.search(text) if hasattr(m, "search") else m in text)]
     assert not bad, f"{what} shows an error page ({bad}):\n{text[:1500]}"
 
 
