@@ -213,8 +213,38 @@ def replace_retired(cluster) -> None:
     plan while it is the same size, and would not. Works for one worker
     process per job (`processes: 1`): the workers of a multi-process job are
     named apart from their job, and dask_jobqueue never sees them leave
-    (dask/dask-jobqueue#611)."""
+    (dask/dask-jobqueue#611).
+
+    A job whose submission failed (sbatch refused it, or its worker died
+    before it registered) stays in the cluster's jobs, never started, and
+    would hold its place in the plan for good: it is dropped first
+    (`drop_unstarted_jobs`), so the same rescale submits it again."""
+    drop_unstarted_jobs(cluster)
     cluster.scale(jobs=len(cluster.worker_spec))
+
+
+def unstarted_jobs(cluster) -> list[str]:
+    """The names of the cluster's jobs whose start failed: still in Dask's
+    "created" state (a `SpecCluster` adds a job to `cluster.workers` only once
+    its start returned, so none of them is starting)."""
+    from distributed.core import Status
+
+    return [name for name, job in list(cluster.workers.items()) if getattr(job, "status", None) == Status.created]
+
+
+def drop_unstarted_jobs(cluster) -> list[str]:
+    """Forget the jobs whose start failed (`unstarted_jobs`): out of the
+    cluster's jobs, marked failed (what closing the cluster expects of a job
+    it created), their planned specs kept for the next rescale. Returns their
+    names."""
+    from distributed.core import Status
+
+    names = unstarted_jobs(cluster)
+    for name in names:
+        job = cluster.workers.pop(name, None)
+        if job is not None:
+            job.status = Status.failed
+    return names
 
 
 def main(argv: list[str] | None = None) -> int:

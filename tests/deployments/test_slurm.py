@@ -144,10 +144,9 @@ def test_print_job_script_from_the_command_line(tmp_path, capsys):
 def test_a_retired_worker_is_replaced_by_a_new_job():
     """dask_jobqueue's LocalCluster runs the job script as a local process instead of
     sbatch: a worker with a 10 s lifetime retires, and `replace_retired` starts its job
-    again (without it the cluster would stay empty: the plan does not change). The
-    lifetime is well above a worker's start on a loaded 2-core machine: a worker
-    whose lifetime ends before it registers dies in its nanny, and dask_jobqueue
-    keeps that job without a pid."""
+    again (without it the cluster would stay empty: the plan does not change). A
+    replacement whose worker dies before registering is submitted again on a later
+    call (`unstarted_jobs`)."""
     import time
 
     import dask
@@ -169,13 +168,54 @@ def test_a_retired_worker_is_replaced_by_a_new_job():
                 replace_retired(cluster)
             time.sleep(0.5)
         names = {w["name"] for w in cluster.scheduler_info["workers"].values()}
-        settle = time.monotonic() + 30  # a job that replace_retired has just submitted must have its pid,
-        while any(getattr(job, "job_id", 0) is None for job in cluster.workers.values()) \
-                and time.monotonic() < settle:  # or dask_jobqueue's close fails on it (int(None))
-            time.sleep(0.2)
-        unstarted = [name for name, job in cluster.workers.items() if getattr(job, "job_id", 0) is None]
-        for name in unstarted:  # a job whose start failed has no pid to kill on close
-            del cluster.workers[name]
-    assert not unstarted, f"jobs {unstarted} did not start (see the worker's stderr above)"
+        _close_cleanly(cluster)
     assert len(addresses) >= 2, "the retired worker was not replaced"
     assert names <= {"LocalCluster-0"}  # the same planned job, submitted again
+
+
+def _close_cleanly(cluster, timeout_s: float = 30) -> None:
+    """Wait for a job that is starting, and drop one whose start failed:
+    dask_jobqueue's LocalJob cannot close a job without a pid (int(None))."""
+    import time
+
+    from deployments.slurm import drop_unstarted_jobs
+
+    settle = time.monotonic() + timeout_s
+    while any(getattr(job, "job_id", 0) is None for job in cluster.workers.values()) and time.monotonic() < settle:
+        drop_unstarted_jobs(cluster)
+        time.sleep(0.2)
+
+
+@pytest.mark.services
+def test_a_job_that_failed_to_start_is_submitted_again(tmp_path):
+    """The first submission fails (the job's python does not exist: its worker
+    never registers); `replace_retired` forgets that job, so once the cause is
+    gone (here: the spec's python fixed, as a lab fixes a node) the same planned
+    job is submitted again and its worker registers. Without the drop the
+    failed job would hold its place in the plan for good."""
+    import sys
+    import time
+
+    from dask_jobqueue.local import LocalCluster
+
+    from deployments.slurm import replace_retired, unstarted_jobs
+
+    with LocalCluster(cores=1, processes=1, memory="1GB", interface=None, python=str(tmp_path / "no-python"),
+                      scheduler_options={"host": "127.0.0.1", "dashboard_address": None}) as cluster:
+        cluster.scale(jobs=1)
+        deadline = time.monotonic() + 60
+        while not unstarted_jobs(cluster) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert unstarted_jobs(cluster) == ["LocalCluster-0"]
+        cluster.scale(jobs=1)  # a plain rescale keeps the failed job: nothing is submitted
+        time.sleep(1)
+        assert unstarted_jobs(cluster) == ["LocalCluster-0"] and not cluster.scheduler_info["workers"]
+        for spec in (cluster.new_spec, *cluster.worker_spec.values()):
+            spec["options"]["python"] = sys.executable
+        replace_retired(cluster)
+        deadline = time.monotonic() + 90
+        while not cluster.scheduler_info["workers"] and time.monotonic() < deadline:
+            time.sleep(0.5)
+        names = {w["name"] for w in cluster.scheduler_info["workers"].values()}
+        _close_cleanly(cluster)
+    assert names == {"LocalCluster-0"}
