@@ -166,6 +166,10 @@ from deployments.learn_commands import register as _register_learn_commands  # n
 
 _register_learn_commands(app)  # train, evaluate, export-release, import-release, dataset-report
 
+from deployments.dataset_commands import register as _register_dataset_commands  # noqa: E402
+
+_register_dataset_commands(app)  # build-dataset
+
 from deployments.commands import print_prefect_runs, register as _register_service_commands  # noqa: E402
 
 _register_service_commands(app)  # serve, rerun, backfill (docs/operations.md)
