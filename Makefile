@@ -31,7 +31,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest $(XDIST) --durations=30 $(PYTEST_ARGS)
 
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -m "not slow and not services" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest $(XDIST) -m "not slow and not services" $(PYTEST_ARGS)
 
 # The local service (docs/operations.md): Prefect server, MLflow server, Dask
 # scheduler + workers and the deployments, all on 127.0.0.1; PID files in .run/.

@@ -26,7 +26,14 @@ the ground truth's OS time):
 `build_groundtruth_workspace` runs ingest, sync and head tracking (the real
 stages, library functions) and the ground-truth annotation for every sequence
 of a simulated session; `simulate_annotated_workspace` simulates the session
-first (cached on the simulator config).
+first (cached on the simulator config, `simulated_session`).
+
+The same raw session can be annotated twice: by the pipeline
+(`flows.build_dataset`, whose sessions `simulated_session` simulates) and by
+this module (`build_groundtruth_workspace(session, workspace,
+pipeline_config=cfg)`, with the ingest, sync and tracking sections the pipeline
+ran, so both workspaces hold the same timelines). Benchmarks train on either
+and evaluate against the ground-truth one.
 """
 
 from __future__ import annotations
@@ -44,7 +51,7 @@ from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import STATIC_TOKENS, RigCalibration
 from egopressure.rig.pad import kpa_to_counts
 from egopressure.stages.contract import StageDef, StageRef, StageResult
-from egopressure.synth.groundtruth import groundtruth_ref
+from egopressure.synth.groundtruth import groundtruth_dir, groundtruth_ref
 
 GT_ANNOTATION_SOURCE = ("simulator ground truth (egopressure.synth.groundtruth via egopressure.synth.gt_store); "
                         "not the pipeline's annotation")
@@ -159,12 +166,17 @@ def publish_groundtruth_annotation(store: SequenceStore, session_dir: str | os.P
 
 def build_groundtruth_workspace(session_dir: str | os.PathLike, workspace: str | os.PathLike,
                                 sequences: list[str] | None = None, include_calibration: bool = False,
-                                progress: Progress = NULL_PROGRESS) -> list[str]:
-    """Run ingest, sync and head tracking (the real stages, default configs)
-    and the ground-truth `shape` stage for the sequences of a simulated
-    session (`sequences`: bare names), under `store/<session>/`; returns the
-    sequence ids `<session>/<sequence>`. Stages whose output is current are
-    not recomputed."""
+                                progress: Progress = NULL_PROGRESS, pipeline_config=None) -> list[str]:
+    """Run ingest, sync and head tracking (the real stages) and the
+    ground-truth `shape` stage for the sequences of a simulated session
+    (`sequences`: bare names), under `store/<session>/`; returns the sequence
+    ids `<session>/<sequence>`. Stages whose output is current are not
+    recomputed.
+
+    `pipeline_config` (an `egopressure.config.PipelineConfig`): take the
+    ingest, sync and tracking sections from it, those of the pipeline run
+    that annotated the same session (`flows.build_dataset`), so both
+    workspaces hold the same timelines and head poses; None: the defaults."""
     from egopressure.io.ingest import IngestConfig
     from egopressure.io.raw import read_raw_session
     from egopressure.stages.ingest import raw_ref, run_ingest
@@ -173,6 +185,15 @@ def build_groundtruth_workspace(session_dir: str | os.PathLike, workspace: str |
     from egopressure.sync.config import SyncConfig
     from egopressure.tracking.config import TrackingConfig
 
+    if not (Path(session_dir) / "session.json").is_file():
+        raise FileNotFoundError(f"build_groundtruth_workspace: {session_dir}: no session.json (not a raw session)")
+    if not groundtruth_dir(session_dir).is_dir():
+        raise FileNotFoundError(f"build_groundtruth_workspace: {groundtruth_dir(session_dir)}: no simulator ground "
+                                f"truth beside the session (only simulated sessions have one)")
+    if pipeline_config is None:
+        ingest_cfg, sync_cfg, tracking_cfg = IngestConfig(), SyncConfig(), TrackingConfig()
+    else:
+        ingest_cfg, sync_cfg, tracking_cfg = (pipeline_config.section(n) for n in ("ingest", "sync", "tracking"))
     session = read_raw_session(session_dir)
     ws = Workspace(workspace)
     names = []
@@ -182,24 +203,28 @@ def build_groundtruth_workspace(session_dir: str | os.PathLike, workspace: str |
         if seq.meta.is_calibration and not include_calibration:
             continue
         store = ws.sequence(sequence_id(session.session_id, name))
-        i = run_ingest(store, raw_ref(session, name), IngestConfig(), session)
-        s = run_sync(store, i.ref, SyncConfig())
-        run_tracking(store, i.ref, s.ref, TrackingConfig())
+        i = run_ingest(store, raw_ref(session, name), ingest_cfg, session)
+        s = run_sync(store, i.ref, sync_cfg)
+        run_tracking(store, i.ref, s.ref, tracking_cfg)
         publish_groundtruth_annotation(store, session_dir, i.ref, s.ref, progress=progress)
         names.append(store.id)
         progress.message(f"ground-truth store: {store.id}")
     return names
 
 
-def simulate_annotated_workspace(workdir: str | os.PathLike, sim_cfg, progress: Progress = NULL_PROGRESS
-                                 ) -> tuple[Workspace, Path]:
-    """Simulate `sim_cfg` (an `egopressure.synth.config.SimConfig`) under
-    `workdir/sim-<hash>/` unless it is there already, and build its
-    ground-truth workspace; returns (workspace, session folder)."""
+def sim_key(sim_cfg) -> str:
+    """12 hex digits of the simulator config's content hash (`workers` left
+    out: the output does not depend on it): the cache key of a simulation."""
+    return content_hash(canonical_json(sim_cfg.model_dump(mode="json", exclude={"workers"})))[:12]
+
+
+def simulated_session(workdir: str | os.PathLike, sim_cfg, progress: Progress = NULL_PROGRESS) -> Path:
+    """The raw session of `sim_cfg` (an `egopressure.synth.config.SimConfig`),
+    simulated under `workdir/sim-<sim_key>/session` (its ground truth beside
+    it, in `session.groundtruth`) unless a complete one is there already."""
     from egopressure.synth.session import simulate_session
 
-    key = content_hash(canonical_json(sim_cfg.model_dump(mode="json", exclude={"workers"})))[:12]
-    base = Path(workdir) / f"sim-{key}"
+    base = Path(workdir) / f"sim-{sim_key(sim_cfg)}"
     session = base / "session"
     if not (session / "COMPLETE").is_file():
         import shutil
@@ -210,19 +235,34 @@ def simulate_annotated_workspace(workdir: str | os.PathLike, sim_cfg, progress: 
         progress.message(f"simulating {sim_cfg.participants} participant(s) into {session}")
         simulate_session(session, sim_cfg, progress)
         (base / "sim_config.json").write_text(json.dumps(sim_cfg.model_dump(mode="json"), indent=2))
-    ws = Workspace(base / "workspace")
+    return session
+
+
+def simulate_annotated_workspace(workdir: str | os.PathLike, sim_cfg, progress: Progress = NULL_PROGRESS
+                                 ) -> tuple[Workspace, Path]:
+    """Simulate `sim_cfg` (an `egopressure.synth.config.SimConfig`) under
+    `workdir/sim-<hash>/` unless it is there already (`simulated_session`),
+    and build its ground-truth workspace; returns (workspace, session folder)."""
+    session = simulated_session(workdir, sim_cfg, progress)
+    ws = Workspace(session.parent / "workspace")
     build_groundtruth_workspace(session, ws.root, progress=progress)
     return ws, session
 
 
-def benchmark_sim_config(participants: int, gestures: tuple[str, ...], frames: int, seed: int = 0, workers: int = 2):
-    """The simulated dataset of the learning benchmarks: `participants` x both
-    hands x `gestures`, `frames` trigger pulses each, no calibration sequence
-    (the simulator's "tiny" rig preset)."""
+def benchmark_sim_config(participants: int, gestures: tuple[str, ...], frames: int, seed: int = 0, workers: int = 2,
+                         calibration: bool = False, hands: tuple[str, ...] = ("right", "left"),
+                         calibration_frames: int | None = None, session_id: str | None = None):
+    """The simulated dataset of the learning benchmarks: `participants` x
+    `hands` x `gestures`, `frames` trigger pulses each (the simulator's "tiny"
+    rig preset); with `calibration` each participant and hand records the
+    calibration routine first (`calibration_frames` pulses, None: `frames`),
+    which the pipeline's β-calibration needs (`flows.build_dataset`)."""
     from egopressure.synth.config import sim_preset
 
-    return sim_preset("tiny", participants=participants, hands=("right", "left"), gestures=tuple(gestures),
-                      frames_per_sequence=frames, calibration=False, repetitions=1, seed=seed, workers=workers)
+    extra = {"session_id": session_id} if session_id else {}
+    return sim_preset("tiny", participants=participants, hands=tuple(hands), gestures=tuple(gestures),
+                      frames_per_sequence=frames, calibration=calibration, calibration_frames=calibration_frames,
+                      repetitions=1, seed=seed, workers=workers, **extra)
 
 
 def benchmark_workspace(workdir: str | os.PathLike, workspace: str | os.PathLike | None, participants: int,
@@ -237,5 +277,79 @@ def benchmark_workspace(workdir: str | os.PathLike, workspace: str | os.PathLike
     return simulate_annotated_workspace(workdir, sim, progress)[0]
 
 
-__all__ = ["GT_ANNOTATION_SOURCE", "GT_SHAPE_STAGE", "benchmark_sim_config", "benchmark_workspace", "build_groundtruth_workspace", "groundtruth_annotation",
-           "publish_groundtruth_annotation", "simulate_annotated_workspace", "visible_vertices"]
+def groundtruth_evaluation_data(train_sequences: list, gt_sequences: list, data_cfg=None, split_cfg=None):
+    """A benchmark's splits for a model trained on any annotation and scored
+    against the ground truth: train and validation datasets from
+    `train_sequences` (e.g. the pipeline's stores), the test dataset from
+    `gt_sequences`, the ground-truth stores of the same raw sequences
+    (`build_groundtruth_workspace` on the sessions the pipeline processed).
+    Both lists are `egopressure.learn.datasets.AnnotatedSequence`s; they must
+    name the same sequences (ids `<session>/<sequence>`) and so split into the
+    same participants. Returns an `egopressure.learn.datasets.BenchmarkData`
+    whose `test` is the ground truth's (crops, keypoints, meshes and UV
+    targets from the simulator), `key` covers both, and
+    `annotation_sources` names the training sequences' sources."""
+    from dataclasses import replace
+
+    from egopressure.learn.datasets import build_datasets
+
+    names = sorted(s.shape.id for s in train_sequences)
+    gt_names = sorted(s.shape.id for s in gt_sequences)
+    if names != gt_names:
+        raise ValueError(f"groundtruth_evaluation_data: the training and ground-truth sequences differ: only in the "
+                         f"training set {sorted(set(names) - set(gt_names))}, only in the ground truth "
+                         f"{sorted(set(gt_names) - set(names))}")
+    not_gt = [s.shape.id for s in gt_sequences if not is_groundtruth_shape(s.shape.path)]
+    if not_gt:
+        raise ValueError(f"groundtruth_evaluation_data: gt_sequences {not_gt} have no ground-truth shape stage "
+                         f"(annotation_source {GT_ANNOTATION_SOURCE!r}, egopressure.synth.gt_store)")
+    train = build_datasets(train_sequences, data_cfg, split_cfg)
+    gt = build_datasets(gt_sequences, data_cfg, split_cfg)
+    if gt.split != train.split:
+        raise ValueError(f"groundtruth_evaluation_data: participant splits differ: {train.split} vs {gt.split}")
+    for ds in (train.test, gt.train, gt.val):
+        if ds is not None:
+            ds.close()
+    key = content_hash(f"train={train.key}|test={gt.key}")
+    return replace(train, test=gt.test, key=key)
+
+
+def is_groundtruth_shape(shape_path: str | os.PathLike) -> bool:
+    """True when the `shape` stage file at `shape_path` is this module's
+    ground-truth annotation (its `annotation_source` attribute), False for
+    the pipeline's own (which has no such attribute)."""
+    with h5py.File(shape_path, "r") as f:
+        src = f.attrs.get("annotation_source", "")
+    return (src.decode() if isinstance(src, bytes) else str(src)) == GT_ANNOTATION_SOURCE
+
+
+def annotation_errors(sequences: list, gt_sequences: list) -> dict[str, float]:
+    """How far an annotation (`sequences`, e.g. the pipeline's) is from the
+    ground truth of the same sequences (`gt_sequences`), over the frames both
+    annotate: "mpjpe_mm" (mean joint position error over the 21 joints),
+    "v2v_mm" (mean vertex error over the 778 vertices), millimetres, and
+    "frames" (frames compared). Sequences are matched by id."""
+    from egopressure.io.release_schema import read_shape_annotation
+
+    gt_by_id = {s.shape.id: s for s in gt_sequences}
+    missing = sorted(s.shape.id for s in sequences if s.shape.id not in gt_by_id)
+    if missing:
+        raise ValueError(f"annotation_errors: no ground truth for {missing}")
+    joint_err, vert_err = [], []
+    for s in sequences:
+        a, g = read_shape_annotation(s.shape.path), read_shape_annotation(gt_by_id[s.shape.id].shape.path)
+        if len(a) != len(g):
+            raise ValueError(f"annotation_errors: {s.shape.id}: {len(a)} annotated frames vs {len(g)} in the ground "
+                             f"truth (different sync timelines)")
+        both = a.has_annotation & g.has_annotation
+        joint_err.append(np.linalg.norm(a.joint_position[both] - g.joint_position[both], axis=-1).mean(axis=-1))
+        vert_err.append(np.linalg.norm(a.vertices[both] - g.vertices[both], axis=-1).mean(axis=-1))
+    j, v = np.concatenate(joint_err) if joint_err else np.zeros(0), np.concatenate(vert_err) if vert_err else np.zeros(0)
+    return {"mpjpe_mm": float(1000 * j.mean()) if len(j) else float("nan"),
+            "v2v_mm": float(1000 * v.mean()) if len(v) else float("nan"), "frames": float(len(j))}
+
+
+__all__ = ["GT_ANNOTATION_SOURCE", "GT_SHAPE_STAGE", "benchmark_sim_config", "benchmark_workspace",
+           "annotation_errors", "build_groundtruth_workspace", "groundtruth_annotation", "groundtruth_evaluation_data",
+           "is_groundtruth_shape", "publish_groundtruth_annotation", "sim_key",
+           "simulate_annotated_workspace", "simulated_session", "visible_vertices"]
