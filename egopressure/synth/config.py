@@ -40,9 +40,9 @@ class SimConfig(ConfigBase):
     """Record the calibration routine (the beta-calibration sequence) first for every participant and hand."""
     gestures: tuple[str, ...] = ("press_palm_low", "index_press_high")
     """Gesture sequences per participant and hand (`egopressure.synth.motion.GESTURES`)."""
-    frames_per_sequence: int = Field(60, ge=12)
+    frames_per_sequence: int = Field(60, ge=13)
     """Trigger pulses per sequence (30 Hz); each camera records them minus its dropped frames."""
-    calibration_frames: int | None = Field(None, ge=12)
+    calibration_frames: int | None = Field(None, ge=13)
     """Trigger pulses of the calibration routine (None: frames_per_sequence)."""
     repetitions: int = Field(2, ge=1)
     """Repetitions of a gesture per sequence (the paper: 5 single-touch, 3 sequential; fewer fit short sequences)."""

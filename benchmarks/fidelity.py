@@ -1,0 +1,351 @@
+"""Annotation fidelity on a seed split: the paper's tables from the whole
+pipeline, measured on sessions the defaults were not tuned on.
+
+    .venv/bin/python benchmarks/fidelity.py --split test|dev [--sessions N] [--frames F]
+        [--gestures K] [--preset quick] [--set section.key=value ...] [--work DIR] [--threads 1]
+
+Protocol (`egopressure.synth.seeds`): tune on the dev split (the demo
+session is a dev session), report on the test split. For each of the split's
+first N sessions (`split_sessions`: the "tiny" rig preset, one participant
+and hand, the calibration routine then two gestures; over all six sessions
+every gesture family, both hands and every pad texture; `--gestures K`
+keeps each session's first K gestures, for smoke runs):
+
+1. simulate it, cached under `--work/sim-<key>/session` (key: the simulator
+   config's content hash, `workers` left out; a complete session is reused);
+2. run the whole pipeline on it, `flows.process_session.run_process_session`
+   (ingest, real sync, tracking, init, β-calibration, pose, shape, QA,
+   export) into `--work/workspace`, with the default config, or `--preset` /
+   `--set` as the CLI takes them; `runtime.torch_threads` is `--threads`
+   unless a `--set` says otherwise. The stage cache makes a rerun compute
+   nothing;
+3. simulate nail-tip clicks of every annotated sequence from its ground truth
+   (`egopressure.qa.clicks.simulate_clicks`, 1.5 px noise, misses and
+   outliers; seeded by the session's seed) and triangulate them
+   (`egopressure.qa.manual.evaluate_against_clicks`).
+
+Figures (`fidelity_figures`, a pure function of the per-sequence records;
+each one a value per session, the mean over its sequences, then the median
+and min–max over the sessions):
+
+- "Losses by stages": hard L_M and L_D (1 - IoU, dimensionless) of init,
+  pose and shape, overall / with contact / without contact (the QA stage's
+  `summary["table"]`);
+- 3D tips error, mm, per gesture family and over all: against the simulator's
+  fingertips (the QA stage's `tips_mm_<stage>`) and against the tips
+  triangulated from the simulated clicks (init, pose, shape);
+- pressure reprojection: the QA stage's `pressure_mae_kpa`,
+  `pressure_contact_iou`, `pressure_volumetric_iou`, `pressure_correlation`.
+
+Prints the tables, then as the last line one JSON object: split, seeds,
+sessions, sequences, preset, overrides, frames, wall_s and the figures
+(`<metric>[_<stage>]_<stat>[_<row or family>]`, units in the names).
+
+Measured 2026-12-24 (a measurement of the quick preset on 3 test sessions,
+not of the defaults; 16 frames a sequence; the 2-core machine shared with a
+test run, load average ~5-8; runtime.torch_threads=1, the default 2-worker
+LocalCluster):
+
+    .venv/bin/python benchmarks/fidelity.py --split test --sessions 3 --preset quick --work /tmp/fid/w3
+
+wall 192 s for the three pipeline runs (203 s for the whole command, with
+the simulation). Seeds 101 (right hand, white pad: index press high, press
+palm low), 102 (left, green: pinch thumb-down high, press fingers low), 103
+(right, dark wood: press palm-and-fingers high, press flat one-by-one low);
+cells are median [min–max] n=sessions, a family's n is 1 (each of these
+families is in one session):
+
+| metric | row | init | pose | shape |
+|---|---|---|---|---|
+| L_M | overall | 0.262 [0.229–0.343] | 0.199 [0.193–0.216] | 0.200 [0.194–0.216] |
+| L_M | with_contact | 0.245 [0.237–0.404] | 0.218 [0.198–0.281] | 0.219 [0.199–0.278] |
+| L_M | without_contact | 0.285 [0.218–0.319] | 0.182 [0.174–0.196] | 0.183 [0.175–0.197] |
+| L_D | overall | 0.312 [0.284–0.372] | 0.248 [0.241–0.254] | 0.249 [0.241–0.255] |
+| L_D | with_contact | 0.292 [0.287–0.438] | 0.270 [0.254–0.314] | 0.271 [0.254–0.313] |
+| L_D | without_contact | 0.341 [0.279–0.345] | 0.232 [0.218–0.236] | 0.232 [0.219–0.237] |
+
+| 3D tips error, mm (vs simulator tips / vs simulated clicks) | init | pose | shape |
+|---|---|---|---|
+| index press | 21.27 / 25.54 | 20.36 / 21.59 | 20.36 / 21.59 |
+| pinch thumb-down | 44.11 / 33.80 | 40.95 / 32.98 | 40.95 / 32.98 |
+| press fingers | 30.32 / 31.22 | 26.13 / 28.39 | 26.13 / 28.39 |
+| press flat one-by-one | 20.21 / 22.98 | 7.61 / 12.06 | 7.61 / 12.06 |
+| press palm | 26.46 / 26.16 | 11.64 / 11.86 | 11.64 / 11.86 |
+| press palm-and-fingers | 33.02 / 32.52 | 20.55 / 20.74 | 20.55 / 20.74 |
+| all, median [min–max] over 3 sessions (vs simulator) | 26.61 [23.87–37.22] | 16.00 [14.08–33.54] | 16.00 [14.08–33.54] |
+| all (vs clicks) | 27.75 [25.85–32.51] | 16.72 [16.40–30.69] | 16.72 [16.40–30.69] |
+
+Pressure reprojection: MAE 0.053 [0.022–0.076] kPa, contact IoU 0.657
+[0.432–0.868], volumetric IoU 0.655 [0.415–0.787], correlation 0.873
+[0.841–0.914].
+
+Read with care: the quick preset's budget and 16-frame sequences, so these are
+far from the demo's tuned figures (the README's 3.5-3.9 mm index-press tips
+at the defaults on the dev demo session); the shape stage moves only the
+surface (per-vertex displacement), so its keypoint tips equal the pose
+stage's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "90")
+os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
+
+STAGES = ("init", "pose", "shape")
+"""The meshes compared (the paper's Initial / Pose. / Pose. + Shape.)."""
+LOSS_ROWS = ("overall", "with_contact", "without_contact")
+PRESSURE_METRICS = ("pressure_mae_kpa", "pressure_contact_iou", "pressure_volumetric_iou", "pressure_correlation")
+"""The QA stage's pressure reprojection metrics (mean over a sequence's annotated frames)."""
+CLICK_NOISE_PX = 1.5
+"""Gaussian noise of the simulated clicks, pixels per axis (`simulate_clicks`' default)."""
+
+
+def slug(name: str) -> str:
+    """A gesture family as a JSON key part: "press palm-and-fingers" -> "press_palm_and_fingers"."""
+    return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
+
+
+# -- the tables, from per-sequence records (pure) -------------------------------------------------
+
+
+def _spread(values: Iterable[float | None]) -> dict | None:
+    """Median, min, max and count of the finite values; None if there are none."""
+    v = [float(x) for x in values if x is not None and x == x]
+    if not v:
+        return None
+    return {"median": statistics.median(v), "min": min(v), "max": max(v), "n": len(v)}
+
+
+def _session_means(records: Sequence[Mapping], value, select=lambda r: True) -> list[float]:
+    """Per session (in order of first appearance): the mean of `value(record)`
+    over its selected records with a value; sessions without one are left out."""
+    by: dict[str, list[float]] = {}
+    for r in records:
+        if not select(r):
+            continue
+        x = value(r)
+        if x is not None and x == x:
+            by.setdefault(r["session"], []).append(float(x))
+    return [sum(v) / len(v) for v in by.values()]
+
+
+def _loss(r: Mapping, metric: str, row: str, stage: str) -> float | None:
+    return ((r.get("table") or {}).get(metric) or {}).get(row, {}).get(stage)
+
+
+def fidelity_figures(records: Sequence[Mapping]) -> dict:
+    """The benchmark's figures from per-sequence records.
+
+    A record (one annotated sequence): "session", "family" (gesture family),
+    "qa" (the QA stage's metrics: `tips_mm_<stage>`, `pressure_*`, ...),
+    "table" (the QA stage's `summary["table"]`: {"L_M" / "L_D": {row:
+    {stage: value or None}}}) and optionally "clicks" ({stage: mean 3D tips
+    error vs the triangulated clicks, mm, or None}).
+
+    Returns {"losses": {metric: {row: {stage: spread}}}, "tips": {source:
+    {family or "all": {stage: spread}}}, "pressure": {metric: spread},
+    "sessions": n}, where a spread is {"median", "min", "max", "n"} over the
+    sessions' values (each the mean over the session's records) or None where
+    no session has a value; source "groundtruth" (the QA's tips_mm) or
+    "clicks"."""
+    if not records:
+        raise ValueError("fidelity_figures: no records (no annotated sequence reached the QA stage)")
+    for i, r in enumerate(records):
+        for k in ("session", "family", "qa"):
+            if k not in r:
+                raise ValueError(f"fidelity_figures: record {i} has no {k!r} field")
+    losses = {m: {row: {s: _spread(_session_means(records, lambda r, m=m, row=row, s=s: _loss(r, m, row, s)))
+                        for s in STAGES} for row in LOSS_ROWS} for m in ("L_M", "L_D")}
+    families = sorted({r["family"] for r in records})
+    sources = {"groundtruth": lambda r, s: r["qa"].get(f"tips_mm_{s}"),
+               "clicks": lambda r, s: (r.get("clicks") or {}).get(s)}
+    tips: dict = {}
+    for src, get in sources.items():
+        tips[src] = {}
+        for fam in [*families, "all"]:
+            sel = (lambda r: True) if fam == "all" else (lambda r, fam=fam: r["family"] == fam)
+            tips[src][fam] = {s: _spread(_session_means(records, lambda r, s=s, get=get: get(r, s), sel))
+                              for s in STAGES}
+    pressure = {m: _spread(_session_means(records, lambda r, m=m: r["qa"].get(m))) for m in PRESSURE_METRICS}
+    return {"losses": losses, "tips": tips, "pressure": pressure, "sessions": len({r["session"] for r in records})}
+
+
+def flat_figures(figs: Mapping) -> dict[str, float]:
+    """The figures as one flat mapping with units in the keys:
+    `L_M_shape_median_with_contact` (dimensionless), `tips_mm_shape_median_index_press`
+    (vs ground truth), `tips_clicks_mm_shape_max_all`, `pressure_mae_kpa_median`;
+    each spread also gives `..._n_sessions`."""
+    out: dict[str, float] = {}
+
+    def put(prefix: str, suffix: str, sp: dict | None) -> None:
+        if sp is None:
+            return
+        tail = f"_{suffix}" if suffix else ""
+        for stat in ("median", "min", "max"):
+            out[f"{prefix}_{stat}{tail}"] = round(sp[stat], 6)
+        out[f"{prefix}_n_sessions{tail}"] = sp["n"]
+
+    for m, rows in figs["losses"].items():
+        for row, stages in rows.items():
+            for s, sp in stages.items():
+                put(f"{m}_{s}", row, sp)
+    for src, fams in figs["tips"].items():
+        name = "tips_mm" if src == "groundtruth" else "tips_clicks_mm"
+        for fam, stages in fams.items():
+            for s, sp in stages.items():
+                put(f"{name}_{s}", slug(fam), sp)
+    for m, sp in figs["pressure"].items():
+        put(m, "", sp)
+    return out
+
+
+def _cell(sp: dict | None, digits: int) -> str:
+    if sp is None:
+        return "-"
+    return f"{sp['median']:.{digits}f} [{sp['min']:.{digits}f}–{sp['max']:.{digits}f}] n={sp['n']}"
+
+
+def format_tables(figs: Mapping) -> str:
+    """The figures as markdown tables: median [min–max] n=sessions per cell."""
+    lines = [f"Losses by stages (hard, 1 - IoU; median [min–max] over {figs['sessions']} session(s))", "",
+             "| metric | row | init | pose | shape |", "|---|---|---|---|---|"]
+    for m, rows in figs["losses"].items():
+        for row, stages in rows.items():
+            lines.append(f"| {m} | {row} | " + " | ".join(_cell(stages[s], 3) for s in STAGES) + " |")
+    titles = {"groundtruth": "3D tips error vs the simulator's fingertips, mm",
+              "clicks": f"3D tips error vs tips triangulated from simulated clicks ({CLICK_NOISE_PX} px), mm"}
+    for src, fams in figs["tips"].items():
+        lines += ["", titles[src], "", "| gesture family | init | pose | shape |", "|---|---|---|---|"]
+        for fam, stages in fams.items():
+            lines.append(f"| {fam} | " + " | ".join(_cell(stages[s], 2) for s in STAGES) + " |")
+    lines += ["", "Pressure reprojection (shape mesh + pressure map vs the measured pad)", "",
+              "| metric | median [min–max] |", "|---|---|"]
+    for m, sp in figs["pressure"].items():
+        lines.append(f"| {m} | {_cell(sp, 3)} |")
+    return "\n".join(lines)
+
+
+# -- running the split ------------------------------------------------------------------------------
+
+
+def simulated(work: Path, sim_cfg) -> Path:
+    """The raw session of `sim_cfg`, simulated under `work/sim-<key>/session`
+    (ground truth beside it) unless a complete one is there
+    (`egopressure.synth.gt_store.simulated_session`, the cache the learning
+    benchmarks share)."""
+    from egopressure.synth.gt_store import simulated_session
+
+    return simulated_session(work, sim_cfg)
+
+
+def click_errors(session_dir: Path, store, seed: int) -> dict[str, float | None]:
+    """Mean 3D tips error (mm) of init, pose and shape against the tips
+    triangulated from the sequence's simulated clicks."""
+    from egopressure.qa.clicks import simulate_clicks
+    from egopressure.qa.manual import evaluate_against_clicks
+    from egopressure.stages.contract import StageRef
+
+    refs = {s: StageRef.of(store, s) for s in ("ingest", "sync", "tracking", "init", "pose", "shape")}
+    clicks = simulate_clicks(session_dir, store.sequence, noise_px=CLICK_NOISE_PX, seed=seed, sync=refs["sync"])
+    shape = evaluate_against_clicks(refs, clicks)
+    pose = evaluate_against_clicks({k: v for k, v in refs.items() if k != "shape"}, clicks)
+    return {"init": shape["init"]["mean_mm"], "pose": pose["annotation"]["mean_mm"],
+            "shape": shape["annotation"]["mean_mm"]}
+
+
+def session_records(sim_cfg, session_dir: Path, workspace: Path, rows: list[dict]) -> list[dict]:
+    """One record per sequence with a QA row (see `fidelity_figures`)."""
+    from egopressure.io.raw import read_raw_session
+    from egopressure.io.store import Workspace, sequence_id
+    from egopressure.synth.motion import GESTURES
+
+    session = read_raw_session(session_dir)
+    ws = Workspace(workspace)
+    out = []
+    for r in rows:
+        if r["stage"] != "qa" or r.get("error"):
+            continue
+        meta = session.sequences[r["sequence"]].meta
+        store = ws.sequence(sequence_id(session.session_id, r["sequence"]))
+        out.append({"session": session.session_id, "seed": sim_cfg.seed, "sequence": r["sequence"],
+                    "gesture": meta.gesture, "family": GESTURES[meta.gesture].family, "hand": meta.hand_side,
+                    "texture": sim_cfg.textures[0], "qa": dict(r["metrics"]),
+                    "table": dict(r.get("summary", {}).get("table") or {}),
+                    "clicks": click_errors(session_dir, store, sim_cfg.seed)})
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--split", required=True, choices=["dev", "test"], help="seed split (egopressure.synth.seeds)")
+    ap.add_argument("--sessions", type=int, default=None, help="the split's first N sessions (default: all 6)")
+    ap.add_argument("--frames", type=int, default=None, help="trigger pulses per sequence (default: tiny's 16)")
+    ap.add_argument("--gestures", type=int, default=None,
+                    help="record only each session's first K gestures (default: both; 1 for a smoke run)")
+    ap.add_argument("--preset", default=None, help="pipeline preset of configs/presets/ (e.g. quick)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="pipeline config override, repeatable (--set pose.lr=0.003)")
+    ap.add_argument("--work", type=Path, default=REPO / "out" / "fidelity",
+                    help="cache folder of the simulated sessions and the workspace")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (runtime.torch_threads)")
+    args = ap.parse_args(argv)
+
+    import torch
+
+    from egopressure.config import load_config
+    from egopressure.synth.seeds import split_seeds, split_sessions
+    from flows.process_session import run_process_session
+
+    seeds = split_seeds(args.split)
+    n = len(seeds) if args.sessions is None else args.sessions
+    if not 1 <= n <= len(seeds):
+        ap.error(f"--sessions: the {args.split} split has 1..{len(seeds)} sessions, got {n}")
+    if args.threads < 1:
+        ap.error(f"--threads: at least 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
+    overrides = [f"runtime.torch_threads={args.threads}", *args.overrides]
+    cfg = load_config(overrides=overrides, preset=args.preset)  # a bad key: ConfigError naming it
+    sims = split_sessions(args.split, args.frames)[:n]
+    if args.gestures is not None:
+        if args.gestures < 1:
+            ap.error(f"--gestures: at least 1, got {args.gestures}")
+        sims = [s.model_copy(update={"gestures": s.gestures[:args.gestures]}) for s in sims]
+    work = args.work.resolve()
+    workspace = work / "workspace"
+    t0 = time.perf_counter()
+    records: list[dict] = []
+    for sim in sims:
+        session_dir = simulated(work, sim)
+        rows = run_process_session(session_dir, workspace, cfg)
+        records += session_records(sim, session_dir, workspace, rows)
+        print(f"{sim.session_id}: {sum(r['status'] == 'ran' for r in rows)} stage(s) ran, "
+              f"{sum(r['status'] == 'cached' for r in rows)} cached", flush=True)
+    wall = time.perf_counter() - t0
+    figs = fidelity_figures(records)
+    print(f"\nfidelity, {args.split} split, seeds {[s.seed for s in sims]}, preset {args.preset or 'default'}"
+          f"{', overrides ' + ' '.join(args.overrides) if args.overrides else ''}, wall {wall:.0f} s\n")
+    print(format_tables(figs))
+    out = {"split": args.split, "seeds": [s.seed for s in sims], "sessions": len(sims),
+           "sequences": [f"{r['session']}/{r['sequence']}" for r in records], "preset": args.preset or "default",
+           "overrides": args.overrides, "frames_per_sequence": sims[0].frames_per_sequence, "wall_s": round(wall, 1),
+           **flat_figures(figs)}
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()
