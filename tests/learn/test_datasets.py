@@ -196,3 +196,26 @@ def test_frame_split_blocks_are_disjoint_in_time(seqs):
     te = {t for _, t, _ in data.test.samples}
     assert tr and te and max(tr) < min(va | te) and (not va or max(va) < min(te))
     assert data.annotation_sources[SEQ].startswith("simulator ground truth")
+
+
+def test_dataset_key_changes_with_a_new_session_or_a_new_annotation():
+    """A trained model's cache key hashes the dataset key: the same sequences
+    give the same key in any order; another session's sequence, a re-annotated
+    sequence (a new shape-stage key) or another split is another dataset, so
+    training runs again."""
+    from dataclasses import replace
+
+    from egopressure.learn.datasets import AnnotatedSequence, dataset_key
+    from egopressure.stages.contract import StageRef
+
+    def seq(session: str, name: str, shape_key: str = "s1") -> AnnotatedSequence:
+        ref = lambda stage, key: StageRef(name, stage, key, f"/{session}/{name}/{stage}.h5", session)  # noqa: E731
+        return AnnotatedSequence(ref("ingest", "i1"), ref("sync", "y1"), ref("tracking", "t1"), ref("shape", shape_key))
+
+    cfg, split = DatasetConfig(), SplitConfig()
+    a, b = seq("lab-1", "p_001_index_press_high_right"), seq("lab-1", "p_002_index_press_high_right")
+    key = dataset_key([a, b], cfg, split)
+    assert dataset_key([b, a], cfg, split) == key
+    assert dataset_key([a, b, seq("lab-2", "p_003_press_palm_low_left")], cfg, split) != key  # a session added
+    assert dataset_key([a, replace(b, shape=replace(b.shape, key="s2"))], cfg, split) != key  # re-annotated
+    assert dataset_key([a, b], cfg, SplitConfig(train_cameras=("d",))) != key
