@@ -113,4 +113,4 @@ def test_fidelity_benchmark_end_to_end(tmp_path, capsys):
         assert key in last, key
     assert last["tips_mm_shape_median_index_press"] > 0
     assert last["L_M_shape_median_overall"] < last["L_M_init_median_overall"]  # the fit improves on init
-    assert last["wall_s"] <= seconds
+    assert last["wall_s"] <= seconds + 0.05  # rounded to 0.1 s

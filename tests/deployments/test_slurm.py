@@ -162,60 +162,65 @@ def test_a_retired_worker_is_replaced_by_a_new_job():
         addresses: set[str] = set()
         deadline = time.monotonic() + 120
         while len(addresses) < 2 and time.monotonic() < deadline:
-            workers = cluster.scheduler_info["workers"]
+            workers = dict(cluster.scheduler.workers)  # the in-process scheduler's own (scheduler_info lags)
             addresses |= set(workers)
+            names = {w.name for w in workers.values()}
             if addresses:
                 replace_retired(cluster)
             time.sleep(0.5)
-        names = {w["name"] for w in cluster.scheduler_info["workers"].values()}
         _close_cleanly(cluster)
     assert len(addresses) >= 2, "the retired worker was not replaced"
     assert names <= {"LocalCluster-0"}  # the same planned job, submitted again
 
 
 def _close_cleanly(cluster, timeout_s: float = 30) -> None:
-    """Wait for a job that is starting, and drop one whose start failed:
-    dask_jobqueue's LocalJob cannot close a job without a pid (int(None))."""
+    """Wait for a submission in flight (the cluster holds its lock while it
+    starts jobs), and drop a job whose start failed: dask_jobqueue's LocalJob
+    cannot close a job without a pid (int(None))."""
     import time
 
     from deployments.slurm import drop_unstarted_jobs
 
     settle = time.monotonic() + timeout_s
-    while any(getattr(job, "job_id", 0) is None for job in cluster.workers.values()) and time.monotonic() < settle:
+    while time.monotonic() < settle and (cluster._lock.locked() or any(
+            getattr(job, "job_id", 0) is None for job in cluster.workers.values())):
         drop_unstarted_jobs(cluster)
         time.sleep(0.2)
+    drop_unstarted_jobs(cluster)
 
 
 @pytest.mark.services
 def test_a_job_that_failed_to_start_is_submitted_again(tmp_path):
-    """The first submission fails (the job's python does not exist: its worker
-    never registers); `replace_retired` forgets that job, so once the cause is
-    gone (here: the spec's python fixed, as a lab fixes a node) the same planned
-    job is submitted again and its worker registers. Without the drop the
-    failed job would hold its place in the plan for good."""
-    import sys
+    """A submission that fails (here the job's python does not exist, so its
+    worker never registers) leaves dask_jobqueue a job that never started;
+    a plain rescale keeps it for good, `replace_retired` drops it and submits
+    the planned job again (a new job: here it fails the same way, the cause
+    is still there). No worker ever starts, so nothing is left running (the
+    lifetime test above has a resubmitted job's worker register)."""
     import time
 
+    from distributed.core import Status
     from dask_jobqueue.local import LocalCluster
 
-    from deployments.slurm import replace_retired, unstarted_jobs
+    from deployments.slurm import drop_unstarted_jobs, replace_retired, unstarted_jobs
+
+    def wait_unstarted(timeout_s: float = 60):
+        deadline = time.monotonic() + timeout_s
+        while not unstarted_jobs(cluster) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        return unstarted_jobs(cluster)
 
     with LocalCluster(cores=1, processes=1, memory="1GB", interface=None, python=str(tmp_path / "no-python"),
                       scheduler_options={"host": "127.0.0.1", "dashboard_address": None}) as cluster:
         cluster.scale(jobs=1)
-        deadline = time.monotonic() + 60
-        while not unstarted_jobs(cluster) and time.monotonic() < deadline:
-            time.sleep(0.2)
-        assert unstarted_jobs(cluster) == ["LocalCluster-0"]
+        assert wait_unstarted() == ["LocalCluster-0"]
+        first = cluster.workers["LocalCluster-0"]
         cluster.scale(jobs=1)  # a plain rescale keeps the failed job: nothing is submitted
         time.sleep(1)
-        assert unstarted_jobs(cluster) == ["LocalCluster-0"] and not cluster.scheduler_info["workers"]
-        for spec in (cluster.new_spec, *cluster.worker_spec.values()):
-            spec["options"]["python"] = sys.executable
+        assert cluster.workers.get("LocalCluster-0") is first
         replace_retired(cluster)
-        deadline = time.monotonic() + 90
-        while not cluster.scheduler_info["workers"] and time.monotonic() < deadline:
-            time.sleep(0.5)
-        names = {w["name"] for w in cluster.scheduler_info["workers"].values()}
-        _close_cleanly(cluster)
-    assert names == {"LocalCluster-0"}
+        assert first.status == Status.failed  # forgotten (and closable)
+        assert wait_unstarted() == ["LocalCluster-0"]
+        assert cluster.workers["LocalCluster-0"] is not first  # the planned job, submitted again
+        drop_unstarted_jobs(cluster)  # nothing without a pid is left for dask_jobqueue to close
+        assert not cluster.workers
