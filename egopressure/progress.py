@@ -31,7 +31,7 @@ class Progress:
 
     def child(self, prefix: str) -> "Progress":
         """A view that prefixes metric names with `prefix/`."""
-        return _Prefixed(self, prefix)
+        return Prefixed(self, prefix)
 
 
 NULL_PROGRESS = Progress()
@@ -39,7 +39,9 @@ NULL_PROGRESS = Progress()
 
 
 @dataclass
-class _Prefixed(Progress):
+class Prefixed(Progress):
+    """`parent` with `prefix/` in front of every metric and progress name (`Progress.child`)."""
+
     parent: Progress
     prefix: str
 

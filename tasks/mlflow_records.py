@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
-from egopressure.progress import Progress
+from egopressure.progress import Prefixed, Progress
 
 log = logging.getLogger("egopressure.tasks")
 
@@ -211,7 +211,7 @@ def stop_system_metrics(monitor) -> None:
 # -- one stage's metrics ------------------------------------------------------------------------------------
 
 
-class StageProgress(Progress):
+class StageProgress(Prefixed):
     """The progress a stage task hands its stage (and through which it logs the
     stage's result metrics), in front of the run's sinks:
 
@@ -230,7 +230,7 @@ class StageProgress(Progress):
     """
 
     def __init__(self, parent: Progress, stage: str):
-        self.parent = parent
+        super().__init__(parent, stage)
         self.stage = stage
         self._raw_last: dict[str, int] = {}  # the last step the stage reported, per series
         self._sent_last: dict[str, int] = {}  # the last step sent, per series
@@ -261,18 +261,6 @@ class StageProgress(Progress):
         sent = step + self._offset.get(key, 0)
         self._sent_last[key] = sent
         self.parent.metric(key, value, sent)
-
-    def advance(self, what: str, done: int, total: int) -> None:
-        self.parent.advance(f"{self.stage}/{what}", done, total)
-
-    def message(self, text: str) -> None:
-        self.parent.message(text)
-
-    def artifact(self, path: str, kind: str = "") -> None:
-        self.parent.artifact(path, kind)
-
-    def flush(self) -> None:
-        self.parent.flush()
 
 
 def _clean(name: str) -> str:
