@@ -5,21 +5,15 @@ sequences)."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
-
+from benchmark_scripts import load_benchmark
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("annotate_bench", ROOT / "benchmarks" / "annotate.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("annotate")
 
 
 @pytest.mark.slow

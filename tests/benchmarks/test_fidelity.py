@@ -7,21 +7,15 @@ quick preset; 137 and 170 s measured at load averages 8-9 on the shared 2-core m
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import time
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
-
+from benchmark_scripts import load_benchmark
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("fidelity_bench", ROOT / "benchmarks" / "fidelity.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("fidelity")
 
 
 def _record(session: str, family: str, tips_shape: float, lm_shape_contact: float | None, mae: float,

@@ -4,7 +4,6 @@ pipeline's annotation is scored on the ground truth's test samples."""
 
 from __future__ import annotations
 
-import importlib.util
 import shutil
 from pathlib import Path
 
@@ -12,7 +11,8 @@ import h5py
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+from benchmark_scripts import load_benchmark
+
 SEQ = "p_001_index_press_high_right"
 
 
@@ -72,10 +72,7 @@ def test_build_dataset_rejects_bad_seeds():
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("pressure_tables_bench", ROOT / "benchmarks" / "pressure_tables.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("pressure_tables")
 
 
 def _perturbed_copy(gt_ws: Path, out: Path, sequence_id: str) -> None:
