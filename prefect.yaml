@@ -64,6 +64,7 @@ deployments:
           egopressure.workspace: "{{ $EGOPRESSURE_WORKSPACE }}"
         parameters:
           session_dir: "{{ event.payload.session_dir }}"
+          content_key: "{{ event.payload.content_key }}"
     work_pool:
       name: egopressure
 

@@ -10,11 +10,9 @@ be Pending or Running at once, wherever they come from (inbox, trigger,
 backfill); the others wait as Scheduled ("AwaitingConcurrencySlot") and
 start when a slot frees. It also carries the trigger on
 `egopressure.session.complete` (`deployments.watcher.session_complete_trigger`),
-and, with `--events`, this process runs the inbox observer that emits it
-(default: the 60 s scan alone; events are opt-in until the race in
-docs/operations.md "Known issues" is fixed: a session delivered while the
-Prefect server restarted was started twice, once by its delayed event and once
-by the scan's fallback for the claim).
+and this process runs the inbox observer that emits it (`--no-events`: the
+60 s scan alone). The scan stays the fallback; a late event for a session the
+fallback already started ends as a Cancelled duplicate (`flows.intake`).
 
 ```
 PREFECT_API_URL=http://127.0.0.1:4200/api MLFLOW_TRACKING_URI=http://127.0.0.1:5000 \
@@ -57,10 +55,10 @@ class ServiceSettings:
     max_runs: int = 2
     """process-session runs at once, server-wide: the deployment's concurrency
     limit (collision strategy ENQUEUE: further runs wait as Scheduled)."""
-    events: bool = False
+    events: bool = True
     """Run the inbox observer (watchdog) that announces complete sessions as
     `egopressure.session.complete` events, and the deployment trigger on them;
-    False: the polling scan alone."""
+    False (`--no-events`): the polling scan alone."""
 
     def __post_init__(self) -> None:
         if int(self.max_runs) < 1:
@@ -200,8 +198,9 @@ def parse_args(argv: list[str] | None = None) -> ServiceSettings:
     p.add_argument("--limit", type=int, default=4, help="runs this process executes at once (default 4)")
     p.add_argument("--max-runs", type=int, default=2,
                    help="process-session runs at once, server-wide (the deployment's concurrency limit; default 2)")
-    p.add_argument("--events", dest="events", action="store_true",
-                   help="also run the inbox observer and the event trigger (default: the polling scan alone)")
+    p.add_argument("--events", dest="events", action=argparse.BooleanOptionalAction, default=True,
+                   help="run the inbox observer and the event trigger beside the polling scan (default); "
+                        "--no-events: the scan alone")
     a = p.parse_args(argv)
     try:
         return ServiceSettings(a.inbox, a.workspace, a.config, a.overrides, a.interval, a.settle, a.limit,

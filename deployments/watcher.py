@@ -117,7 +117,8 @@ def _start_run(candidate_path: Path, sid: str, key: str, workspace: str, config:
     from prefect.deployments import run_deployment
 
     return run_deployment(deployment, parameters={"session_dir": str(candidate_path.resolve()),
-                                                  "workspace": str(Path(workspace).resolve()), "config": config},
+                                                  "workspace": str(Path(workspace).resolve()), "config": config,
+                                                  "content_key": key},
                           flow_run_name=inbox_run_name(sid, key), tags=inbox_run_tags(candidate_path, key),
                           idempotency_key=inbox_idempotency_key(workspace, sid, key), timeout=0, as_subflow=False)
 
@@ -158,8 +159,10 @@ def session_complete_trigger(workspace: str | Path, enabled: bool = True):
     `egopressure.session.complete` event of `workspace` (absolute path;
     matched on the event's `egopressure.workspace` label, so one server can
     serve several workspaces), with the event's session folder as
-    `session_dir`. The run's other parameters are the deployment's
-    (`workspace`; no `config`: the run reads the service config)."""
+    `session_dir` and its content key as `content_key` (so a late event
+    never processes the content twice: `flows.intake`). The run's other
+    parameters are the deployment's (`workspace`; no `config`: the run reads
+    the service config)."""
     from prefect.events import DeploymentEventTrigger
 
     ws = str(Path(workspace).resolve())
@@ -168,7 +171,8 @@ def session_complete_trigger(workspace: str | Path, enabled: bool = True):
         description="start process-session for a session the inbox observer announced (deployments/watcher.py)",
         expect={SESSION_COMPLETE_EVENT}, match={"prefect.resource.id": f"{SESSION_RESOURCE_PREFIX}*",
                                                 WORKSPACE_LABEL: ws},
-        parameters={"session_dir": "{{ event.payload.session_dir }}"})
+        parameters={"session_dir": "{{ event.payload.session_dir }}",
+                    "content_key": "{{ event.payload.content_key }}"})
 
 
 def emit_session_complete(candidate: Candidate, workspace: str | Path, deployment: str = PROCESS_DEPLOYMENT,

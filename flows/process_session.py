@@ -23,6 +23,7 @@ from typing import Any
 
 from prefect import flow, get_run_logger
 from prefect.context import TagsContext
+from prefect.states import State
 
 from egopressure.config import PipelineConfig, config_to_yaml, validate_config
 from egopressure.fit.calibration import calibration_plan
@@ -33,6 +34,7 @@ from egopressure.stages.qa import groundtruth_for
 from egopressure.stages.registry import STAGES
 from egopressure.status import save_run_config, workspace_config
 from flows.failures import ORCHESTRATION_LOST, failed_on_its_own
+from flows.intake import duplicate_state
 from flows.monitoring import publish_run_views, session_tags, tag_current_flow_run
 from flows.qa_publish import publish_qa
 from flows.runtime import (RunRecord, artifact_location, make_task_runner, submit_stage, torch_threads,
@@ -42,14 +44,20 @@ from tasks.mlflow_records import MlflowProgress, create_run, end_run
 
 
 @flow(name="process-session", log_prints=True)
-def process_session(session_dir: str, workspace: str, config: dict[str, Any] | None = None) -> list[dict]:
+def process_session(session_dir: str, workspace: str, config: dict[str, Any] | None = None,
+                    content_key: str | None = None) -> list[dict] | State:
     """Process every sequence of the raw session at `session_dir` into the
     workspace's store. `config` is a (partial) pipeline config mapping; None:
     the config the workspace runs (`egopressure.status.workspace_config`: its
-    service's, else its latest run's).
+    service's, else its latest run's). `content_key` (the inbox's hash of the
+    session's files) marks an intake run: the trigger's and the watcher's
+    runs pass it, and a second intake run of the same content ends at once
+    as Cancelled, naming the first (`flows.intake`).
     Returns one row per stage task: sequence, stage, status (ran / cached /
     failed), stage key and metrics."""
     logger = get_run_logger()
+    if (duplicate := duplicate_state(session_dir, content_key)) is not None:
+        return duplicate
     ws = workspace_dirs(workspace)
     cfg = validate_config(config) if config is not None else workspace_config(ws)
     tag_current_flow_run(session_tags(session_dir))  # session, participant, sequence tags in the UI

@@ -167,7 +167,6 @@ services:
 
   inbox-observer:
     <<: *app
-    profiles: ["events"]  # opt-in (`--profile events`): see docs/operations.md, Known issues
     # No health probe: it serves no port. Docker restarts it if it exits, and the
     # inbox-watcher deployment's 60 s scan starts whatever it missed meanwhile.
     command: ["python", "-m", "deployments.watcher", "--inbox", "/data/inbox", "--workspace", "/data/workspace",

@@ -203,18 +203,22 @@ def test_changed_content_is_announced_again(source, tmp_path):
 
 SERVE_STAND_IN = textwrap.dedent('''
     """A stand-in process-session deployment with production's options
-    (deployments.serve.process_session_options) and production's observer
-    (deployments.serve.start_intake)."""
+    (deployments.serve.process_session_options), production's observer
+    (deployments.serve.start_intake) and production's first step
+    (flows.intake.duplicate_state)."""
     import sys, time
     from pathlib import Path
 
     from prefect import flow, serve
 
     from deployments.serve import ServiceSettings, process_session_options, start_intake
+    from flows.intake import duplicate_state
 
 
     @flow(name="process-session")
-    def stand_in(session_dir: str, workspace: str, config: dict | None = None) -> str:
+    def stand_in(session_dir: str, workspace: str, config: dict | None = None, content_key: str | None = None):
+        if (duplicate := duplicate_state(session_dir, content_key)) is not None:
+            return duplicate
         time.sleep(1.0)
         return session_dir
 
@@ -254,6 +258,20 @@ def serve_stand_in(root: Path, inbox: Path, ws: Path, settle: float, max_runs: i
         time.sleep(0.5)
     svc.stop()
     raise TimeoutError(f"stand-in deployment not served after 120 s:\n{svc.tail()}")
+
+
+def _wait_terminal(deployment_id, n: int, runner, timeout_s: float = 90.0) -> list:
+    """The deployment's runs once there are `n` and all are terminal."""
+    from deployments import prefect_api as api
+
+    deadline = time.monotonic() + timeout_s
+    runs = []
+    while time.monotonic() < deadline:
+        runs = deployment_runs(deployment_id)
+        if len(runs) >= n and all(r.state and r.state.type.value in api.TERMINAL for r in runs):
+            return runs
+        time.sleep(1.0)
+    raise AssertionError(f"expected {n} terminal runs, got {[(r.name, r.state) for r in runs]}:\n{runner.tail()}")
 
 
 def deployment_runs(deployment_id) -> list:
@@ -315,4 +333,54 @@ def test_a_session_copied_into_the_inbox_starts_one_run_through_the_trigger(pref
     finally:
         runner.stop()
         with api.client() as c:  # the session-wide server outlives this test: leave no deployment behind
+            c.delete_deployment(c.read_deployment_by_name(PROCESS_DEPLOYMENT).id)
+
+
+@pytest.mark.services
+@pytest.mark.slow
+def test_an_event_delivered_after_the_fallback_started_the_run_processes_nothing_twice(prefect_server, source,
+                                                                                        tmp_path):
+    """The race of a Prefect server restart (docs/operations.md): the watcher's
+    fallback started the session's run because its event went unanswered, and
+    the events worker delivers the event later. The trigger creates a second
+    run; it must end at once as Cancelled, naming the first, which completes."""
+    from deployments import prefect_api as api
+    from deployments.inbox import Candidate, snapshot
+    from deployments.names import PROCESS_DEPLOYMENT
+    from deployments.watcher import _identify, _start_run, emit_session_complete
+
+    inbox, ws = tmp_path / "inbox", tmp_path / "ws"
+    inbox.mkdir()
+    runner = serve_stand_in(tmp_path, inbox, ws, settle=1.0, max_runs=2, env=prefect_server.env)
+    try:
+        with api.client() as c:
+            dep = c.read_deployment_by_name(PROCESS_DEPLOYMENT)
+        d = tmp_path / "delivered" / "sess"  # not in the observed inbox: the test plays both paths
+        shutil.copytree(source, d)
+        cand = Candidate(d, snapshot(d), True)
+        sid, key = _identify(cand, Ledger(ws))
+        first = _start_run(d, sid, key, str(ws), None, PROCESS_DEPLOYMENT)  # the fallback's run
+        # the late event: emitted as the observer does, its API look-up having missed the run (server down)
+        row = emit_session_complete(cand, ws, lookup=lambda *_: None)
+        assert row["action"] == "announced"
+        runs = _wait_terminal(dep.id, 2, runner)
+        assert len(runs) == 2, [(r.name, r.state) for r in runs]
+        by_id = {str(r.id): r for r in runs}
+        done = by_id.pop(str(first.id))
+        (late,) = by_id.values()
+        assert done.state.name == "Completed", (done.state, runner.tail())
+        assert late.state.is_cancelled(), (late.state, runner.tail())
+        assert late.parameters["content_key"] == key and late.parameters["session_dir"] == str(d.resolve())
+        assert str(first.id) in late.state.message and "duplicate intake" in late.state.message
+
+        # a run started by hand (no content key) of the same folder is not an intake run: it runs
+        from prefect.deployments import run_deployment
+
+        by_hand = run_deployment(PROCESS_DEPLOYMENT, parameters={"session_dir": str(d.resolve()),
+                                                                 "workspace": str(ws.resolve())}, timeout=0)
+        runs = _wait_terminal(dep.id, 3, runner)
+        assert next(r for r in runs if r.id == by_hand.id).state.name == "Completed"
+    finally:
+        runner.stop()
+        with api.client() as c:
             c.delete_deployment(c.read_deployment_by_name(PROCESS_DEPLOYMENT).id)
