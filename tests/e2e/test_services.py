@@ -143,7 +143,10 @@ def test_inbox_sessions_processed_once_with_tags_tasks_and_mlflow(lab, integrati
         fr = runs[0]
         assert fr.state.name == "Completed", fr.state.message
         assert fr.deployment_id == process_deployment.id
-        assert fr.idempotency_key.startswith("inbox-")
+        # an intake run, from the trigger (events, the default; Prefect's key "automation <id>, action 0, ...")
+        # or the scan (idempotency key inbox-...): it carries the content key of its ledger entry
+        assert fr.idempotency_key.startswith(("inbox-", "automation ")), fr.idempotency_key
+        assert fr.parameters["content_key"][:12] == api.tag_value(fr.tags, "content")[0]
         assert {f"session:{sid}", f"participant:p_{participant:03d}", "inbox",
                 *(f"sequence:{s}" for s in seqs)} <= set(fr.tags)
         assert len(api.tag_value(fr.tags, "content")) == 1
