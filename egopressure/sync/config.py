@@ -55,6 +55,12 @@ class SyncConfig(ConfigBase):
     pad_mode: Literal["nearest", "linear"] = "nearest"
     """Pressure per timeline frame: the pad frame nearest in (delay-compensated)
     time, or linear interpolation of the two pad frames around it."""
+    pad_clock: Literal["line", "stamps"] = "line"
+    """The pad frames' times: 'line', a least-squares line through the OS
+    arrival stamps against the frame count (the pad samples on its own
+    crystal clock; the USB arrival stamps jitter by ~0.5 ms, enough to pick the
+    neighbouring 8.3 ms frame when a frame falls halfway); 'stamps', the
+    arrival stamps as they are."""
     pad_max_offset: float = Field(1.0, gt=0)
     """A timeline frame gets no pressure (NaN, pad index -1) when the nearest
     pad frame is further than this many pad periods away (pad stream not

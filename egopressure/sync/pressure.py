@@ -5,6 +5,13 @@ arrives at OS time t holds the pressure applied at t - delay (8 ms). Each
 timeline frame takes the pad frame whose (delay-compensated) time is nearest
 to the frame's reference time, or interpolates linearly between the two pad
 frames around it; readings below the noise floor are zeroed.
+
+The OS arrival stamps carry the USB delivery's jitter (a few hundred µs),
+while the pad samples on its own clock at a constant rate. By default
+(`SyncConfig.pad_clock = "line"`) the frames' times are a least-squares line
+through the stamps against the frame count (`pad_clock_line`; a dropped frame
+is a gap of a whole number of periods), which removes the jitter and keeps
+the clock's drift against the OS clock.
 """
 
 from __future__ import annotations
@@ -44,10 +51,22 @@ class PadSelection:
         return self.index[:, 0] >= 0
 
 
+def pad_clock_line(stamps_us: np.ndarray) -> np.ndarray:
+    """(M,) µs: the least-squares line through increasing stamps (M,) µs
+    against their frame count, the count stepping by the whole number of
+    median periods between neighbours (so dropped frames keep their slots)."""
+    t = np.asarray(stamps_us, dtype=np.float64)
+    period = float(np.median(np.diff(t)))
+    count = np.concatenate([[0], np.cumsum(np.maximum(1, np.rint(np.diff(t) / period)))])
+    slope, intercept = np.polyfit(count, t, 1)
+    return intercept + slope * count
+
+
 def select_pad_frames(reference_us: np.ndarray, pad_os_us: np.ndarray, sensor_delay_us: int,
                       cfg: SyncConfig | None = None) -> PadSelection:
     """Pad frames for reference times (T,) µs, from the pad's OS arrival
-    timestamps (M,) µs and its sensor delay (µs)."""
+    timestamps (M,) µs and its sensor delay (µs); the frames' times per
+    `cfg.pad_clock`."""
     cfg = cfg or SyncConfig()
     ref = np.asarray(reference_us, dtype=np.float64)
     pad = np.asarray(pad_os_us, dtype=np.float64)
@@ -55,6 +74,8 @@ def select_pad_frames(reference_us: np.ndarray, pad_os_us: np.ndarray, sensor_de
         raise SyncError(f"pressure stream: needs at least 2 frames with OS timestamps, got {len(pad)}")
     if np.any(np.diff(pad) <= 0):
         raise SyncError("pressure stream: OS timestamps must increase")
+    if cfg.pad_clock == "line":
+        pad = pad_clock_line(pad)
     applied = pad - sensor_delay_us  # when the pressure in each grid was applied
     period = float(np.median(np.diff(applied)))
     T = len(ref)

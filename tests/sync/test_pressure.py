@@ -84,3 +84,18 @@ def test_h5py_dataset_force(tmp_path):
         a, _ = resample_pressure(f["force"], sel)
     b, _ = resample_pressure(force, sel)
     assert np.array_equal(a, b)
+
+
+def test_the_clock_line_takes_the_arrival_jitter_out_and_keeps_dropped_frames_slots():
+    rng = np.random.default_rng(3)
+    applied = 1e5 + np.arange(240) * PAD_P * (1 + 20e-6)  # a pad clock 20 ppm fast of the OS clock
+    keep = np.ones(240, bool)
+    keep[[50, 51, 120]] = False  # dropped frames
+    applied = applied[keep]
+    os_ts = np.rint(applied + 8000 + np.clip(rng.normal(0, 500, len(applied)), -1500, 1500)).astype(np.int64)
+    ref = applied[5:-5:3] + 0.45 * PAD_P  # frames near halfway between two pad frames
+    truth = np.searchsorted(applied, ref) - 1 + (ref - applied[np.searchsorted(applied, ref) - 1] > PAD_P / 2)
+    line = select_pad_frames(ref, os_ts, 8000)
+    stamps = select_pad_frames(ref, os_ts, 8000, SyncConfig(pad_clock="stamps"))
+    assert np.array_equal(line.nearest, truth)
+    assert np.mean(stamps.nearest != truth) > 0.1  # the raw stamps pick the neighbour often
