@@ -245,12 +245,16 @@ def tip_visibility(session_dir: str | os.PathLike, sequence: str, views: Sequenc
     with a vertex within `cap_radius_m` of the tip) does not occlude: the nail
     tip is clicked on the silhouette too, where the ray grazes the cap. Returns {"tips": (K, 5, 3) world m,
     "uv": (K, V, 5, 2) distorted pixels, "visible": (K, V, 5) bool,
-    "views": tuple of tokens, "sizes": {token: (width, height)}}."""
-    from egopressure.io.raw import read_raw_session
+    "views": tuple of tokens, "sizes": {token: (width, height)}}.
+    Projections use the cameras the images were rendered with
+    (`load_rendering_rig`): a person clicks on the images, whatever error the
+    session's written calibration has; the triangulation of the clicks then
+    uses the written one, as on a real rig."""
     from egopressure.synth import load_groundtruth
+    from egopressure.synth.calibration_error import load_rendering_rig
 
     gt = load_groundtruth(session_dir, sequence)
-    calib = read_raw_session(session_dir).calibration
+    calib = load_rendering_rig(session_dir).calibration
     K = gt.n_frames
     tips = np.ascontiguousarray(gt.mesh["keypoints"][:, list(TIP_KEYPOINTS)], dtype=np.float64)
     verts = gt.mesh["vertices"].astype(np.float64)

@@ -17,6 +17,8 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 
 from egopressure.configbase import ConfigBase
+from egopressure.synth.calibration_error import CalibrationErrorConfig
+from egopressure.synth.clocks import ClockErrorConfig
 from egopressure.synth.motion import GESTURES
 from egopressure.synth.scene import PAD_TEXTURES
 
@@ -62,8 +64,18 @@ class SimConfig(ConfigBase):
     """Range of exposures every camera misses at the start of a recording."""
     marker_on_ms: float = Field(300.0, gt=0)
     """When the IR markers are switched on after the first trigger, ms (they light at the next pulse)."""
-    clock_jitter_us: int = Field(2, ge=0)
-    """Jitter of the device timestamps, µs."""
+    clock_error: ClockErrorConfig = Field(default_factory=ClockErrorConfig)
+    """Device clock errors written into the raw timestamps (the ground-truth timeline stays exact):
+    camera_drift_ppm (each camera's clock rate error, uniform in +-, ppm; default 20), camera_jitter_us
+    (per-frame jitter std, µs; 100), pad_drift_ppm (the pad's sample clock, ppm; 20), pad_jitter_us
+    (the pad's OS arrival stamp jitter std, µs; 500). See `egopressure.synth.clocks.ClockErrorConfig`."""
+    calibration_error: CalibrationErrorConfig = Field(default_factory=CalibrationErrorConfig)
+    """Error of the written rig files against the cameras and markers the session is rendered with
+    (images, depth, pressure and ground truth use the exact ones): intrinsics_focal_rel (std, relative),
+    principal_point_px (std per axis, real-sensor pixels), rotation_deg and translation_mm (static poses,
+    std per axis), pad_registration_mm, pad_rotation_deg and marker_position_mm (markers.json, std).
+    Defaults: ~0.4 px RMS reprojection in the hand's workspace at color_scale 0.25, ~1 mm marker RMS.
+    All zero: the rig files are the rendering cameras. See `egopressure.synth.calibration_error`."""
     color_noise: float = Field(1.0, ge=0)
     """Colour sensor noise scale (1: ~1.6/255 std)."""
     depth_noise: float = Field(1.0, ge=0)
@@ -80,6 +92,10 @@ class SimConfig(ConfigBase):
     """Render the black-stocking forearm attached at the wrist (images only; masks stay hand-only)."""
     pose_noise: float = Field(0.4, ge=0)
     """Per-repetition articulation noise, in units of `egopressure.hand.poses.NOISE_STD_DEG`."""
+    hand_surface: Literal["fine", "fitter"] = "fitter"
+    """The rendered hand: "fitter" (the fitter's own 778-vertex model, exactly representable) or "fine"
+    (`egopressure.synth.fine_hand`: ~5x the vertices, its own skeleton and skinning, nails, creases, tissue
+    bulging under contact; ground truth in the `surface/` group)."""
     workers: int = Field(2, ge=0)
     """Rendering processes (0 or 1: render in this process). The output does not depend on it."""
 

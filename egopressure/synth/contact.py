@@ -96,6 +96,10 @@ class HandRig:
                 ks.append(out.keypoints.numpy())
         return HandPose(fp, tr, self.betas.copy(), np.concatenate(vs), np.concatenate(ns), np.concatenate(ks))
 
+    def deform_on_pad(self, vertices: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """This hand's soft tissue against the pad: `deform_on_pad` (displacement (V,) m along `normals`)."""
+        return deform_on_pad(vertices, normals)
+
 
 def place_hand(hand: HandRig, sample: TrajectorySample, anchor: str) -> HandPose:
     """Solve the translation of every sample (see the module docstring) and

@@ -7,11 +7,13 @@ Never inside the raw layout (a real rig writes no ground truth). Layout:
   participants.json      {"participants": [{id, betas (10), skin_rgb_linear (3), hands, age, height,
                           weight, gender, head_position_m, tissue_stiffness_factor}]}
   sim_config.json        the resolved SimConfig (canonical JSON)
+  rendering_rig.json     the cameras and markers the images were rendered with, and the errors of the
+                         rig files the session carries (`egopressure.synth.calibration_error`)
   <sequence>.h5          one file per sequence:
 
 attrs: format "egopressure-synth-gt/1", sequence, participant, gesture, hand_side,
        is_calibration, repetitions, texture, trigger_origin_us, trigger_period_us,
-       marker_on_index, marker_off_index, pad_sensor_delay_us
+       marker_on_index, marker_off_index, pad_sensor_delay_us, pad_clock_drift_ppm
 timeline/                the ground-truth 30 Hz timeline: one row per trigger pulse k = 0..K-1
   trigger_index   (K,) int64
   os_time_us      (K,) int64     OS time of the pulse (= the head-mounted camera's exposure)
@@ -29,6 +31,15 @@ mesh/
   normals (K, 778, 3) float32        unit normals of the LBS mesh
   keypoints (K, 21, 3) float32 m     release order, of the undeformed LBS mesh
   faces (1538, 3) int64
+surface/                 only when SimConfig.hand_surface = "fine" (attrs hand_surface "fine"; else "fitter"):
+                         the rendered truth, `egopressure.synth.fine_hand`; `mesh/` then holds the
+                         fitter's 778-vertex model at the same driving parameters (mano/), a stand-in
+  vertices (K, Vf, 3) float32 m     the deformed fine surface (what every camera and the pad saw)
+  displacement (K, Vf) float32 m    soft-tissue displacement along the fine normals
+  keypoints (K, 21, 3) float32 m    release order: the fine hand's own joints, tips = its nail-tip vertices
+                                    on the deformed surface
+  faces (Ff, 3) int64
+  nail_tip_ids (5,) int64           the nail-tip vertices (thumb, index, middle, ring, pinky)
 pressure/
   grid_kpa (K, 105, 185) float32     true pad pressure at each pulse (noise free), kPa
   uv_kpa (K, 224, 224) float32       true pressure on the hand's UV map, kPa (row = (1 - v) * 224)
@@ -40,7 +51,7 @@ cameras/<c>/                        c in d, 1..7; N rows aligned with cam-<c>/fr
   markers_visible (N, 9) bool, markers_uv (N, 9, 2) float32  IR markers drawn (depth-sensor pixels)
   dropped (D,) int64                 trigger indices dropped after the start
   ego_R (N, 3, 3), ego_T (N, 3)      head-mounted camera only: its pose per file
-  attrs: device_offset_us, n_dropped_start, mask_width, mask_height
+  attrs: device_offset_us, n_dropped_start, mask_width, mask_height, clock_drift_ppm
 ```
 
 `load_groundtruth(session_dir, sequence)` reads one sequence back.
@@ -107,21 +118,40 @@ class SequenceGroundTruth:
     mesh: dict[str, np.ndarray]
     pressure: dict[str, np.ndarray]
     cameras: dict[str, CameraGroundTruth] = field(default_factory=dict)
+    surface: dict[str, np.ndarray] = field(default_factory=dict)
+    """The `surface/` group (the fine hand), empty when the fitter's own model was rendered."""
 
     @property
     def n_frames(self) -> int:
         return len(self.timeline["trigger_index"])
 
+    @property
+    def hand_surface(self) -> str:
+        """"fine" or "fitter": which hand the session rendered."""
+        return "fine" if self.surface else "fitter"
+
+    def true_surface(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What evaluation measures against: (vertices (K, V, 3) m, faces (F, 3), keypoints (K, 21, 3) m) of
+        the rendered hand: `surface/` when present (the fine hand; compare by nearest surface point and by
+        keypoint), else `mesh/` (the fitter's model; vertex-to-vertex is valid)."""
+        g = self.surface or self.mesh
+        return g["vertices"], g["faces"], g["keypoints"]
+
 
 def write_sequence_groundtruth(path: Path, attrs: dict, timeline: dict, mano: dict, mesh: dict, pressure: dict,
-                               cameras: dict[str, dict]) -> None:
+                               cameras: dict[str, dict], surface: dict | None = None) -> None:
     """Write one `<sequence>.h5` (atomically: to a temporary name, then renamed).
-    `cameras[token]` holds the camera fields plus an "attrs" dict."""
+    `cameras[token]` holds the camera fields plus an "attrs" dict; `surface`
+    the fine hand's group (None: the fitter's model was rendered)."""
     tmp = path.with_name(path.name + ".tmp")
+    groups = [("timeline", timeline), ("mano", mano), ("mesh", mesh), ("pressure", pressure)]
+    if surface:
+        groups.append(("surface", surface))
     with h5py.File(tmp, "w", track_order=False) as f:
         for k, v in attrs.items():
             f.attrs[k] = v
-        for gname, group in (("timeline", timeline), ("mano", mano), ("mesh", mesh), ("pressure", pressure)):
+        f.attrs["hand_surface"] = "fine" if surface else "fitter"
+        for gname, group in groups:
             g = f.create_group(gname, track_order=False)
             for k, v in group.items():
                 _dataset(g, k, np.asarray(v))
@@ -154,7 +184,8 @@ def load_groundtruth(session_dir: str | os.PathLike, sequence: str) -> SequenceG
         if f.attrs.get("format") != GT_FORMAT:
             raise ValueError(f"{path}: format must be {GT_FORMAT!r}, got {f.attrs.get('format')!r}")
         attrs = {k: _py(v) for k, v in f.attrs.items()}
-        groups = {g: {k: f[g][k][()] for k in f[g]} for g in ("timeline", "mano", "mesh", "pressure")}
+        groups = {g: {k: f[g][k][()] for k in f[g]} for g in ("timeline", "mano", "mesh", "pressure", "surface")
+                  if g in f}
         cams = {}
         for token in f["cameras"]:
             g = f["cameras"][token]
@@ -165,7 +196,8 @@ def load_groundtruth(session_dir: str | os.PathLike, sequence: str) -> SequenceG
                 markers_uv=g["markers_uv"][()], dropped=g["dropped"][()], device_offset_us=int(a["device_offset_us"]),
                 n_dropped_start=int(a["n_dropped_start"]),
                 ego_R=g["ego_R"][()] if "ego_R" in g else None, ego_T=g["ego_T"][()] if "ego_T" in g else None)
-    return SequenceGroundTruth(attrs, groups["timeline"], groups["mano"], groups["mesh"], groups["pressure"], cams)
+    return SequenceGroundTruth(attrs, groups["timeline"], groups["mano"], groups["mesh"], groups["pressure"], cams,
+                               groups.get("surface", {}))
 
 
 def load_participants(session_dir: str | os.PathLike) -> list[dict]:

@@ -145,14 +145,16 @@ def publish_groundtruth_annotation(store: SequenceStore, session_dir: str | os.P
                                    progress: Progress = NULL_PROGRESS) -> StageResult:
     """Publish the `shape` stage of `store` from the simulator's ground truth
     (labelled as such, see the module docstring)."""
-    from egopressure.io.ingest import IngestedSequence
+    from egopressure.synth.calibration_error import load_rendering_rig
 
     gt = groundtruth_ref(session_dir, store.sequence)
     cfg = GroundTruthAnnotationConfig(visibility_tol_m=visibility_tol_m)
 
     def compute(out: StageWriter) -> None:
-        with IngestedSequence(ingest.path) as ing, h5py.File(sync.path, "r") as s:
-            ann = groundtruth_annotation(session_dir, store.sequence, s, ing.calibration, visibility_tol_m)
+        with h5py.File(sync.path, "r") as s:
+            # visibility in the cameras the images were rendered with, not the session's written calibration
+            ann = groundtruth_annotation(session_dir, store.sequence, s, load_rendering_rig(session_dir).calibration,
+                                         visibility_tol_m)
         write_shape_annotation(out.h5, ann)
         out.h5.attrs["annotation_source"] = GT_ANNOTATION_SOURCE
         out.h5.attrs["groundtruth_file"] = gt.path

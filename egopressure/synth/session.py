@@ -10,6 +10,15 @@ trigger pulses (`egopressure.synth.frames.render_frame`) and this process
 writes everything through `egopressure.io.raw_writer.RawSessionWriter`, and the
 ground truth beside the session (`egopressure.synth.groundtruth`).
 
+Errors a real rig has: the rig files (`rig/calibration.json`, the k4a blobs
+or the MKVs' factory calibrations, `markers.json`) hold a calibration drawn
+around the rendering cameras and markers (`SimConfig.calibration_error`,
+`egopressure.synth.calibration_error`), and the recorded device and pad
+timestamps carry clock drift and jitter (`SimConfig.clock_error`,
+`egopressure.synth.clocks`). Images, depth, IR, pressure and the ground
+truth are made with the exact cameras and clocks; the ground truth keeps
+the rendering rig (`<session>.groundtruth/rendering_rig.json`).
+
 Determinism: every random draw comes from a Generator seeded by the config's
 seed and the draw's identity (participant, sequence, camera, trigger), never
 by scheduling; no wall-clock time enters any file. The same config gives
@@ -45,7 +54,8 @@ from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.rig.camera import CAMERA_TOKENS, EGO_TOKEN, RigCalibration, rt_to_matrix
 from egopressure.rig.markers import default_marker_layout
 from egopressure.rig.timing import RigTiming
-from egopressure.synth.clocks import SequenceClock, make_sequence_clock
+from egopressure.synth.calibration_error import write_rendering_rig, written_rig
+from egopressure.synth.clocks import ClockErrors, SequenceClock, draw_clock_drifts, make_sequence_clock
 from egopressure.synth.config import SimConfig
 from egopressure.synth.frames import FrameJob, RenderContext, init_render_worker, render_chunk, render_frame
 from egopressure.synth.groundtruth import GT_FORMAT, groundtruth_dir, write_sequence_groundtruth
@@ -123,6 +133,10 @@ class _Participant:
                 "sleeve": SleeveBuilder(model) if cfg.forearm else None,
                 "uv": UVPressureSampler(model),
             }
+            if cfg.hand_surface == "fine":  # the rendered hand: egopressure.synth.fine_hand
+                from egopressure.synth.fine_hand import fine_hand_assets
+
+                self.hands[side] = fine_hand_assets(self.hands[side], model, self.info.betas)
 
 
 @dataclass
@@ -147,23 +161,28 @@ class SequencePlan:
 
 
 def plan_sequence(cfg: SimConfig, spec: SequenceSpec, part: _Participant, timing: RigTiming,
-                  os_start_us: int) -> SequencePlan:
-    """Clocks, motion, contact, pressure and head poses of one sequence."""
-    from egopressure.synth.contact import PadSensor, deform_on_pad, penetration, place_hand, pressure_grid_kpa
+                  os_start_us: int, drift_ppm: dict[str, float] | None = None) -> SequencePlan:
+    """Clocks, motion, contact, pressure and head poses of one sequence.
+    `drift_ppm`: the session's device clock drifts (`session_clock_drifts`;
+    None: drawn from `cfg` as the session draws them)."""
+    from egopressure.synth.contact import PadSensor, penetration, place_hand, pressure_grid_kpa
 
     side = spec.hand_side
     h = part.hands[side]
     rig = h["rig"]
     name = spec.name(part.info.pid)
+    ce = cfg.clock_error
+    errors = ClockErrors(session_clock_drifts(cfg) if drift_ppm is None else drift_ppm, ce.camera_jitter_us,
+                         ce.pad_jitter_us, _rng(cfg, 8, spec.index))
     clock = make_sequence_clock(
         _rng(cfg, 3, spec.index), timing, spec.n_frames, os_start_us, drop_prob=cfg.drop_prob,
-        start_drop_range=tuple(cfg.start_drops), marker_on_ms=cfg.marker_on_ms, clock_jitter_us=cfg.clock_jitter_us)
+        start_drop_range=tuple(cfg.start_drops), marker_on_ms=cfg.marker_on_ms, errors=errors)
     duration = spec.n_frames * timing.trigger_period_us / 1e6
     traj = build_trajectory(spec.gesture, side, duration, spec.repetitions, _rng(cfg, 4, spec.index),
                             pose_noise=cfg.pose_noise)
     t_frames = (clock.trigger_os_us - clock.trigger_origin_us) / 1e6
     hand = place_hand(rig, traj.sample(t_frames), spec.gesture.anchor)
-    disp = np.stack([deform_on_pad(v, n) for v, n in zip(hand.vertices, hand.normals)])
+    disp = np.stack([rig.deform_on_pad(v, n) for v, n in zip(hand.vertices, hand.normals)])
     deformed = hand.vertices + disp[..., None] * hand.normals
     stiff = part.info.stiffness
     grid = np.stack([pressure_grid_kpa(v, rig.faces, stiff) for v in hand.vertices])
@@ -182,6 +201,12 @@ def plan_sequence(cfg: SimConfig, spec: SequenceSpec, part: _Participant, timing
                         hand_side=side, repetition=spec.repetitions, is_calibration=spec.is_calibration)
     return SequencePlan(spec, name, meta, clock, hand, deformed.astype(np.float64), disp, grid, uv, pad_kpa, counts,
                         ego_R, ego_T, penetration(hand.vertices).max(axis=1))
+
+
+def session_clock_drifts(cfg: SimConfig) -> dict[str, float]:
+    """Clock rate errors (ppm) of the session's devices: per camera token and
+    the pad (`egopressure.synth.clocks.draw_clock_drifts`), one draw per session."""
+    return draw_clock_drifts(cfg.clock_error, _rng(cfg, 7))
 
 
 # -- the render pool -----------------------------------------------------------------
@@ -263,16 +288,21 @@ def simulate_session(out_dir: str | os.PathLike, cfg: SimConfig | None = None,
             raise FileExistsError(f"{d}: not empty; the simulator writes a session into an empty folder")
     gt.mkdir(parents=True, exist_ok=True)
     timing = RigTiming()
+    # `calib` and `markers` render everything; the rig files get the calibration error
+    # (`egopressure.synth.calibration_error`), the ground truth the rendering rig.
     calib = make_rig_calibration(cfg.seed, cfg.color_scale, cfg.depth_scale, cfg.distortion)
     markers = default_marker_layout()
+    written_calib, written_markers = written_rig(calib, markers, cfg.calibration_error, cfg.seed)
     writer = RawSessionWriter(out, cfg.session_id, rig_name=RIG_NAME, jpeg_quality=cfg.jpeg_quality,
                               created_utc=cfg.created_utc, layout=layout)
     devices = None
     if layout == "mkv":
         from egopressure.synth.mkv import synthetic_devices
 
-        devices = synthetic_devices(calib, timing)
-    writer.write_rig(calib, markers.to_json(), timing, devices)
+        devices = synthetic_devices(written_calib, timing)
+    writer.write_rig(written_calib, written_markers.to_json(), timing, devices)
+    write_rendering_rig(gt, calib, markers, written_calib, written_markers, cfg.calibration_error)
+    drifts = session_clock_drifts(cfg)
     noise = NoiseParams(cfg.color_noise, cfg.depth_noise, cfg.depth_holes, cfg.ir_noise, cfg.blur_sigma_px)
     ctx = RenderContext(calib, markers.positions.copy(), cfg.seed, noise, cfg.jpeg_quality, scene_seed=cfg.seed)
     specs = plan_sequences(cfg)
@@ -286,7 +316,7 @@ def simulate_session(out_dir: str | os.PathLike, cfg: SimConfig | None = None,
             if spec.participant_index not in parts:
                 parts[spec.participant_index] = _Participant(cfg, spec.participant_index)
             part = parts[spec.participant_index]
-            plan = plan_sequence(cfg, spec, part, timing, os0 + spec.index * SEQUENCE_SPACING_US)
+            plan = plan_sequence(cfg, spec, part, timing, os0 + spec.index * SEQUENCE_SPACING_US, drifts)
             progress.message(f"synth: {plan.name} ({spec.n_frames} frames)")
             _write_sequence(writer, plan, part, calib, renderer, cfg, gt, markers.positions,
                             lambda n: progress.advance("frames", done + n, total_frames))
@@ -308,7 +338,7 @@ def _write_sequence(writer: RawSessionWriter, plan: SequencePlan, part: _Partici
     clock = plan.clock
     seq = writer.sequence(plan.meta)
     seq.write_marker_log(clock.marker_log)
-    seq.write_pressure(plan.pad_counts, clock.pad_os_us)
+    seq.write_pressure(plan.pad_counts, clock.pad_recorded_us)  # the host's stamps (jitter); the truth stays in clock
     h = part.hands[plan.spec.hand_side]
     faces = h["rig"].faces
     app = h["appearance"]
@@ -357,7 +387,7 @@ def _write_groundtruth(path: Path, plan: SequencePlan, part: _Participant, calib
         "repetitions": int(plan.spec.repetitions), "texture": part.texture,
         "trigger_origin_us": int(clock.trigger_origin_us), "trigger_period_us": int(clock.trigger_period_us),
         "marker_on_index": int(clock.marker_on_index), "marker_off_index": int(clock.marker_off_index),
-        "pad_sensor_delay_us": int(clock.pad_sensor_delay_us),
+        "pad_sensor_delay_us": int(clock.pad_sensor_delay_us), "pad_clock_drift_ppm": float(clock.pad_drift_ppm),
     }
     timeline = {
         "trigger_index": np.arange(K, dtype=np.int64), "os_time_us": clock.trigger_os_us,
@@ -371,6 +401,11 @@ def _write_groundtruth(path: Path, plan: SequencePlan, part: _Participant, calib
         "normals": hand.normals.astype(np.float32), "keypoints": hand.keypoints.astype(np.float32),
         "faces": part.hands[plan.spec.hand_side]["rig"].faces,
     }
+    surface = None
+    if "fitter_rig" in part.hands[plan.spec.hand_side]:  # fine hand: mesh/ = the fitter's stand-in
+        from egopressure.synth.fine_hand import groundtruth_groups
+
+        mesh, surface = groundtruth_groups(hand, plan.deformed, plan.displacement, part.hands[plan.spec.hand_side])
     pressure = {
         "grid_kpa": plan.grid_kpa.astype(np.float32), "uv_kpa": plan.uv_kpa.astype(np.float32),
         "pad_pressure_time_us": clock.pad_pressure_time_us, "pad_kpa": plan.pad_kpa.astype(np.float32),
@@ -384,13 +419,15 @@ def _write_groundtruth(path: Path, plan: SequencePlan, part: _Participant, calib
             "mask": np.stack(masks[t]), "markers_visible": np.stack(mvis[t]), "markers_uv": np.stack(muv[t]),
             "dropped": rec.dropped,
             "attrs": {"device_offset_us": int(rec.device_offset_us), "n_dropped_start": int(rec.n_dropped_start),
+                      "clock_drift_ppm": float(rec.drift_ppm),
                       "mask_width": int(intr.width), "mask_height": int(intr.height)},
         }
         if t == EGO_TOKEN:
             c["ego_R"] = plan.ego_R[rec.trigger_index]
             c["ego_T"] = plan.ego_T[rec.trigger_index]
         cams[t] = c
-    write_sequence_groundtruth(path, attrs, timeline, mano, mesh, pressure, cams)
+    write_sequence_groundtruth(path, attrs, timeline, mano, mesh, pressure, cams, surface=surface)
 
 
-__all__ = ["SequencePlan", "SequenceSpec", "plan_sequence", "plan_sequences", "simulate_session"]
+__all__ = ["SequencePlan", "SequenceSpec", "plan_sequence", "plan_sequences", "session_clock_drifts",
+           "simulate_session"]

@@ -141,7 +141,9 @@ def test_exact_clicks_recover_ground_truth_tips(sim_session_dir, sim_seq, exact_
     assert set(tips.reason[~multi]) <= {"single view"}
     err_mm = np.linalg.norm(tips.point[multi] - gt[tips.frame[multi], tips.finger[multi]], axis=-1) * 1000
     assert err_mm.max() < 1.0, err_mm.max()
-    assert np.nanmax(tips.max_residual_px) < 0.05
+    # the clicks are where the rendering cameras put the tips; the residual left is the session's written
+    # calibration error (egopressure.synth.calibration_error, ~0.2 px RMS at the tiny preset's resolution)
+    assert np.nanmax(tips.max_residual_px) < 0.6
 
 
 def test_reprojection_filter_drops_an_outlier_click(sim_session_dir, sim_seq, exact_clicks):
@@ -156,7 +158,18 @@ def test_reprojection_filter_drops_an_outlier_click(sim_session_dir, sim_seq, ex
     two = int(np.flatnonzero(tips.n_clicked == 2)[0])
     uv = c.uv.copy()
     uv[tip_clicks(three)[0]] += [6.0, -5.0]  # one bad view of a tip seen 3+ times: rejected, tip kept
-    uv[tip_clicks(two)[0]] += [6.0, -5.0]  # a 2-view tip with an inconsistent view: dropped
+    # a 2-view tip with an inconsistent view: dropped. Two views absorb a shift along their epipolar line,
+    # so of two orthogonal shifts of 7.8 px take the one that leaves the larger residual with no threshold
+    i2 = tip_clicks(two)[0]
+
+    def residual(shift):
+        moved = c.uv.copy()
+        moved[i2] += shift
+        t = _triangulate(sim_seq, ManualClicks(c.sequence, c.frame, c.camera, c.finger, moved, c.annotator, c.line,
+                                               c.source), max_reprojection_px=50.0)
+        return t.max_residual_px[two]
+
+    uv[i2] += max(([6.0, -5.0], [5.0, 6.0]), key=residual)
     bad = ManualClicks(c.sequence, c.frame, c.camera, c.finger, uv, c.annotator, c.line, c.source)
     t2 = _triangulate(sim_seq, bad)
     assert t2.kept[three] and t2.n_used[three] == tips.n_clicked[three] - 1

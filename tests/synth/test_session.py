@@ -10,6 +10,7 @@ import trimesh
 from egopressure.io.raw import read_raw_session
 from egopressure.rig.camera import CAMERA_TOKENS, STATIC_TOKENS, project_points
 from egopressure.rig.pad import NOISE_FLOOR_KPA, counts_to_kpa, kpa_to_counts
+from egopressure.synth.calibration_error import load_rendering_rig
 from egopressure.synth.groundtruth import groundtruth_dir, load_groundtruth
 from egopressure.synth.session import simulate_session
 
@@ -81,10 +82,11 @@ def test_dropped_start_frames_are_really_missing(raw, tiny_session):
 def test_ir_markers_project_where_the_calibration_says(raw, tiny_session):
     seq = raw.sequences[PRESS]
     gt = load_groundtruth(tiny_session, PRESS)
-    pos = raw.markers.positions
+    rig = load_rendering_rig(tiny_session)  # the images come from these, not the written calibration
+    pos = rig.markers.positions
     checked = 0
     for t in STATIC_TOKENS:
-        cal = raw.calibration[t]
+        cal = rig.calibration[t]
         M = cal.world_to_depth()
         ref = project_points(pos, M[:3, :3], M[:3, 3], cal.depth)
         g = gt.cameras[t]
@@ -133,7 +135,8 @@ def test_pressure_only_while_touching_and_tracks_penetration(raw, gt_press, tiny
 def test_pad_delay_is_8_ms(raw, gt_press):
     seq = raw.sequences[PRESS]
     p = gt_press.pressure
-    assert np.array_equal(seq.pressure_timestamp_us - p["pad_pressure_time_us"], np.full(len(p["pad_kpa"]), 8000))
+    jitter = seq.pressure_timestamp_us - p["pad_pressure_time_us"] - 8000  # the USB arrival jitter (500 us sd)
+    assert np.abs(jitter).max() <= 3 * 500 + 1 and abs(jitter.mean()) < 300 and jitter.std() > 100
     assert raw.timing.pad_sensor_delay_us == 8000
     # Each grid holds the pressure applied 8 ms before its stamp: compare with the true pressure at the
     # pulses for the 8 ms hypothesis and for 0 / 16 ms.
@@ -146,7 +149,8 @@ def test_pad_delay_is_8_ms(raw, gt_press):
         errs[delay] = np.abs(counts_to_kpa(force[j]) - grid).sum()
     assert errs[8000] < errs[0] and errs[8000] < errs[16000]
     j = gt_press.timeline["pad_frame"]
-    assert np.array_equal(j, np.abs(seq.pressure_timestamp_us[None, :] - (t_k[:, None] + 8000)).argmin(axis=1))
+    arrival = p["pad_pressure_time_us"] + 8000  # the stamps without their jitter
+    assert np.array_equal(j, np.abs(arrival[None, :] - (t_k[:, None] + 8000)).argmin(axis=1))
 
 
 def _raycast_mask(vertices, faces, cal, shape):
@@ -170,14 +174,14 @@ def _raycast_mask(vertices, faces, cal, shape):
 
 
 def test_masks_equal_the_hands_projection(bare_hand_session):
-    raw = read_raw_session(bare_hand_session)
     name = "p_001_index_press_high_right"
     gt = load_groundtruth(bare_hand_session, name)
     faces = gt.mesh["faces"]
     ious = []
     contact = np.flatnonzero(gt.timeline["contact"])
+    rig = load_rendering_rig(bare_hand_session)  # the cameras the masks were rendered with
     for t in STATIC_TOKENS:
-        cal = raw.calibration[t]
+        cal = rig.calibration[t]
         g = gt.cameras[t]
         rows = [r for r in (g.row_of_trigger(int(contact[len(contact) // 2])), len(g.trigger_index) - 1) if r is not None]
         for r in rows[:1] if t not in ("1", "5") else rows:
@@ -191,8 +195,9 @@ def test_masks_equal_the_hands_projection(bare_hand_session):
 
 def test_masks_stay_hand_only_with_the_forearm(raw, tiny_session, gt_press):
     faces = gt_press.mesh["faces"]
+    rig = load_rendering_rig(tiny_session)
     for t in ("1", "4", "6"):
-        cal = raw.calibration[t]
+        cal = rig.calibration[t]
         g = gt_press.cameras[t]
         r = len(g.trigger_index) // 2
         mask = g.mask(r)
