@@ -2,16 +2,34 @@
 error against manual annotations", with L_D and L_M).
 
     .venv/bin/python benchmarks/ablation.py [--session DIR] [--frames N] [--variants full,no_mask,...]
-                                            [--quick] [--device cpu|cuda] [--threads 1] [--keep DIR]
+        [--init real|groundtruth] [--quick] [--set SECTION.KEY=VALUE ...] [--device cpu|cuda]
+        [--threads 1] [--keep DIR]
 
 On a simulated session (rig simulator preset `tiny`, `--frames` pulses per
-sequence; or `--session`), writes ingest and the sync / init stand-ins of
-tests/fit/sim_setup.py (init = ground truth with HaMeR-like noise), runs the
-β-calibration once, then per variant the pose and shape stages and the QA
-stage of every annotated sequence, each variant into its own store (the
-variants that only touch the shape stage reuse the full objective's pose):
+sequence; or `--session`), it runs ingest, sync and init of every sequence
+into a fresh store, the β-calibration once, then per variant the pose and
+shape stages and the QA stage of every annotated sequence, each variant into
+its own store (the variants that only touch the shape stage reuse the full
+objective's pose). The stages run as plain functions (benchmarks/_stages.py,
+shared with benchmarks/annotate.py) at the pipeline config
+(`egopressure/configs/default.yaml` with the `--set` overrides), `--quick`
+shortening the fitting schedules on top.
 
-- full: the default PoseConfig / ShapeConfig;
+`--init` picks where the fit starts (printed in the table's header and the
+init row's label, and the JSON's "variant_init"):
+
+- real (the default): the pipeline's own sync and init stages, so the
+  figures are those of the annotation a workspace run gives: init's masks
+  (segmenter + GrabCut) and its regressed, triangulated, depth-fitted pose;
+- groundtruth: the stand-ins of tests/fit/sim_setup.py (sync from the
+  simulator's timeline; init = the TRUE hand masks and the ground-truth pose
+  with HaMeR-like noise). It isolates the loss terms from init's errors.
+  Every table below (f3e9fa2 and earlier) was measured this way, before
+  `--init real` existed.
+
+The variants:
+
+- full: the pipeline config's pose / shape / calibration sections;
 - no_mask, no_appearance, no_depth: render weight 0 in pose and shape;
 - no_intersection: self-intersection and pad collision weights 0 in pose and shape;
 - no_temporal: pose `weight_temporal` 0;
@@ -23,20 +41,39 @@ simulated manual clicks (`egopressure.qa.clicks`: visible nail tips of the
 static views, click noise 1.5 px and the 2 px reprojection filter, both
 scaled from the rig's 2560-px-wide colour images to the simulated ones so
 that they mean what they mean on the real rig), the same error against the
-exact ground-truth tips, the MPJPE, and the QA stage's hard L_D and L_M of
-the shape-stage mesh (overall row of "Losses by Stages"). The init row gives
-the same figures for the init stand-in. Prints a table; the last line is one
-JSON object (units in the key names).
+exact ground-truth tips (timeline frames matched to the simulator's pulses
+by OS time, as the QA stage does), the MPJPE (mm), and the QA stage's hard
+L_D and L_M of the shape-stage mesh (overall row of "Losses by Stages",
+unitless). The init row gives the same figures for init (real or stand-in).
+Prints a table; the last line is one JSON object (units in the key names;
+"variants": name -> figures; "init": the init row; "upstream_s" /
+"calibration_s": wall seconds of ingest + sync + init of every sequence and
+of the β-calibration).
 
 `--quick`: shorter schedules (pose crops (32, 12), (64, 6); shape (64, 8) at
 its default objective, 10 pressure iterations; calibration at the quick pose
 schedule, every 2nd frame) so that the 11 variants x 16 frames run in a few
-minutes on 2 cores.
+minutes on 2 cores. It does not touch init: `--set init.depth_articulated=false`
+etc. shorten that.
 
-Measured at f3e9fa2 (CPU, 1 torch thread, 2 cores; the tiny preset session,
-seed 0: calibration routine + index_press_high, 16 pulses each, 320 x 180
-colour; 14 annotated frames, 24 click-triangulated tips kept; 2 min 25 s in
-all), `.venv/bin/python benchmarks/ablation.py --quick --keep out/ablation`:
+On the real init, the whole table has not been measured yet. A smoke run
+(3938e38 plus uncommitted simulator / hand-prior work in progress; CPU, 1
+torch thread, a loaded machine; the tiny session of seed 0, 8 timeline frames,
+13 click-triangulated tips kept; 51 s in all), `--init real --quick --variants
+full,no_depth,no_arap --set init.depth_articulated=false --set
+init.mask_refine=none --set init.fit_iterations=20`: init tips vs clicks /
+vs GT 30.83 / 14.77 mm, MPJPE 8.18 mm, L_D 0.271, L_M 0.189; full 14.79 /
+9.33 mm, 5.90 mm, 0.219, 0.130; no_depth 17.25 / 10.18 mm, 6.74 mm, 0.242,
+0.150; no_arap as full but L_D 0.215, L_M 0.126. The real init starts
+about as far from the truth as the stand-in (14.8 vs 13.1 mm), but the fit
+ends twice as far (9.3 vs 4.2 mm for `--init groundtruth --quick` on the
+same session and tree), where the stand-in fits the true masks.
+
+Measured at f3e9fa2 with `--init groundtruth` (the only mode then; CPU, 1
+torch thread, 2 cores; the tiny preset session, seed 0: calibration routine +
+index_press_high, 16 pulses each, 320 x 180 colour; 14 annotated frames, 24
+click-triangulated tips kept; 2 min 25 s in all),
+`.venv/bin/python benchmarks/ablation.py --init groundtruth --quick --keep out/ablation`:
 
     variant           tips vs clicks mm  median mm  tips vs GT mm  MPJPE mm     L_D     L_M   s
     init                          14.91                     13.06     11.78  0.3550  0.2538
@@ -60,8 +97,8 @@ stage moving the fingertip keypoints with their displaced vertices) full was
 (soft-silhouette width 0.1 and the learning rate halved at 64 px) 4.38 /
 4.65 mm, MPJPE 3.37 mm, L_D 0.174, L_M 0.084.
 
-What it shows (and where it disagrees with the paper's table: 5.68 mm full,
-7.7-8.6 mm for every ablated term):
+What the ground-truth stand-in runs show (and where they disagree with the
+paper's table: 5.68 mm full, 7.7-8.6 mm for every ablated term):
 
 - The full objective takes init's 14.9 mm tips error (vs clicks) to 3.8 mm
   (4.1 mm vs the exact tips), L_D 0.355 -> 0.144 and L_M 0.254 -> 0.056:
@@ -102,7 +139,8 @@ import h5py
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests" / "fit"))
+sys.path.insert(0, str(ROOT / "benchmarks"))  # _stages (also when imported by the tests)
+from _stages import INIT_MODES, Clock, run_upstream  # noqa: E402
 
 TIPS = [4, 8, 12, 16, 20]
 RIG_COLOR_WIDTH = 2560
@@ -111,17 +149,21 @@ RIG_COLOR_WIDTH = 2560
 POSE_VARIANTS = ("full", "no_mask", "no_appearance", "no_depth", "no_intersection", "no_temporal")
 SHAPE_VARIANTS = ("no_arap", "no_normal", "no_laplacian", "no_offset", "no_pressure")
 VARIANTS = POSE_VARIANTS + SHAPE_VARIANTS
+INIT_LABELS = {"real": "real sync + init stages",
+               "groundtruth": "GROUND-TRUTH STAND-IN sync + init (true masks, noisy true pose; not the headline)"}
+"""How the table's header names each `--init` mode."""
 
 
-def _quick_configs(quick: bool):
-    from egopressure.fit.config import CalibrationConfig, PoseConfig, RenderObjectiveConfig, ShapeConfig
+def _quick_configs(quick: bool, cfg):
+    """(PoseConfig, ShapeConfig, CalibrationConfig): the `PipelineConfig` `cfg`'s, with `quick` schedules."""
+    from egopressure.fit.config import RenderObjectiveConfig
 
     if not quick:
-        return PoseConfig(), ShapeConfig(), CalibrationConfig()
-    pose = PoseConfig(render=RenderObjectiveConfig(crop_schedule=((32, 12), (64, 6))))
-    shape = ShapeConfig(render=ShapeConfig().render.model_copy(update={"crop_schedule": ((64, 8),)}),
-                        pressure_iterations=10)
-    return pose, shape, CalibrationConfig(pose=pose)
+        return cfg.pose, cfg.shape, cfg.calibration
+    pose = cfg.pose.model_copy(update={"render": RenderObjectiveConfig(crop_schedule=((32, 12), (64, 6)))})
+    shape = cfg.shape.model_copy(update={"render": cfg.shape.render.model_copy(update={"crop_schedule": ((64, 8),)}),
+                                         "pressure_iterations": 10})
+    return pose, shape, cfg.calibration.model_copy(update={"pose": pose})
 
 
 def variant_configs(name: str, pose, shape):
@@ -144,7 +186,7 @@ def variant_configs(name: str, pose, shape):
     field = {"no_arap": ("weight_arap",), "no_normal": ("weight_normal",), "no_laplacian": ("weight_laplacian",),
              "no_offset": ("weight_offset",), "no_pressure": ("weight_pressure", "weight_contact")}.get(name)
     if field is None:
-        raise SystemExit(f"unknown variant {name!r}; known: {', '.join(VARIANTS)}")
+        raise SystemExit(f"--variants: unknown variant {name!r}; known: {', '.join(VARIANTS)}")
     return pose, upd(shape, **{f: 0.0 for f in field})
 
 
@@ -157,22 +199,35 @@ def simulated_session(path: Path, frames: int) -> Path:
     return simulate_session(path, sim_preset("tiny", frames_per_sequence=frames, calibration_frames=max(16, frames)))
 
 
-def _tips_vs_truth(session: Path, seq: str, keypoints: np.ndarray, has: np.ndarray) -> tuple[float, float]:
-    """(tips error mm, MPJPE mm) of keypoints (T, 21, 3) vs the ground truth, frames `has`."""
+def _tips_vs_truth(session: Path, seq: str, sync, keypoints: np.ndarray, has: np.ndarray,
+                   max_dt_us: int) -> tuple[float, float]:
+    """(tips error mm, MPJPE mm) of keypoints (T, 21, 3) on the sync stage's
+    timeline vs the ground truth at the pulse nearest in OS time (within
+    `max_dt_us`), over the frames `has` that have one."""
+    from egopressure.qa.metrics import match_timeline
     from egopressure.synth import load_groundtruth
 
-    gk = load_groundtruth(session, seq).mesh["keypoints"].astype(np.float64)
-    e = np.linalg.norm(keypoints[has] - gk[has], axis=-1) * 1000.0
+    gt = load_groundtruth(session, seq)
+    with h5py.File(sync.path, "r") as f:
+        k = match_timeline(f["timeline/os_timestamp_us"][()], gt.timeline["os_time_us"], max_dt_us)
+    has = has & (k >= 0)
+    if not has.any():
+        raise SystemExit(f"{seq}: no annotated frame of the timeline matches a ground-truth pulse within {max_dt_us} us")
+    gk = gt.mesh["keypoints"].astype(np.float64)[k[has]]
+    e = np.linalg.norm(keypoints[has] - gk, axis=-1) * 1000.0
     return float(e[:, TIPS].mean()), float(e.mean())
 
 
-def main(argv=None) -> int:
+def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--session", type=Path, help="a simulated session (default: simulate the tiny preset)")
     ap.add_argument("--frames", type=int, default=16, help="pulses per simulated gesture sequence (>= 12; ignored with --session)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated; 'full' is always run")
+    ap.add_argument("--init", dest="init_mode", default="real", choices=list(INIT_MODES),
+                    help="real: the real sync and init stages; groundtruth: the ground-truth stand-ins")
     ap.add_argument("--quick", action="store_true", help="shorter optimization schedules")
-    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], help="pipeline config override")
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--keep", type=Path, help="work folder to keep (stores, clicks); default: a temporary one")
     ap.add_argument("--seed", type=int, default=0, help="seed of the simulated clicks")
@@ -181,11 +236,12 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    from sim_setup import prepare_session
-
+    if args.device == "cuda" and not torch.cuda.is_available():
+        ap.error("--device cuda: no CUDA device available")
+    from egopressure.config import load_config
+    from egopressure.io.raw import read_raw_session
     from egopressure.io.store import SequenceStore
     from egopressure.qa.clicks import simulate_clicks
-    from egopressure.qa.config import QaConfig
     from egopressure.qa.manual import evaluate_against_clicks, pool_evaluations, read_init_keypoints
     from egopressure.qa.tip_triangulation import MAX_REPROJECTION_PX
     from egopressure.stages.calibration import run_calibration
@@ -193,28 +249,31 @@ def main(argv=None) -> int:
     from egopressure.stages.qa import groundtruth_for, run_qa
     from egopressure.stages.shape import run_shape
 
+    cfg = load_config(overrides=args.overrides)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     variants = ["full"] + [v for v in variants if v != "full"]
     for v in variants:
-        variant_configs(v, *_quick_configs(False)[:2])  # validates the names
+        variant_configs(v, cfg.pose, cfg.shape)  # validates the names
     work = args.keep or Path(tempfile.mkdtemp(prefix="ablation-"))
     work.mkdir(parents=True, exist_ok=True)
     session = args.session or simulated_session(work / "session", args.frames)
-    pose_cfg, shape_cfg, cal_cfg = _quick_configs(args.quick)
-    t0 = time.perf_counter()
-    seqs = prepare_session(session, work / "store")
-    cal = next(s for s in seqs.values() if s.is_calibration)
-    ann = [s for s in seqs.values() if not s.is_calibration]
-    rc = run_calibration(cal.store, cal.ingest, cal.sync, cal.init, cal_cfg, device=args.device)
-    t_cal = time.perf_counter() - t0
-    print(f"calibration: {t_cal:.0f} s (setup included), {len(ann)} annotated sequence(s)", flush=True)
-
-    from egopressure.io.raw import read_raw_session
+    pose_cfg, shape_cfg, cal_cfg = _quick_configs(args.quick, cfg)
+    clock = Clock()
+    seqs = clock.run("upstream", lambda: run_upstream(session, work / "store", None, args.init_mode, cfg, clock))
+    cals = [s for s in seqs.values() if s.is_calibration]
+    if not cals:
+        raise SystemExit(f"{session}: no calibration sequence (sequence.json is_calibration) to fit β on")
+    cal, ann = cals[0], [s for s in seqs.values() if not s.is_calibration]
+    rc = clock.run("calibration", lambda: run_calibration(cal.store, cal.ingest, cal.sync, cal.init, cal_cfg,
+                                                          device=args.device))
+    print(f"init: {INIT_LABELS[args.init_mode]}; ingest + sync + init {clock.wall['upstream']:.0f} s, "
+          f"calibration {clock.wall['calibration']:.0f} s, {len(ann)} annotated sequence(s)", flush=True)
 
     width = read_raw_session(session).calibration["1"].color.width
     scale = width / RIG_COLOR_WIDTH
     noise_px, max_px = 1.5 * scale, MAX_REPROJECTION_PX * scale
     clicks = {s.name: simulate_clicks(session, s.name, noise_px=noise_px, seed=args.seed, sync=s.sync) for s in ann}
+    max_dt = cfg.qa.groundtruth_max_dt_us
 
     rows: dict[str, dict] = {}
     pose_refs: dict[str, dict] = {}
@@ -223,15 +282,14 @@ def main(argv=None) -> int:
         w0 = time.perf_counter()
         evals, tips_gt, mpjpe, lm, ld, lm0, ld0 = [], [], [], [], [], [], []
         for s in ann:
-            root = work / "variants" / v
-            store = SequenceStore(root, s.name)
+            store = SequenceStore(work / "variants" / v, s.name)
             if v in POSE_VARIANTS:
                 pose = run_pose(store, s.ingest, s.sync, s.init, rc.ref, pc, device=args.device).ref
                 pose_refs.setdefault(v, {})[s.name] = pose
             else:
                 pose = pose_refs["full"][s.name]
             shape = run_shape(store, s.ingest, s.sync, s.init, pose, sc, device=args.device).ref
-            qa = run_qa(store, s.ingest, s.sync, s.init, pose, shape, QaConfig(),
+            qa = run_qa(store, s.ingest, s.sync, s.init, pose, shape, cfg.qa,
                         groundtruth=groundtruth_for(session_dir=session, sequence=s.name), device=args.device)
             table = qa.summary["table"]
             lm.append(table["L_M"]["overall"]["shape"])
@@ -240,7 +298,7 @@ def main(argv=None) -> int:
             ld0.append(table["L_D"]["overall"]["init"])
             with h5py.File(shape.path, "r") as f:
                 kp, has = f["joint_position"][()].astype(np.float64), f["has_annotation"][()].astype(bool)
-            tg, mp = _tips_vs_truth(session, s.name, kp, has)
+            tg, mp = _tips_vs_truth(session, s.name, s.sync, kp, has, max_dt)
             tips_gt.append(tg)
             mpjpe.append(mp)
             evals.append(evaluate_against_clicks({"ingest": s.ingest, "sync": s.sync, "init": s.init, "shape": shape},
@@ -256,36 +314,41 @@ def main(argv=None) -> int:
         print(f"  {v:<16} tips {r['tips_vs_clicks_mm']:.2f} mm (vs GT {r['tips_vs_gt_mm']:.2f})  "
               f"L_D {r['L_D']:.4f}  L_M {r['L_M']:.4f}  {r['seconds']:.0f} s", flush=True)
 
-    # init row: the init stand-in against the same clicks and truth
+    # init row: init (real or stand-in) against the same clicks and truth
     init_tips_gt, init_mpjpe = [], []
     for s in ann:
-        ik = read_init_keypoints(s.init.path, "synthetic")
-        tg, mp = _tips_vs_truth(session, s.name, ik, np.isfinite(ik).all((1, 2)))
+        ik = read_init_keypoints(s.init.path, cfg.init.assets.hand_model)
+        tg, mp = _tips_vs_truth(session, s.name, s.sync, ik, np.isfinite(ik).all((1, 2)), max_dt)
         init_tips_gt.append(tg)
         init_mpjpe.append(mp)
     full = rows["full"]
+    init_label = "init (real)" if args.init_mode == "real" else "init (stand-in)"
     print()
+    print(f"ablation, init = {INIT_LABELS[args.init_mode]}; {args.device}, {args.threads} torch thread(s)"
+          f"{', quick schedules' if args.quick else ''}")
     print(f"simulated clicks: noise {noise_px:.3f} px, filter {max_px:.3f} px ({width}-px-wide images = "
           f"1.5 / 2 px at {RIG_COLOR_WIDTH} px); tips kept: {full['tips_kept']}")
     head = ["variant", "tips vs clicks mm", "median mm", "tips vs GT mm", "MPJPE mm", "L_D", "L_M", "s"]
     print("  ".join(f"{h:>17}" if i else f"{h:<16}" for i, h in enumerate(head)))
-    print(f"{'init':<16}  {full['init_tips_vs_clicks_mm']:>17.2f}  {'':>17}  {np.mean(init_tips_gt):>17.2f}  "
+    print(f"{init_label:<16}  {full['init_tips_vs_clicks_mm']:>17.2f}  {'':>17}  {np.mean(init_tips_gt):>17.2f}  "
           f"{np.mean(init_mpjpe):>17.2f}  {full['init_L_D']:>17.4f}  {full['init_L_M']:>17.4f}  {'':>17}")
     for v, r in rows.items():
         print(f"{v:<16}  {r['tips_vs_clicks_mm']:>17.2f}  {r['tips_vs_clicks_median_mm']:>17.2f}  "
               f"{r['tips_vs_gt_mm']:>17.2f}  {r['mpjpe_mm']:>17.2f}  {r['L_D']:>17.4f}  {r['L_M']:>17.4f}  "
               f"{r['seconds']:>17.0f}")
-    out = {"frames_per_sequence": args.frames if args.session is None else None, "quick": bool(args.quick),
-           "device": args.device, "click_noise_px": noise_px, "reprojection_filter_px": max_px,
-           "calibration_s": t_cal, "tips_kept": full["tips_kept"],
+    out = {"variant_init": args.init_mode, "frames_per_sequence": args.frames if args.session is None else None,
+           "quick": bool(args.quick), "overrides": list(args.overrides), "device": args.device,
+           "click_noise_px": noise_px, "reprojection_filter_px": max_px,
+           "upstream_s": clock.wall["upstream"], "calibration_s": clock.wall["calibration"],
+           "tips_kept": full["tips_kept"],
            "init": {"tips_vs_clicks_mm": full["init_tips_vs_clicks_mm"], "tips_vs_gt_mm": float(np.mean(init_tips_gt)),
                     "mpjpe_mm": float(np.mean(init_mpjpe)), "L_D": full["init_L_D"], "L_M": full["init_L_M"]},
            "variants": {v: {k: r[k] for k in ("tips_vs_clicks_mm", "tips_vs_clicks_median_mm", "tips_vs_gt_mm",
                                               "mpjpe_mm", "L_D", "L_M")} | {"wall_s": r["seconds"]}
                         for v, r in rows.items()}}
     print(json.dumps(out, sort_keys=True))
-    return 0
+    return out
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    main()

@@ -48,11 +48,11 @@ import shutil
 import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests" / "fit"))
+sys.path.insert(0, str(ROOT / "benchmarks"))  # _stages (also when imported by the tests)
+from _stages import INIT_MODES, Clock, run_upstream  # noqa: E402
 
 HOT_SPOTS = {
     # (stage, the stage's seconds_<phase> metric) -> label
@@ -103,57 +103,29 @@ def pick_sequences(session, pattern: str) -> tuple[str, str]:
     return name, plan[name]
 
 
-class Clock:
-    """Wall and process-CPU seconds of each stage run (process CPU counts every thread)."""
-
-    def __init__(self):
-        self.wall: dict[str, float] = {}
-        self.cpu: dict[str, float] = {}
-
-    def run(self, key: str, fn):
-        c0, w0 = time.process_time(), time.perf_counter()
-        r = fn()
-        self.wall[key] = self.wall.get(key, 0.0) + time.perf_counter() - w0
-        self.cpu[key] = self.cpu.get(key, 0.0) + time.process_time() - c0
-        return r
-
-
 def run_once(session_dir: Path, store_root: Path, target: str, cal: str, init_mode: str, cfg, device: str) -> dict:
     """Fresh store -> every stage of `cal` and `target`; timings, stage metrics."""
-    from egopressure.io.raw import read_raw_session
     from egopressure.io.store import SequenceStore
     from egopressure.stages.calibration import run_calibration
     from egopressure.stages.contract import StageRef
-    from egopressure.stages.ingest import raw_ref, run_ingest
-    from egopressure.stages.init import run_init
     from egopressure.stages.pose import run_pose
     from egopressure.stages.qa import groundtruth_for, run_qa
     from egopressure.stages.shape import run_shape
-    from egopressure.stages.sync import run_sync
 
-    session = read_raw_session(session_dir)
     clock = Clock()
     refs: dict[tuple[str, str], StageRef] = {}
     metrics: dict[tuple[str, str], dict] = {}
-    stores = {n: SequenceStore(store_root, n, session.session_id) for n in (cal, target)}
 
     def record(name, stage, result):
         refs[name, stage] = result.ref
         metrics[name, stage] = dict(result.metrics)
 
-    if init_mode == "groundtruth":
-        from sim_setup import prepare_session
-
-        for n, s in prepare_session(session_dir, store_root, sequences=[cal, target]).items():
-            refs[n, "ingest"], refs[n, "sync"], refs[n, "init"] = s.ingest, s.sync, s.init
-    else:
-        for n in (cal, target):
-            st = stores[n]
-            record(n, "ingest", clock.run(f"{n}/ingest", lambda: run_ingest(st, raw_ref(session, n), cfg.ingest,
-                                                                            session=session)))
-            record(n, "sync", clock.run(f"{n}/sync", lambda: run_sync(st, refs[n, "ingest"], cfg.sync)))
-            record(n, "init", clock.run(f"{n}/init", lambda: run_init(st, refs[n, "ingest"], refs[n, "sync"],
-                                                                      cfg.init)))
+    stores: dict[str, SequenceStore] = {}
+    for n, u in run_upstream(session_dir, store_root, [cal, target], init_mode, cfg, clock).items():
+        stores[n] = u.store
+        refs[n, "ingest"], refs[n, "sync"], refs[n, "init"] = u.ingest, u.sync, u.init
+        for stage, m in u.metrics.items():
+            metrics[n, stage] = m
     R = lambda n, s: refs[n, s]  # noqa: E731
     record(cal, "calibration", clock.run("calibration", lambda: run_calibration(
         stores[cal], R(cal, "ingest"), R(cal, "sync"), R(cal, "init"), cfg.calibration, device=device)))
@@ -206,7 +178,7 @@ def main(argv=None) -> dict:
                     help="simulated session folder (default: out/bench/annotate/<preset>-session, simulated if missing)")
     ap.add_argument("--sim-preset", default="demo", help="simulator preset of a new session (demo, tiny)")
     ap.add_argument("--sequence", default="index_press_high", help="substring of the annotated sequence's name")
-    ap.add_argument("--init", dest="init_mode", default="real", choices=["real", "groundtruth"],
+    ap.add_argument("--init", dest="init_mode", default="real", choices=list(INIT_MODES),
                     help="real: the real sync and init stages; groundtruth: the ground-truth stand-ins")
     ap.add_argument("--repeats", type=int, default=1, help="runs into fresh stores (figures: median)")
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch device of the fitting stages")
