@@ -14,8 +14,12 @@ Modules
   (standard MANO LBS as smplx computes it) returning ``HandOutput``.
 - ``pca``: articulation (45) <-> n PCA coefficients (least squares).
 - ``poses``: named articulations for the paper's gesture families, joint
-  limits, a seeded sampler; ``anatomy``: the canonical skeleton and joint
-  frames they are defined in.
+  limits, a seeded sampler (what the rig simulator's motion draws from;
+  imported lazily, so that importing this package does not load it);
+  ``anatomy``: the canonical skeleton and joint frames they are defined in.
+- ``prior``: the anatomical articulation prior (joint limits, couplings,
+  GRASP-taxonomy poses) and its PCA, the synthetic hand's
+  ``hands_components``; disjoint from ``poses`` by design.
 - ``mesh``: edges, boundary loops, normals (torch), volume, self-intersection.
 
 Conventions
@@ -42,8 +46,21 @@ from egopressure.hand.lbs import HandLayer, HandOutput, HandTensors, batch_rodri
 from egopressure.hand.mano_io import load_mano, save_mano_pickle
 from egopressure.hand.model import HandModel, mirror_axis_angle
 from egopressure.hand.pca import articulation_to_pca, fit_articulation_pca, pca_to_articulation, project_articulation
-from egopressure.hand.poses import named_pose, named_poses, sample_articulations
+from egopressure.hand.prior import anatomical_pca, prior_samples
 from egopressure.hand.synthetic import synthetic_hand
+
+_LAZY_POSES = ("named_pose", "named_poses", "sample_articulations")
+"""Names re-exported from ``egopressure.hand.poses`` on first access (PEP 562), so that
+building the hand model and its prior never imports the simulator's pose sampler."""
+
+
+def __getattr__(name: str):
+    if name in _LAZY_POSES:
+        from egopressure.hand import poses
+
+        return getattr(poses, name)
+    raise AttributeError(f"module 'egopressure.hand' has no attribute {name!r}")
+
 
 __all__ = [
     "HandLayer", "HandOutput", "HandTensors", "batch_rodrigues", "lbs",
@@ -51,5 +68,6 @@ __all__ = [
     "HandModel", "mirror_axis_angle",
     "articulation_to_pca", "fit_articulation_pca", "pca_to_articulation", "project_articulation",
     "named_pose", "named_poses", "sample_articulations",
+    "anatomical_pca", "prior_samples",
     "synthetic_hand",
 ]

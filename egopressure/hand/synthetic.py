@@ -81,9 +81,12 @@ wrist. Pose correctives (``posedirs``) act in each joint's skinning blend:
 a dorsal knuckle bulge and a palmar crease (the flexor side's tissue pushed
 in rather than interpenetrating) that grow with flexion, and a lateral bulge
 (volume preservation) growing with 1 - cos of the bend angle.
-``hands_components`` / ``hands_mean`` are a PCA of articulations sampled from
-the pose library (``egopressure.hand.poses``); 25 components capture 99.2 %
-of the sampled articulations' energy.
+``hands_components`` / ``hands_mean`` are the PCA of the anatomical pose prior
+(``egopressure.hand.prior``: joint limits, couplings and a grasp / press pose
+set written independently of the simulator's pose library
+``egopressure.hand.poses``, so simulated motion does not lie inside the
+fitter's subspace by construction); 25 components capture 99.2 % of the
+prior samples' energy.
 
 The rest mesh, every shape direction at +-2 and every named pose are free of
 self-intersection (tests check it); volume ~260 ml with the wrist capped.
@@ -280,32 +283,24 @@ def _shape_dirs(topo: _Topology, h: float = 0.25) -> np.ndarray:
     return out
 
 
-PCA_SAMPLES = 6000
-PCA_SEED = 0
-
-
 def articulation_pca() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The synthetic hand's articulation PCA (right hand).
 
-    Returns ``components`` (45, 45), ``mean`` (45,), ``explained`` (45,)
+    Returns ``components`` (45, 45), ``mean`` (45,) rad, ``explained`` (45,)
     (cumulative energy fraction, see ``pca.fit_articulation_pca``) and the
-    samples' coefficients (N, 45) (MANO's ``hands_coeffs``), from
-    PCA_SAMPLES articulations of ``poses.sample_articulations`` (seed PCA_SEED).
+    samples' coefficients (N, 45) (MANO's ``hands_coeffs``): the PCA of the
+    anatomical prior, ``egopressure.hand.prior.anatomical_pca`` (N =
+    ``prior.PRIOR_SAMPLES`` samples, seed ``prior.PRIOR_SEED``). It never
+    uses the simulator's pose sampler (``egopressure.hand.poses``).
     """
     return _articulation_pca()
 
 
-@functools.lru_cache(maxsize=1)
 def _articulation_pca():
-    from egopressure.hand.pca import fit_articulation_pca
-    from egopressure.hand.poses import sample_articulations
+    """``prior.anatomical_pca()`` (cached there, read-only arrays)."""
+    from egopressure.hand.prior import anatomical_pca
 
-    samples = sample_articulations(np.random.default_rng(PCA_SEED), PCA_SAMPLES)
-    comps, mean, explained = fit_articulation_pca(samples)
-    coeffs = samples @ comps.T
-    for a in (comps, mean, explained, coeffs):
-        a.setflags(write=False)
-    return comps, mean, explained, coeffs
+    return anatomical_pca()
 
 
 @functools.lru_cache(maxsize=2)

@@ -237,7 +237,7 @@ def test_articulated_fit_moves_the_fingers_onto_the_depth(scene, right_hand):
     # The init hand: right orientation and root, articulation off by a PCA perturbation.
     comps = np.asarray(right_hand.hands_components)
     fp = scene["fp"].copy()
-    fp[3:] = fp[3:] + np.array([1.2, -0.8, 0.6, 0.5]) @ comps[:4]
+    fp[3:] = fp[3:] + np.array([1.2, -0.8, -0.6, 0.5]) @ comps[:4]
     _, _, K0 = _posed(right_hand, fp, scene["transl"])
     tips = [4, 8, 12, 16, 20]
     err0 = np.median(np.linalg.norm(K0[tips] - scene["K"][tips], axis=1))
@@ -312,7 +312,7 @@ def test_neutral_start_escapes_a_wrong_articulation(right_hand):
     cloud = hand_cloud(per_view, centers, 400)
     masks = np.stack(masks)[None].astype(np.uint8)
     wrong = fp.copy()
-    wrong[3:] += np.array([2.5, -1.5, 1.5, 1.0]) @ np.asarray(right_hand.hands_components)[:4]
+    wrong[3:] += np.array([2.5, -1.5, -1.5, 1.5]) @ np.asarray(right_hand.hands_components)[:4]
     tips = [4, 8, 12, 16, 20]
 
     def tips_error_mm(start, neutral):
@@ -328,7 +328,7 @@ def test_neutral_start_escapes_a_wrong_articulation(right_hand):
         _, _, K1 = _posed(right_hand, full_pose[0], tr[0])
         return 1000 * np.median(np.linalg.norm(K1[tips] - K[tips], axis=1))
 
-    # Measured: 74 mm without the neutral start, 2.8 mm with it; 0.5 mm from the truth.
+    # Measured: 35.4 mm without the neutral start, 3.2 mm with it; 1.2 mm from the truth.
     assert tips_error_mm(wrong, False) > 30
     assert tips_error_mm(wrong, True) < 6
     assert tips_error_mm(fp, True) < 3
@@ -357,7 +357,7 @@ def test_rigid_residual_jacobian_matches_finite_differences():
 
 
 def test_intersection_term_keeps_the_fingers_apart(scene, right_hand):
-    """From articulations with fingers through each other (L_insec 440-710 mm^2)
+    """From articulations with fingers through each other (L_insec 428-736 mm^2)
     and the depth and mask of one view, the fit without the self-intersection
     term pushes them further in; with it they end less entangled.
 
@@ -365,7 +365,7 @@ def test_intersection_term_keeps_the_fingers_apart(scene, right_hand):
     summation order: 528 -> 486 mm^2 on one machine, 88-176 on another), so
     the test compares medians over five nearby starts, each fitted with and
     without the term from the same start. Measured (2-core x86-64, 1 and 2
-    threads alike): the paired ratio with/without 0.12-1.24, median 0.41;
+    threads alike): the paired ratio with/without median 0.38 (the anatomical prior's PCA);
     without the term every start ends above where it began."""
     from egopressure.fit.intersection import PartFilter, detect_collisions, mesh_intersection_loss
     from egopressure.hand.lbs import HandLayer
@@ -381,7 +381,7 @@ def test_intersection_term_keeps_the_fingers_apart(scene, right_hand):
         return float(mesh_intersection_loss(V, faces_t, detect_collisions(V, faces, pf))[0])
 
     tangled = scene["fp"].copy()
-    tangled[3:] = tangled[3:] + np.array([2.61, 1.89, -1.41, -2.53, -1.25, 0.08]) @ comps[:6]
+    tangled[3:] = tangled[3:] + np.array([2.61, 1.89, -1.41, -2.53, 1.25, -0.08]) @ comps[:6]
     cam = scene["cams"][0]
     cloud = hand_cloud({0: scene["per_view"][0]}, {0: cam.center}, 400)
     ev = [ViewEvidence.from_mask(_depth_and_mask(cam, scene["V"], faces)[1], cam.R, cam.T, cam.color)]
