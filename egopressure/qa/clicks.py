@@ -256,9 +256,10 @@ def tip_visibility(session_dir: str | os.PathLike, sequence: str, views: Sequenc
     gt = load_groundtruth(session_dir, sequence)
     calib = load_rendering_rig(session_dir).calibration
     K = gt.n_frames
-    tips = np.ascontiguousarray(gt.mesh["keypoints"][:, list(TIP_KEYPOINTS)], dtype=np.float64)
-    verts = gt.mesh["vertices"].astype(np.float64)
-    faces = gt.mesh["faces"]
+    # the rendered hand: the fine surface's nail-tip points where the session has one (`true_surface`)
+    verts, faces, keypoints = gt.true_surface()
+    tips = np.ascontiguousarray(keypoints[:, list(TIP_KEYPOINTS)], dtype=np.float64)
+    verts = np.asarray(verts, dtype=np.float64)
     V = len(views)
     uv = np.full((K, V, 5, 2), np.nan)
     vis = np.zeros((K, V, 5), bool)
