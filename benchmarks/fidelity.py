@@ -239,6 +239,54 @@ def format_tables(figs: Mapping) -> str:
     return "\n".join(lines)
 
 
+TARGETS_MM = {"tips_clicks_median": 5.68, "tips_clicks_aim": 4.0, "family_median": 8.0}
+"""Issue 20's tips targets on the test split, mm: the median over sessions of
+the tips error vs simulated clicks after shape (the paper's 5.68 mm; aim 4),
+and no gesture family's median above 8 mm."""
+TARGET_LOSSES = {"L_M": 0.0558, "L_D": 0.1317}
+"""The paper's L_M and L_D after shape (real data): the targets of the overall row."""
+
+
+def target_checks(figs: Mapping) -> list[tuple[str, str, bool | None]]:
+    """The targets as (target, measured, met) rows; met None where no figure
+    exists. Losses and tips must also fall at every stage (init > pose >= shape
+    for the losses; init > pose for the tips, which the shape stage does not
+    move)."""
+    rows: list[tuple[str, str, bool | None]] = []
+
+    def med(sp):
+        return None if sp is None else sp["median"]
+
+    clicks = figs["tips"]["clicks"]
+    t = med(clicks["all"]["shape"])
+    for name, bound in (("tips vs clicks, median after shape <= 5.68 mm", TARGETS_MM["tips_clicks_median"]),
+                        ("aim: tips vs clicks <= 4 mm", TARGETS_MM["tips_clicks_aim"])):
+        rows.append((name, "-" if t is None else f"{t:.2f} mm", None if t is None else t <= bound))
+    fams = {f: med(st["shape"]) for f, st in clicks.items() if f != "all"}
+    worst = max(((v, f) for f, v in fams.items() if v is not None), default=None)
+    rows.append(("no family's median tips vs clicks > 8 mm",
+                 "-" if worst is None else f"{worst[0]:.2f} mm ({worst[1]})",
+                 None if worst is None else worst[0] <= TARGETS_MM["family_median"]))
+    for m, bound in TARGET_LOSSES.items():
+        v = med(figs["losses"][m]["overall"]["shape"])
+        rows.append((f"{m} overall after shape <= {bound}", "-" if v is None else f"{v:.4f}",
+                     None if v is None else v <= bound))
+        st = [med(figs["losses"][m]["overall"][s]) for s in STAGES]
+        ok = None if None in st else st[0] > st[1] >= st[2]
+        rows.append((f"{m} falls at every stage", " > ".join("-" if x is None else f"{x:.4f}" for x in st), ok))
+    tips = [med(clicks["all"][s]) for s in STAGES]
+    rows.append(("tips vs clicks fall from init to pose", " > ".join("-" if x is None else f"{x:.2f}" for x in tips),
+                 None if None in tips else tips[0] > tips[1]))
+    return rows
+
+
+def format_targets(rows: list[tuple[str, str, bool | None]]) -> str:
+    lines = ["Targets (issue 20, on the test split)", "", "| target | measured | |", "|---|---|---|"]
+    for name, measured, met in rows:
+        lines.append(f"| {name} | {measured} | {'met' if met else 'MISSED' if met is False else 'no figure'} |")
+    return "\n".join(lines)
+
+
 # -- running the split ------------------------------------------------------------------------------
 
 
@@ -296,6 +344,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--frames", type=int, default=None, help="trigger pulses per sequence (default: tiny's 16)")
     ap.add_argument("--gestures", type=int, default=None,
                     help="record only each session's first K gestures (default: both; 1 for a smoke run)")
+    ap.add_argument("--hand-surface", default="fine", choices=["fine", "fitter"],
+                    help="the simulated hand: fine (the protocol's; the fitter cannot represent it exactly) or "
+                         "fitter (the fitter's own 778-vertex model: a named variant, no model mismatch)")
     ap.add_argument("--preset", default=None, help="pipeline preset of configs/presets/ (e.g. quick)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="pipeline config override, repeatable (--set pose.lr=0.003)")
@@ -319,7 +370,7 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(args.threads)
     overrides = [f"runtime.torch_threads={args.threads}", *args.overrides]
     cfg = load_config(overrides=overrides, preset=args.preset)  # a bad key: ConfigError naming it
-    sims = split_sessions(args.split, args.frames)[:n]
+    sims = split_sessions(args.split, args.frames, args.hand_surface)[:n]
     if args.gestures is not None:
         if args.gestures < 1:
             ap.error(f"--gestures: at least 1, got {args.gestures}")
@@ -336,10 +387,15 @@ def main(argv: list[str] | None = None) -> dict:
               f"{sum(r['status'] == 'cached' for r in rows)} cached", flush=True)
     wall = time.perf_counter() - t0
     figs = fidelity_figures(records)
-    print(f"\nfidelity, {args.split} split, seeds {[s.seed for s in sims]}, preset {args.preset or 'default'}"
+    print(f"\nfidelity, {args.split} split, seeds {[s.seed for s in sims]}, hand {args.hand_surface}"
+          f"{'' if args.hand_surface == 'fine' else ' (VARIANT: the fitter own model, no model mismatch)'}"
+          f", preset {args.preset or 'default'}"
           f"{', overrides ' + ' '.join(args.overrides) if args.overrides else ''}, wall {wall:.0f} s\n")
     print(format_tables(figs))
+    checks = target_checks(figs)
+    print("\n" + format_targets(checks))
     out = {"split": args.split, "seeds": [s.seed for s in sims], "sessions": len(sims),
+           "hand_surface": args.hand_surface, "targets_missed": [n for n, _, met in checks if met is False],
            "sequences": [f"{r['session']}/{r['sequence']}" for r in records], "preset": args.preset or "default",
            "overrides": args.overrides, "frames_per_sequence": sims[0].frames_per_sequence, "wall_s": round(wall, 1),
            **flat_figures(figs)}

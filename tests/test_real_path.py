@@ -81,7 +81,8 @@ def real_path_metrics(root: Path, overrides: tuple[str, ...] = ()) -> dict[str, 
     from egopressure.synth.session import simulate_session
 
     t0 = time.perf_counter()
-    sim = SimConfig.model_validate({**session_config("test", 0).model_dump(), "gestures": (GESTURE,)})
+    base = session_config("test", 0, hand_surface="fitter")  # bounds measured on the fitter's own hand
+    sim = SimConfig.model_validate({**base.model_dump(), "gestures": (GESTURE,)})
     session = simulate_session(root / "session", sim)
     t1 = time.perf_counter()
     annotate = load_benchmark("annotate")

@@ -25,6 +25,12 @@ six sessions of a split every gesture family of the library
 (`egopressure.synth.motion.GESTURES`, calibration routine aside), both hands
 and every pad texture appear; the first two sessions already give both hands
 and two textures. Session ids: `<split>-s<seed>`.
+
+The split's sessions render the fine simulated hand by default
+(`egopressure.synth.fine_hand`: its own skeleton, skinning, nails, creases
+and soft tissue; `SimConfig.hand_surface = "fine"`), and every session
+carries the simulator's default calibration and clock errors: the
+conditions figures are reported under.
 """
 
 from __future__ import annotations
@@ -68,10 +74,12 @@ def split_seeds(split: str) -> tuple[int, ...]:
     raise ValueError(f"split: unknown split {split!r}; accepted: {', '.join(SPLITS)}")
 
 
-def session_config(split: str, index: int, frames: int | None = None) -> SimConfig:
+def session_config(split: str, index: int, frames: int | None = None, hand_surface: str = "fine") -> SimConfig:
     """The `SimConfig` of session `index` (0-based) of `split`; `frames`:
     trigger pulses per sequence, the calibration routine's too (None: the
-    tiny preset's 16)."""
+    tiny preset's 16); `hand_surface`: the hand the simulator renders
+    (`SimConfig.hand_surface`; the protocol's "fine": a surface the fitter's
+    778-vertex model cannot represent exactly, `egopressure.synth.fine_hand`)."""
     seeds = split_seeds(split)
     if not 0 <= index < len(seeds):
         raise ValueError(f"index: split {split!r} has sessions 0..{len(seeds) - 1}, got {index}")
@@ -81,12 +89,13 @@ def session_config(split: str, index: int, frames: int | None = None) -> SimConf
     over = {} if frames is None else {"frames_per_sequence": int(frames)}
     return sim_preset("tiny", seed=seed, session_id=f"{split}-s{seed}", participants=1,
                       hands=(HANDS[index % len(HANDS)],), textures=(PAD_TEXTURES[index % len(PAD_TEXTURES)],),
-                      gestures=SESSION_GESTURES[index % len(SESSION_GESTURES)], calibration=True, **over)
+                      gestures=SESSION_GESTURES[index % len(SESSION_GESTURES)], calibration=True,
+                      hand_surface=hand_surface, **over)
 
 
-def split_sessions(split: str, frames: int | None = None) -> list[SimConfig]:
+def split_sessions(split: str, frames: int | None = None, hand_surface: str = "fine") -> list[SimConfig]:
     """The `SimConfig`s of the sessions of `split`, in seed order (see the module docstring)."""
-    return [session_config(split, i, frames) for i in range(len(split_seeds(split)))]
+    return [session_config(split, i, frames, hand_surface) for i in range(len(split_seeds(split)))]
 
 
 def gesture_families() -> set[str]:

@@ -81,6 +81,21 @@ def test_flat_figures_and_table_text():
     assert "| L_D | with_contact | - | - | - |" in text
 
 
+def test_targets_say_which_are_missed():
+    bench = _bench()
+    checks = {name: (measured, met) for name, measured, met in bench.target_checks(bench.fidelity_figures(RECORDS))}
+    # clicks exist only for session a's index presses: 6.0 mm after shape, above 5.68 and above the 4 mm aim
+    assert checks["tips vs clicks, median after shape <= 5.68 mm"] == ("6.00 mm", False)
+    assert checks["aim: tips vs clicks <= 4 mm"][1] is False
+    assert checks["no family's median tips vs clicks > 8 mm"] == ("6.00 mm (index press)", True)
+    assert checks["L_M overall after shape <= 0.0558"] == ("0.2000", False)
+    assert checks["L_M falls at every stage"] == ("0.5000 > 0.3000 > 0.2000", True)
+    assert checks["tips vs clicks fall from init to pose"][1] is None  # no click figures for init and pose
+    text = bench.format_targets(bench.target_checks(bench.fidelity_figures(RECORDS)))
+    assert "| L_M overall after shape <= 0.0558 | 0.2000 | MISSED |" in text
+    assert "| tips vs clicks fall from init to pose | - > - > 6.00 | no figure |" in text
+
+
 def test_bad_records_are_refused():
     bench = _bench()
     with pytest.raises(ValueError, match="no records"):
