@@ -285,102 +285,103 @@ def deployment_runs(deployment_id) -> list:
             any_=[deployment_id])))
 
 
+@pytest.fixture
+def served(prefect_server, tmp_path):
+    """`serve_stand_in` on an empty inbox: (inbox, workspace, runner, the
+    process-session deployment); stopped, and the deployment deleted, after
+    the test (the session-wide server outlives it)."""
+    from deployments import prefect_api as api
+    from deployments.names import PROCESS_DEPLOYMENT
+
+    inbox, ws = tmp_path / "inbox", tmp_path / "ws"
+    inbox.mkdir()
+    runner = serve_stand_in(tmp_path, inbox, ws, settle=1.0, max_runs=2, env=prefect_server.env)
+    try:
+        with api.client() as c:
+            dep = c.read_deployment_by_name(PROCESS_DEPLOYMENT)
+        yield inbox, ws, runner, dep
+    finally:
+        runner.stop()
+        with api.client() as c:
+            c.delete_deployment(c.read_deployment_by_name(PROCESS_DEPLOYMENT).id)
+
+
 @pytest.mark.services
 @pytest.mark.slow
-def test_a_session_copied_into_the_inbox_starts_one_run_through_the_trigger(prefect_server, source, tmp_path):
+def test_a_session_copied_into_the_inbox_starts_one_run_through_the_trigger(served, source):
     from deployments import prefect_api as api
     from deployments.names import PROCESS_DEPLOYMENT
     from deployments.watcher import inbox_watcher
 
-    inbox, ws = tmp_path / "inbox", tmp_path / "ws"
-    inbox.mkdir()
-    runner = serve_stand_in(tmp_path, inbox, ws, settle=1.0, max_runs=2, env=prefect_server.env)
-    try:
-        with api.client() as c:
-            dep = c.read_deployment_by_name(PROCESS_DEPLOYMENT)
-        files = _files(source)
-        d = inbox / "sess"
-        _copy(source, d, [files[-1]] + files[:3])  # half-copied: marker first, files missing
-        time.sleep(4.0)  # four settle periods: the observer must not announce it
-        assert deployment_runs(dep.id) == []
-        assert Ledger(ws).entries() == []
-        _copy(source, d, files[3:-1])
-        deadline = time.monotonic() + 90
-        runs = []
-        while time.monotonic() < deadline:
-            runs = deployment_runs(dep.id)
-            if runs and all(r.state and r.state.type.value in api.TERMINAL for r in runs):
-                break
-            time.sleep(1.0)
-        assert len(runs) == 1, (runs, runner.tail())
-        (fr,) = runs
-        assert fr.deployment_id == dep.id and fr.state.name == "Completed", (fr.state, runner.tail())
-        assert fr.parameters["session_dir"] == str(d.resolve())
-        # the observer adopted it: ledger entry with the run, the run with the inbox name and tags
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and Ledger(ws).entries()[0].claimed:
-            time.sleep(0.5)
-        (entry,) = Ledger(ws).entries()
-        assert entry.flow_run_id == str(fr.id), runner.tail()
-        fr = api.read_flow_run(fr.id)
-        assert {f"session:{entry.session_id}", f"content:{entry.content_key[:12]}", "inbox"} <= set(fr.tags)
+    inbox, ws, runner, dep = served
+    files = _files(source)
+    d = inbox / "sess"
+    _copy(source, d, [files[-1]] + files[:3])  # half-copied: marker first, files missing
+    time.sleep(4.0)  # four settle periods: the observer must not announce it
+    assert deployment_runs(dep.id) == []
+    assert Ledger(ws).entries() == []
+    _copy(source, d, files[3:-1])
+    deadline = time.monotonic() + 90
+    runs = []
+    while time.monotonic() < deadline:
+        runs = deployment_runs(dep.id)
+        if runs and all(r.state and r.state.type.value in api.TERMINAL for r in runs):
+            break
+        time.sleep(1.0)
+    assert len(runs) == 1, (runs, runner.tail())
+    (fr,) = runs
+    assert fr.deployment_id == dep.id and fr.state.name == "Completed", (fr.state, runner.tail())
+    assert fr.parameters["session_dir"] == str(d.resolve())
+    # the observer adopted it: ledger entry with the run, the run with the inbox name and tags
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and Ledger(ws).entries()[0].claimed:
+        time.sleep(0.5)
+    (entry,) = Ledger(ws).entries()
+    assert entry.flow_run_id == str(fr.id), runner.tail()
+    fr = api.read_flow_run(fr.id)
+    assert {f"session:{entry.session_id}", f"content:{entry.content_key[:12]}", "inbox"} <= set(fr.tags)
 
-        # the polling fallback scans the same inbox: nothing started again
-        rows = inbox_watcher(str(inbox), str(ws), settle_seconds=0.5, deployment=PROCESS_DEPLOYMENT)
-        assert [r["action"] for r in rows if r["folder"] == "sess"] in ([], ["already started"]), rows
-        time.sleep(2.0)
-        assert [r.id for r in deployment_runs(dep.id)] == [fr.id]
-    finally:
-        runner.stop()
-        with api.client() as c:  # the session-wide server outlives this test: leave no deployment behind
-            c.delete_deployment(c.read_deployment_by_name(PROCESS_DEPLOYMENT).id)
+    # the polling fallback scans the same inbox: nothing started again
+    rows = inbox_watcher(str(inbox), str(ws), settle_seconds=0.5, deployment=PROCESS_DEPLOYMENT)
+    assert [r["action"] for r in rows if r["folder"] == "sess"] in ([], ["already started"]), rows
+    time.sleep(2.0)
+    assert [r.id for r in deployment_runs(dep.id)] == [fr.id]
 
 
 @pytest.mark.services
 @pytest.mark.slow
-def test_an_event_delivered_after_the_fallback_started_the_run_processes_nothing_twice(prefect_server, source,
-                                                                                        tmp_path):
+def test_an_event_delivered_after_the_fallback_started_the_run_processes_nothing_twice(served, source, tmp_path):
     """The race of a Prefect server restart (docs/operations.md): the watcher's
     fallback started the session's run because its event went unanswered, and
     the events worker delivers the event later. The trigger creates a second
     run; it must end at once as Cancelled, naming the first, which completes."""
-    from deployments import prefect_api as api
     from deployments.inbox import Candidate, snapshot
     from deployments.names import PROCESS_DEPLOYMENT
     from deployments.watcher import _identify, _start_run, emit_session_complete
 
-    inbox, ws = tmp_path / "inbox", tmp_path / "ws"
-    inbox.mkdir()
-    runner = serve_stand_in(tmp_path, inbox, ws, settle=1.0, max_runs=2, env=prefect_server.env)
-    try:
-        with api.client() as c:
-            dep = c.read_deployment_by_name(PROCESS_DEPLOYMENT)
-        d = tmp_path / "delivered" / "sess"  # not in the observed inbox: the test plays both paths
-        shutil.copytree(source, d)
-        cand = Candidate(d, snapshot(d), True)
-        sid, key = _identify(cand, Ledger(ws))
-        first = _start_run(d, sid, key, str(ws), None, PROCESS_DEPLOYMENT)  # the fallback's run
-        # the late event: emitted as the observer does, its API look-up having missed the run (server down)
-        row = emit_session_complete(cand, ws, lookup=lambda *_: None)
-        assert row["action"] == "announced"
-        runs = _wait_terminal(dep.id, 2, runner)
-        assert len(runs) == 2, [(r.name, r.state) for r in runs]
-        by_id = {str(r.id): r for r in runs}
-        done = by_id.pop(str(first.id))
-        (late,) = by_id.values()
-        assert done.state.name == "Completed", (done.state, runner.tail())
-        assert late.state.is_cancelled(), (late.state, runner.tail())
-        assert late.parameters["content_key"] == key and late.parameters["session_dir"] == str(d.resolve())
-        assert str(first.id) in late.state.message and "duplicate intake" in late.state.message
+    inbox, ws, runner, dep = served
+    d = tmp_path / "delivered" / "sess"  # not in the observed inbox: the test plays both paths
+    shutil.copytree(source, d)
+    cand = Candidate(d, snapshot(d), True)
+    sid, key = _identify(cand, Ledger(ws))
+    first = _start_run(d, sid, key, str(ws), None, PROCESS_DEPLOYMENT)  # the fallback's run
+    # the late event: emitted as the observer does, its API look-up having missed the run (server down)
+    row = emit_session_complete(cand, ws, lookup=lambda *_: None)
+    assert row["action"] == "announced"
+    runs = _wait_terminal(dep.id, 2, runner)
+    assert len(runs) == 2, [(r.name, r.state) for r in runs]
+    by_id = {str(r.id): r for r in runs}
+    done = by_id.pop(str(first.id))
+    (late,) = by_id.values()
+    assert done.state.name == "Completed", (done.state, runner.tail())
+    assert late.state.is_cancelled(), (late.state, runner.tail())
+    assert late.parameters["content_key"] == key and late.parameters["session_dir"] == str(d.resolve())
+    assert str(first.id) in late.state.message and "duplicate intake" in late.state.message
 
-        # a run started by hand (no content key) of the same folder is not an intake run: it runs
-        from prefect.deployments import run_deployment
+    # a run started by hand (no content key) of the same folder is not an intake run: it runs
+    from prefect.deployments import run_deployment
 
-        by_hand = run_deployment(PROCESS_DEPLOYMENT, parameters={"session_dir": str(d.resolve()),
-                                                                 "workspace": str(ws.resolve())}, timeout=0)
-        runs = _wait_terminal(dep.id, 3, runner)
-        assert next(r for r in runs if r.id == by_hand.id).state.name == "Completed"
-    finally:
-        runner.stop()
-        with api.client() as c:
-            c.delete_deployment(c.read_deployment_by_name(PROCESS_DEPLOYMENT).id)
+    by_hand = run_deployment(PROCESS_DEPLOYMENT, parameters={"session_dir": str(d.resolve()),
+                                                             "workspace": str(ws.resolve())}, timeout=0)
+    runs = _wait_terminal(dep.id, 3, runner)
+    assert next(r for r in runs if r.id == by_hand.id).state.name == "Completed"
