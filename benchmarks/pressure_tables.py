@@ -334,7 +334,8 @@ def main(argv: list[str] | None = None) -> None:
     quality = {}
     if built is not None:
         quality = annotation_quality(seqs["pipeline"], seqs["groundtruth"], built["build"]["qa"])
-        print("pipeline annotation vs ground truth: " + ", ".join(f"{k}={v:.2f}" for k, v in quality.items()),
+        print(f"pipeline annotation vs ground truth (V2V: {quality.pop('v2v_definition')}): "
+              + ", ".join(f"{k}={v:.2f}" for k, v in quality.items()),
               flush=True)
 
     train = TrainConfig(epochs=10_000, max_steps=args.steps, lr=1e-3, lr_after=1e-4, lr_drop_step=100_000,
@@ -377,15 +378,17 @@ def main(argv: list[str] | None = None) -> None:
     print(json.dumps(figures))
 
 
-def annotation_quality(pipeline_seqs, gt_seqs, qa: dict) -> dict[str, float]:
+def annotation_quality(pipeline_seqs, gt_seqs, qa: dict) -> dict[str, float | str]:
     """The pipeline dataset's distance to the ground truth: MPJPE and V2V (mm)
     of the shape stage's joints and vertices over every annotated frame
-    (`annotation_errors`), and the QA stage's own error-vs-ground-truth means
-    (`qa_*`, process_session's QA of the same frames)."""
+    (`annotation_errors`; "v2v_definition" says how V2V was measured), and
+    the QA stage's own error-vs-ground-truth means (`qa_*`, process_session's
+    QA of the same frames)."""
     from egopressure.synth.gt_store import annotation_errors
 
     errs = annotation_errors(pipeline_seqs, gt_seqs)
-    out = {"mpjpe_mm": errs["mpjpe_mm"], "v2v_mm": errs["v2v_mm"], "frames": errs["frames"]}
+    out = {"mpjpe_mm": errs["mpjpe_mm"], "v2v_mm": errs["v2v_mm"], "frames": errs["frames"],
+           "v2v_definition": errs["v2v_definition"]}
     for k in ("mpjpe_mm_shape", "tips_mm_shape", "v2v_mm_shape", "pressure_contact_iou"):
         vals = [m[k] for m in qa.values() if k in m and m[k] is not None and not math.isnan(m[k])]
         if vals:

@@ -312,6 +312,10 @@ def write_report(workspace: Workspace | str | os.PathLike, out_dir: str | os.Pat
             grow += [[m] + [_fmt(g.get(f"{m}_{x}"), 2) for x in STAGES] for m in GROUNDTRUTH_METRICS]
             md.append(f"### Errors vs simulator ground truth\n\n{_markdown_table(grow)}\n")
             body.append(f"<h3>Errors vs simulator ground truth</h3>{_html_table(grow)}")
+            v2v = s["table"].get("groundtruth_definitions", {}).get("v2v_mm")
+            if v2v:
+                md.append(f"V2V: {v2v}\n")
+                body.append(f"<p>V2V: {html.escape(str(v2v))}</p>")
         for st, m in s["metrics"].items():
             rows = [["metric", "value"]] + [list(kv) for kv in _kv(m)]
             md.append(f"<details><summary>{st} stage metrics</summary>\n\n{_markdown_table(rows)}\n\n</details>\n")

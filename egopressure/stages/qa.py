@@ -12,12 +12,25 @@ Per timeline frame (columns of `frame_metrics`, names in `metric_names`):
   rendered through the virtual pad camera on the shape mesh vs the measured
   grid (`pressure_reprojection_metrics`);
 - with ground truth (`groundtruth` upstream: the simulator's
-  `<session>.groundtruth/<sequence>.h5`): mpjpe_mm_<stage> (21 keypoints),
-  tips_mm_<stage> (the 5 fingertip keypoints, the paper's "3D tips error")
-  and v2v_mm_<stage> (778 vertices, the deformed ground-truth surface).
+  `<session>.groundtruth/<sequence>.h5`), against what was rendered
+  (`SequenceGroundTruth.true_surface`): mpjpe_mm_<stage> (21 keypoints) and
+  tips_mm_<stage> (the 5 fingertip keypoints, the paper's "3D tips error"),
+  keypoint to keypoint, and v2v_mm_<stage> (the 778 fitted vertices vs the
+  deformed true surface). For a session with `hand_surface` "fitter" the
+  truth is the fitter's own model: its keypoints, and V2V vertex i against
+  vertex i. For "fine" (`egopressure.synth.fine_hand`) the keypoints are the
+  fine hand's own joints with its nail-tip points as the tips, and V2V is
+  the mean distance of each fitted vertex to the nearest point of the fine
+  surface (exact point-to-triangle, `qa.metrics.vertex_to_surface_mm`): the
+  two meshes share no vertices, and even a perfect fit stays at the
+  representation floor (`egopressure.synth.representation_floor`).
+  `V2V_DEFINITIONS` names the definition; the table's
+  "groundtruth_definitions" says which one applies.
 
 Frames are flagged (`qa_flags`), never dropped. Attribute `table_json`: the
-table (`losses_by_stages`) plus the pressure and ground-truth summaries.
+table (`losses_by_stages`) plus the pressure and ground-truth summaries
+("groundtruth": means per metric and stage, "groundtruth_definitions":
+{"hand_surface", "v2v_mm": its definition}).
 """
 
 from __future__ import annotations
@@ -41,8 +54,9 @@ from egopressure.hand.loader import load_hand_model
 from egopressure.progress import NULL_PROGRESS, Progress
 from egopressure.qa.clicks import TIP_KEYPOINTS
 from egopressure.qa.config import QaConfig
-from egopressure.qa.metrics import (FLAG_BITS, GROUNDTRUTH_METRICS, STAGES, hard_render_losses, losses_by_stages,
-                                    match_timeline, mpjpe_mm, qa_flags, v2v_mm, view_mean)
+from egopressure.qa.metrics import (FLAG_BITS, GROUNDTRUTH_METRICS, STAGES, V2V_DEFINITIONS, hard_render_losses,
+                                    losses_by_stages, match_timeline, mpjpe_mm, qa_flags, v2v_mm, vertex_to_surface_mm,
+                                    view_mean)
 from egopressure.stages.contract import RawRef, StageDef
 
 STAGE = StageDef("qa", code=__name__, version="1", files=hand_model_files)
@@ -156,7 +170,7 @@ def _qa_stage(out, ingest, sync, init, pose_ref, shape_ref, groundtruth, cfg: Qa
         cols[f"pressure_{k}"] = np.where(annotated, v, np.nan)
 
     mpjpe_shape = None
-    gt_summary = None
+    gt_summary = gt_definitions = None
     if groundtruth is not None:
         from egopressure.synth.groundtruth import load_groundtruth
 
@@ -164,19 +178,22 @@ def _qa_stage(out, ingest, sync, init, pose_ref, shape_ref, groundtruth, cfg: Qa
         gt = load_groundtruth(gpath.parent.with_name(gpath.parent.name[: -len(".groundtruth")]), groundtruth.sequence)
         k = match_timeline(timeline_us, gt.timeline["os_time_us"], cfg.groundtruth_max_dt_us)
         has = k >= 0
-        gv = np.full((T, 778, 3), np.nan)
+        true_v, true_faces, true_k = gt.true_surface()
+        gv = np.full((T,) + true_v.shape[1:], np.nan)
         gk = np.full((T, 21, 3), np.nan)
-        gv[has], gk[has] = gt.mesh["vertices"][k[has]], gt.mesh["keypoints"][k[has]]
+        gv[has], gk[has] = true_v[k[has]], true_k[k[has]]
         kps = {"init": init_k, "pose": np.where(pose.has_annotation[:, None, None], pose.joints, np.nan),
                "shape": shape["joint_position"]}
+        v2v = _v2v_columns(meshes, gv, true_faces, gt.hand_surface)
         for s in STAGES:
             cols[f"mpjpe_mm_{s}"] = mpjpe_mm(kps[s], gk)
             cols[f"tips_mm_{s}"] = mpjpe_mm(kps[s][:, list(TIP_KEYPOINTS)], gk[:, list(TIP_KEYPOINTS)])
-            cols[f"v2v_mm_{s}"] = v2v_mm(meshes[s], gv)
+            cols[f"v2v_mm_{s}"] = v2v[s]
         mpjpe_shape = cols["mpjpe_mm_shape"]
         gt_summary = {f"{m}_{s}": _nanmean(cols[f"{m}_{s}"][annotated]) for m in GROUNDTRUTH_METRICS
                       for s in STAGES}
         gt_summary["frames_matched"] = int(has.sum())
+        gt_definitions = {"hand_surface": gt.hand_surface, "v2v_mm": V2V_DEFINITIONS[gt.hand_surface]}
 
     flags = qa_flags(cols["L_M_shape"], cols["L_D_shape"], cols["pressure_contact_iou"], annotated, mpjpe_shape, cfg)
     names = list(cols)
@@ -193,6 +210,7 @@ def _qa_stage(out, ingest, sync, init, pose_ref, shape_ref, groundtruth, cfg: Qa
     table["pressure"]["contact_threshold_kpa"] = cfg.contact_threshold_kpa
     if gt_summary is not None:
         table["groundtruth"] = gt_summary
+        table["groundtruth_definitions"] = gt_definitions
     f.attrs["table_json"] = json.dumps(table, sort_keys=True)
     seconds = time.perf_counter() - t0
     out.metrics.update({"seconds": seconds, "frames_annotated": float(annotated.sum()),
@@ -211,6 +229,19 @@ def _qa_stage(out, ingest, sync, init, pose_ref, shape_ref, groundtruth, cfg: Qa
     out.summary["table"] = table
     for k, v in out.metrics.items():
         progress.metric(f"qa/{k}", v)
+
+
+def _v2v_columns(meshes: dict[str, np.ndarray], true_vertices: np.ndarray, true_faces: np.ndarray,
+                 hand_surface: str) -> dict[str, np.ndarray]:
+    """{stage: (T,) V2V, mm} of each stage's 778 vertices against the rendered hand on the timeline
+    (true_vertices (T, V, 3) m, NaN where no pulse matched), as `V2V_DEFINITIONS[hand_surface]` says:
+    vertex to vertex for the fitter's model, vertex to nearest surface point for the fine hand."""
+    if hand_surface == "fitter":
+        return {s: v2v_mm(meshes[s], true_vertices) for s in STAGES}
+    if hand_surface != "fine":
+        raise ValueError(f"qa: ground truth hand_surface must be 'fine' or 'fitter', got {hand_surface!r}")
+    cols = vertex_to_surface_mm([meshes[s] for s in STAGES], true_vertices, true_faces)
+    return dict(zip(STAGES, cols))
 
 
 def _nanmean(x: np.ndarray) -> float | None:

@@ -13,11 +13,14 @@ differs from the fitter's model in every part that a fit cannot undo:
   Every per-vertex quantity of the template (positions, shape blend shapes,
   pose correctives, skinning weights, albedo) maps to the fine mesh through one
   sparse matrix `FineHand.upsample` (Vf, 778).
-- **Skeleton.** Bone lengths scaled per phalanx (`BONE_SCALE`, `TIP_SCALE`: -7 .. +9 %),
-  the fingers' cross-sections flatter and wider (`CROSS_SECTION`), and the
-  rotation centres of the 15 digit joints moved off the fitter's joint centres
-  (`JOINT_OFFSET_M`: 4 mm distal and 4 mm palmar), so a flexed finger bends
-  about a different axis.
+- **Skeleton.** Bone lengths scaled per phalanx (`BONE_SCALE`, `TIP_SCALE`:
+  -9 .. +12 %) and per metacarpal (`METACARPAL_SCALE`: -5 .. +5 %, where each
+  finger sits on the palm), the fingers' cross-sections flatter and wider
+  (`CROSS_SECTION`), a deeper transverse metacarpal arch (`PALM_ARCH_M`: the
+  middle of the palm and the middle and ring MCPs 3 mm dorsal of the
+  template's), and the rotation centres of the 15 digit joints moved off the
+  fitter's joint centres (`JOINT_OFFSET_M`: 4 mm distal and 4 mm palmar), so a
+  flexed finger bends about a different axis.
 - **Skinning.** Weights recomputed on the fine mesh with a sharper falloff: the
   template's weights upsampled, raised to `WEIGHT_GAMMA` and renormalised, then
   `WEIGHT_SMOOTH` Laplacian iterations on the fine graph.
@@ -30,6 +33,30 @@ differs from the fitter's model in every part that a fit cannot undo:
   with a smooth falloff, and the displaced tissue bulges outward in a ring
   around the contact patch (`BULGE_GAIN`, `BULGE_RADIUS_M`), never through
   the pad.
+
+How large the mismatch is, and why it is still a plausible hand. The fitter's
+model, fitted from the true driving parameters to this surface, stays 1.2 mm
+(mean two-way surface distance, 1.19 mm at 1000 steps) away from it
+(`egopressure.synth.representation_floor`, `benchmarks/hand_floor.py`): its
+10 shape components cannot follow this hand's phalanx and metacarpal
+proportions, palm arch, finger cross-sections and tissue. The differences are
+chosen within what differs between people (our judgement; not fitted to
+measured hands): relative phalanx and metacarpal lengths of up to about
++-10 % and +-5 % (finger length ratios such as 2D:4D differ between people by
+a few per cent); a transverse palm arch a few mm deeper; flexion axes in the
+heads of the proximal bones, millimetres from the joint centres a regressor
+puts between the creases; nails about 0.5 mm proud; mm-scale creases and
+flexion bunching. The least conservative choice is `CROSS_SECTION`: on the
+round template it makes the fingers about 1.55 times as wide as deep.
+No phalanx or metacarpal is scaled by more than 12 %, no whole digit (MCP to
+tip) by more than 5 %; each rotation centre sits 5.7 mm from its scaled
+joint, and with the scaling the digit joints end up 1.6 - 13.5 mm from the
+fitter's joint centres at zero betas (tests/synth/test_fine_hand.py); a fit
+absorbs part of that with its betas and pose, which is what the floor
+measures. The keypoints differ too: after that fit the fitter's keypoints
+are still about 5.5 mm (MPJPE) and 4.4 mm (tips, its tip vertices vs the
+nail-tip points) from this hand's, a floor of the QA's keypoint errors on a
+fine session (`FloorResult.mpjpe_mm`, `tips_mm`).
 
 Ground truth (`FineHandRig.forward`): 21 keypoints in the platform's release
 order (0 wrist; 1-4 thumb; 5-8 index; 9-12 middle; 13-16 ring; 17-20 pinky),
@@ -61,17 +88,24 @@ from egopressure.synth.raster import vertex_normals
 from egopressure.synth.scene import over_device
 
 BONE_SCALE: dict[int, float] = {
-    1: 1.00, 2: 1.08, 3: 0.93,     # index: proximal, middle, distal phalanx
-    4: 1.03, 5: 0.93, 6: 1.08,     # middle
-    7: 0.96, 8: 1.09, 9: 0.94,     # pinky
-    10: 1.01, 11: 0.93, 12: 1.08,  # ring
-    13: 1.00, 14: 1.07, 15: 0.93,  # thumb: metacarpal, proximal, distal
+    1: 1.00, 2: 1.10, 3: 0.91,     # index: proximal, middle, distal phalanx
+    4: 1.04, 5: 0.91, 6: 1.10,     # middle
+    7: 0.95, 8: 1.12, 9: 0.92,     # pinky
+    10: 1.01, 11: 0.91, 12: 1.10,  # ring
+    13: 1.00, 14: 1.09, 15: 0.91,  # thumb: metacarpal, proximal, distal
 }
 """Length factor of the bone that ends at joint j (MANO order); the root's bones to the MCPs/CMC are unchanged."""
-TIP_SCALE: dict[str, float] = {"thumb": 1.08, "index": 1.07, "middle": 0.93, "ring": 1.07, "pinky": 0.94}
+TIP_SCALE: dict[str, float] = {"thumb": 1.10, "index": 1.09, "middle": 0.91, "ring": 1.09, "pinky": 0.92}
 """Length factor of each distal phalanx (last joint -> tip)."""
+METACARPAL_SCALE: dict[int, float] = {1: 1.05, 4: 0.97, 7: 0.95, 10: 1.04, 13: 1.00}
+"""Length factor of the root's bone to each digit's first joint (index, middle, pinky, ring MCP; thumb CMC):
+where each finger sits on the palm."""
 CROSS_SECTION = (0.76, 1.18)
 """(dorsal-palmar, lateral) scale of the fingers' and thumb's cross-sections about their bone axes."""
+PALM_ARCH_M = 0.003
+"""Transverse metacarpal arch deeper than the template's: the palm (its root-weighted tissue, and the
+middle and ring MCP joints with their fingers) is raised dorsally by this much on the line between the
+index and pinky MCPs, falling off as 1 - s^2 to zero at them (s: position across that line), m."""
 JOINT_OFFSET_M = (0.004, -0.004)
 """Rotation centre of every digit joint relative to the fitter's joint centre: (distal along the bone, dorsal), m."""
 WEIGHT_GAMMA = 2.5
@@ -222,6 +256,21 @@ def _smoothstep(x: np.ndarray) -> np.ndarray:
 # -- the fine hand ---------------------------------------------------------------------------
 
 
+class _PalmArch:
+    """`PALM_ARCH_M`'s dorsal lift of points in the model's canonical frame (+y dorsal on both sides)."""
+
+    def __init__(self, joints: np.ndarray):
+        a, b = joints[1], joints[7]  # index and pinky MCP
+        self.centre = 0.5 * (a + b)
+        self.half = 0.5 * float(np.linalg.norm(b - a))
+        self.across = (b - a) / (2 * self.half)
+
+    def lift(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) displacement, m."""
+        s = ((points - self.centre) @ self.across) / self.half
+        return (PALM_ARCH_M * np.clip(1.0 - s * s, 0.0, None))[:, None] * np.array([0.0, 1.0, 0.0])
+
+
 @dataclass(frozen=True)
 class FineRest:
     """The fine hand's rest state for one shape (metres, the model's canonical frame).
@@ -320,10 +369,11 @@ class FineHand:
         W = self.weights
         # Bone scaling along the chain; the tissue of each segment stretches with it.
         Js = J.copy()
+        arch = _PalmArch(J)
         for j in range(1, 16):
             p = self.parents[j]
-            s = BONE_SCALE.get(j, 1.0) if p != 0 else 1.0
-            Js[j] = Js[p] + s * (J[j] - J[p])
+            s = BONE_SCALE.get(j, 1.0) if p != 0 else METACARPAL_SCALE.get(j, 1.0)
+            Js[j] = Js[p] + s * (J[j] - J[p]) + (arch.lift(J[j][None])[0] if p == 0 and j != 13 else 0.0)
         shift = W @ (Js - J)
         stretch = np.zeros_like(v)
         section = np.zeros_like(v)
@@ -339,7 +389,7 @@ class FineHand:
                 stretch += W[:, j:j + 1] * ((s - 1.0) * t)[:, None] * a
                 section += W[:, j:j + 1] * (((CROSS_SECTION[0] - 1.0) * (d @ dor))[:, None] * dor
                                             + ((CROSS_SECTION[1] - 1.0) * (d @ lat))[:, None] * lat)
-        v = v + shift + stretch + section
+        v = v + shift + stretch + section + W[:, :1] * arch.lift(v)
         centres = Js.copy()
         for j in range(1, 16):
             a, _, dor = fr[j]
@@ -632,5 +682,6 @@ def fine_hand(side: str = "right") -> FineHand:
 
 __all__ = [
     "BONE_SCALE", "CREASE_DEPTH_M", "CROSS_SECTION", "FineHand", "FineHandRig", "FineRest", "FineUVPressureSampler",
-    "JOINT_OFFSET_M", "NAIL_HEIGHT_M", "fine_hand", "fine_hand_assets", "fine_hand_of", "groundtruth_groups", "loop_subdivision", "red_green_refinement",
+    "JOINT_OFFSET_M", "METACARPAL_SCALE", "NAIL_HEIGHT_M", "PALM_ARCH_M", "fine_hand", "fine_hand_assets",
+    "fine_hand_of", "groundtruth_groups", "loop_subdivision", "red_green_refinement",
 ]

@@ -325,30 +325,87 @@ def is_groundtruth_shape(shape_path: str | os.PathLike) -> bool:
     return (src.decode() if isinstance(src, bytes) else str(src)) == GT_ANNOTATION_SOURCE
 
 
-def annotation_errors(sequences: list, gt_sequences: list) -> dict[str, float]:
+def annotation_errors(sequences: list, gt_sequences: list) -> dict[str, float | str]:
     """How far an annotation (`sequences`, e.g. the pipeline's) is from the
-    ground truth of the same sequences (`gt_sequences`), over the frames both
-    annotate: "mpjpe_mm" (mean joint position error over the 21 joints),
-    "v2v_mm" (mean vertex error over the 778 vertices), millimetres, and
-    "frames" (frames compared). Sequences are matched by id."""
+    ground truth of the same sequences (`gt_sequences`, this module's
+    ground-truth stores), over the frames both annotate: "mpjpe_mm" (mean
+    joint position error over the 21 keypoints), "v2v_mm" (mean error of the
+    778 annotated vertices), millimetres, "frames" (frames compared) and
+    "v2v_definition" (`egopressure.qa.metrics.V2V_DEFINITIONS`). Sequences
+    are matched by id.
+
+    Measured against what the simulator rendered (`SequenceGroundTruth.true_surface`,
+    read through the ground-truth store's `groundtruth_file`): for a session
+    that rendered the fitter's model, the ground-truth store's own keypoints
+    and vertices, vertex i against vertex i; for the fine hand
+    (`hand_surface` "fine"), its keypoints (tips: the nail-tip points) and
+    the distance of each annotated vertex to the nearest point of the fine
+    surface (the store's 778-vertex mesh is only a stand-in there). A
+    ground-truth store without a `groundtruth_file` attribute is compared as
+    a fitter one. The "v2v_definition" is "mixed: ..." when both kinds of
+    session are given."""
     from egopressure.io.release_schema import read_shape_annotation
+    from egopressure.qa.metrics import V2V_DEFINITIONS, vertex_to_surface_mm
 
     gt_by_id = {s.shape.id: s for s in gt_sequences}
     missing = sorted(s.shape.id for s in sequences if s.shape.id not in gt_by_id)
     if missing:
         raise ValueError(f"annotation_errors: no ground truth for {missing}")
-    joint_err, vert_err = [], []
+    joint_err, vert_err, kinds = [], [], set()
     for s in sequences:
-        a, g = read_shape_annotation(s.shape.path), read_shape_annotation(gt_by_id[s.shape.id].shape.path)
+        gs = gt_by_id[s.shape.id]
+        a, g = read_shape_annotation(s.shape.path), read_shape_annotation(gs.shape.path)
         if len(a) != len(g):
             raise ValueError(f"annotation_errors: {s.shape.id}: {len(a)} annotated frames vs {len(g)} in the ground "
                              f"truth (different sync timelines)")
         both = a.has_annotation & g.has_annotation
-        joint_err.append(np.linalg.norm(a.joint_position[both] - g.joint_position[both], axis=-1).mean(axis=-1))
-        vert_err.append(np.linalg.norm(a.vertices[both] - g.vertices[both], axis=-1).mean(axis=-1))
-    j, v = np.concatenate(joint_err) if joint_err else np.zeros(0), np.concatenate(vert_err) if vert_err else np.zeros(0)
+        fine = _fine_truth(gs)
+        if fine is None:
+            kinds.add("fitter")
+            joint_err.append(np.linalg.norm(a.joint_position[both] - g.joint_position[both], axis=-1).mean(axis=-1))
+            vert_err.append(np.linalg.norm(a.vertices[both] - g.vertices[both], axis=-1).mean(axis=-1))
+            continue
+        kinds.add("fine")
+        true_v, faces, true_k = fine
+        if len(true_v) != len(a):
+            raise ValueError(f"annotation_errors: {s.shape.id}: {len(a)} annotated frames vs {len(true_v)} "
+                             f"ground-truth frames on the ground-truth store's sync timeline")
+        joint_err.append(np.linalg.norm(a.joint_position[both] - true_k[both], axis=-1).mean(axis=-1))
+        fitted = np.asarray(a.vertices[both], np.float64)
+        vert_err.append(vertex_to_surface_mm([fitted], true_v[both], faces)[0] / 1000.0)
+    j = np.concatenate(joint_err) if joint_err else np.zeros(0)
+    v = np.concatenate(vert_err) if vert_err else np.zeros(0)
+    if len(kinds) == 1:
+        definition = V2V_DEFINITIONS[kinds.pop()]
+    else:  # none (no sequences) or both kinds
+        definition = "mixed: " + "; ".join(f"{k} sessions: {V2V_DEFINITIONS[k]}" for k in sorted(kinds))
     return {"mpjpe_mm": float(1000 * j.mean()) if len(j) else float("nan"),
-            "v2v_mm": float(1000 * v.mean()) if len(v) else float("nan"), "frames": float(len(j))}
+            "v2v_mm": float(1000 * v.mean()) if len(v) else float("nan"), "frames": float(len(j)),
+            "v2v_definition": definition}
+
+
+def _fine_truth(gt_sequence) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The fine hand's truth on the ground-truth store's sync timeline: (vertices (T, Vf, 3) m, faces,
+    keypoints (T, 21, 3) m) when the store's session rendered the fine hand, else None."""
+    from egopressure.synth.groundtruth import load_groundtruth
+
+    with h5py.File(gt_sequence.shape.path, "r") as f:
+        gfile = f.attrs.get("groundtruth_file")
+    if gfile is None:  # not written by publish_groundtruth_annotation: compare with the store's own annotation
+        return None
+    gpath = Path(gfile.decode() if isinstance(gfile, bytes) else str(gfile))
+    if not gpath.is_file():
+        raise FileNotFoundError(f"annotation_errors: {gt_sequence.shape.path}: its groundtruth_file {gpath} is missing "
+                                f"(needed to tell a fine-hand session from a fitter one)")
+    with h5py.File(gpath, "r") as f:
+        surface = f.attrs.get("hand_surface", "fitter")
+    if (surface.decode() if isinstance(surface, bytes) else str(surface)) != "fine":
+        return None
+    gt = load_groundtruth(gpath.parent.with_name(gpath.parent.name[: -len(".groundtruth")]), gpath.stem)
+    with h5py.File(gt_sequence.sync.path, "r") as f:
+        k = f["timeline/trigger_index"][()]
+    v, faces, kp = gt.true_surface()
+    return np.asarray(v[k], np.float64), faces, np.asarray(kp[k], np.float64)
 
 
 __all__ = ["GT_ANNOTATION_SOURCE", "GT_SHAPE_STAGE", "benchmark_sim_config", "benchmark_workspace",

@@ -8,7 +8,8 @@ import pytest
 from egopressure.hand import anatomy
 from egopressure.hand.mesh import boundary_loops, is_edge_manifold
 from egopressure.synth.fine_hand import (
-    NAIL_HEIGHT_M, FineHandRig, FineUVPressureSampler, fine_hand, loop_subdivision, red_green_refinement,
+    METACARPAL_SCALE, NAIL_HEIGHT_M, PALM_ARCH_M, FineHandRig, FineUVPressureSampler, fine_hand, loop_subdivision,
+    red_green_refinement,
 )
 from egopressure.synth.raster import vertex_normals
 from egopressure.synth.representation_floor import surface_distance_mm
@@ -50,12 +51,18 @@ def test_skeleton_and_weights_differ_from_the_fitters(hand):
     rest = hand.rest(np.zeros(10))
     J = np.asarray(m.J_regressor) @ np.asarray(m.v_template)
     np.testing.assert_allclose(rest.joints, J)
-    offset = np.linalg.norm(rest.centres[1:] - J[1:], axis=1)
-    assert offset.min() > 0.002 and offset.max() < 0.010  # a few mm, every digit joint
+    offset = np.linalg.norm(rest.centres[1:] - rest.scaled_joints[1:], axis=1)
+    assert offset.min() > 0.002 and offset.max() < 0.010  # rotation centres: a few mm, every digit joint
+    moved = np.linalg.norm(rest.centres[1:] - J[1:], axis=1)
+    assert moved.min() > 0.001 and moved.max() < 0.016  # with the bone scaling and the palm arch
     p = np.asarray(m.parents)
-    ratio = np.linalg.norm(rest.scaled_joints[2:] - rest.scaled_joints[p[2:]], axis=1) / \
-        np.linalg.norm(J[2:] - J[p[2:]], axis=1)
-    assert np.abs(ratio - 1).max() > 0.05 and np.abs(ratio - 1).max() < 0.12
+    ratio = np.linalg.norm(rest.scaled_joints[1:] - rest.scaled_joints[p[1:]], axis=1) / \
+        np.linalg.norm(J[1:] - J[p[1:]], axis=1)
+    assert np.abs(ratio - 1).max() > 0.05 and np.abs(ratio - 1).max() <= 0.12 + 1e-9
+    assert np.abs(ratio[[0, 3, 6, 9]] - 1).max() > 0.02  # metacarpals too (where the fingers sit on the palm)
+    for j in (4, 10):  # the deeper palm arch lifts the middle and ring MCPs dorsally (+y), nothing else
+        lift = rest.scaled_joints[j] - (J[0] + METACARPAL_SCALE[j] * (J[j] - J[0]))
+        assert lift[1] > 0.6 * PALM_ARCH_M and np.abs(lift[[0, 2]]).max() < 1e-12
     w_up = hand.upsample_attribute(np.asarray(m.weights))
     np.testing.assert_allclose(hand.weights.sum(1), 1.0)
     assert np.abs(hand.weights - w_up).max() > 0.1
@@ -136,13 +143,16 @@ def test_uv_sampler_lies_on_the_fine_surface(hand):
 
 
 @pytest.mark.slow
-def test_representation_floor_is_at_least_1mm():
+def test_representation_floor_is_above_1mm():
+    """Two of the default poses (flat and fist), 600 steps: 1.23 mm measured, as at 1000 steps (1.22) and
+    close to the default figure (1.19 mm, four poses, 1000 steps); a fit from the driving parameters that
+    has not converged would read high, so the fit must also have improved on them by far (2.21 mm)."""
     from egopressure.synth.representation_floor import representation_floor
 
-    r = representation_floor(poses=("flat", "fist"), steps=60, lr=3e-3)
-    assert r.loss_curve[-1] < r.loss_curve[0]  # the fit improved on the driving parameters
-    assert r.mean_mm < r.start_mean_mm
-    assert r.mean_mm >= 1.0
+    r = representation_floor(poses=("flat", "fist"), steps=600)
+    assert np.mean(r.loss_curve[-20:]) < 0.5 * r.loss_curve[0]  # the fit converged well below its start
+    assert r.mean_mm < 0.7 * r.start_mean_mm
+    assert r.mean_mm >= 1.1
 
 
 @pytest.mark.slow
