@@ -130,6 +130,18 @@ def penetration(vertices: np.ndarray) -> np.ndarray:
     return np.where(over_device(vertices[..., :2]) & (vertices[..., 2] > 0), vertices[..., 2], 0.0)
 
 
+def penetrating_landing(vertices: np.ndarray, normals: np.ndarray, min_normal_z: float = 0.05
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices (V, 3) below the pad plane over the device, as indices
+    (P,), and the displacement (P,) metres along their `normals` (V, 3) that
+    lands each on the plane: s = -z / n_z, n_z clamped to >= `min_normal_z`
+    (0 for a normal facing away from the pad)."""
+    pen = penetration(vertices)
+    hit = np.flatnonzero(pen > 0)
+    nz = normals[hit, 2]
+    return hit, np.where(nz > 0, -pen[hit] / np.maximum(nz, min_normal_z), 0.0)
+
+
 def deform_on_pad(vertices: np.ndarray, normals: np.ndarray, falloff_m: float = 0.006,
                   min_normal_z: float = 0.05) -> np.ndarray:
     """Soft-tissue flattening of one hand (V, 3) against the pad: the
@@ -139,13 +151,10 @@ def deform_on_pad(vertices: np.ndarray, normals: np.ndarray, falloff_m: float = 
     land on the plane; n_z clamped to >= `min_normal_z`); others within
     `falloff_m` of them get the most negative of s_u (1 - (r / R)^2)^2 over
     the penetrating vertices u at distance r (a smooth falloff)."""
-    pen = penetration(vertices)
     s = np.zeros(len(vertices))
-    hit = np.flatnonzero(pen > 0)
+    hit, s_own = penetrating_landing(vertices, normals, min_normal_z)
     if len(hit) == 0:
         return s
-    nz = normals[hit, 2]
-    s_own = np.where(nz > 0, -pen[hit] / np.maximum(nz, min_normal_z), 0.0)
     d = np.linalg.norm(vertices[:, None, :] - vertices[None, hit, :], axis=2)  # (V, P)
     w = np.clip(1.0 - (d / falloff_m) ** 2, 0.0, None) ** 2
     s = np.minimum(0.0, (w * s_own[None, :]).min(axis=1))

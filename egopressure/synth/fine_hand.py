@@ -83,7 +83,7 @@ from egopressure.hand import anatomy
 from egopressure.hand.lbs import _tree_levels, batch_rigid_transform, batch_rodrigues
 from egopressure.hand.mesh import boundary_edges, mesh_graph_laplacian_smooth
 from egopressure.hand.model import HandModel
-from egopressure.synth.contact import HandPose, UVPressureSampler, penetration
+from egopressure.synth.contact import HandPose, UVPressureSampler, penetrating_landing, penetration
 from egopressure.synth.raster import vertex_normals
 from egopressure.synth.scene import over_device
 
@@ -573,13 +573,11 @@ class FineHandRig:
         BULGE_GAIN * pen_u * 4 q (1 - q) (q = r / BULGE_RADIUS_M), the largest
         over the contact vertices u, zero at the patch and at the radius. No
         vertex is moved through the plane."""
-        pen = penetration(vertices)
         s = np.zeros(len(vertices))
-        hit = np.flatnonzero(pen > 0)
+        hit, s_own = penetrating_landing(vertices, normals, min_normal_z)
         if len(hit) == 0:
             return s
-        nz = normals[hit, 2]
-        s_own = np.where(nz > 0, -pen[hit] / np.maximum(nz, min_normal_z), 0.0)
+        pen = penetration(vertices)
         tree = cKDTree(vertices[hit])
         D = tree.sparse_distance_matrix(cKDTree(vertices), max(FLATTEN_FALLOFF_M, BULGE_RADIUS_M),
                                         output_type="coo_matrix")
