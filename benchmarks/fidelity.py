@@ -41,49 +41,33 @@ Prints the tables, then as the last line one JSON object: split, seeds,
 sessions, sequences, preset, overrides, frames, wall_s and the figures
 (`<metric>[_<stage>]_<stat>[_<row or family>]`, units in the names).
 
-Measured 2026-12-24 (a measurement of the quick preset on 3 test sessions,
-not of the defaults; 16 frames a sequence; the 2-core machine shared with a
-test run, load average ~5-8; runtime.torch_threads=1, the default 2-worker
-LocalCluster):
+The simulated hand is the seed split's "fine" one (`--hand-surface fitter`,
+the fitter's own model, is a named variant without the model mismatch, so
+labelled in the output); the sessions carry the simulator's default
+calibration and clock errors. A last table checks issue 20's targets (tips
+vs clicks median <= 5.68 mm, aim 4; no family above 8 mm; L_M <= 0.0558 and
+L_D <= 0.1317 after shape; each falling at every stage) and says MISSED
+where one is; the JSON lists them under "targets_missed".
 
-    .venv/bin/python benchmarks/fidelity.py --split test --sessions 3 --preset quick --work /tmp/fid/w3
+Measured 2026-12-24 at 1e88806 (the default config, all six test sessions,
+16 frames a sequence, runtime.torch_threads=1, the 2-core machine otherwise
+idle; 549 s for the six pipeline runs, 465 s for the fitter variant):
 
-wall 192 s for the three pipeline runs (203 s for the whole command, with
-the simulation). Seeds 101 (right hand, white pad: index press high, press
-palm low), 102 (left, green: pinch thumb-down high, press fingers low), 103
-(right, dark wood: press palm-and-fingers high, press flat one-by-one low);
-cells are median [min–max] n=sessions, a family's n is 1 (each of these
-families is in one session):
+    .venv/bin/python benchmarks/fidelity.py --split test --work /work/fid
 
-| metric | row | init | pose | shape |
-|---|---|---|---|---|
-| L_M | overall | 0.262 [0.229–0.343] | 0.199 [0.193–0.216] | 0.200 [0.194–0.216] |
-| L_M | with_contact | 0.245 [0.237–0.404] | 0.218 [0.198–0.281] | 0.219 [0.199–0.278] |
-| L_M | without_contact | 0.285 [0.218–0.319] | 0.182 [0.174–0.196] | 0.183 [0.175–0.197] |
-| L_D | overall | 0.312 [0.284–0.372] | 0.248 [0.241–0.254] | 0.249 [0.241–0.255] |
-| L_D | with_contact | 0.292 [0.287–0.438] | 0.270 [0.254–0.314] | 0.271 [0.254–0.313] |
-| L_D | without_contact | 0.341 [0.279–0.345] | 0.232 [0.218–0.236] | 0.232 [0.219–0.237] |
+| after shape, median [min–max] over 6 sessions | fine hand | fitter's hand (variant) |
+|---|---|---|
+| L_M overall | 0.122 [0.101–0.149] | 0.115 [0.092–0.187] |
+| L_D overall | 0.183 [0.118–0.254] | 0.168 [0.108–0.295] |
+| tips vs clicks, mm (init -> pose) | 25.5 -> 21.1 [12.8–30.7] | 25.8 -> 18.1 [12.8–31.1] |
+| tips vs the simulator's nail tips, mm | 17.3 [11.4–27.0] | 16.4 [9.6–27.6] |
+| worst family (tips vs clicks) | grasp edge 29.7 | grasp edge 32.4 |
+| pressure contact IoU | 0.945 [0.594–0.975] | 0.929 [0.820–0.990] |
 
-| 3D tips error, mm (vs simulator tips / vs simulated clicks) | init | pose | shape |
-|---|---|---|---|
-| index press | 21.27 / 25.54 | 20.36 / 21.59 | 20.36 / 21.59 |
-| pinch thumb-down | 44.11 / 33.80 | 40.95 / 32.98 | 40.95 / 32.98 |
-| press fingers | 30.32 / 31.22 | 26.13 / 28.39 | 26.13 / 28.39 |
-| press flat one-by-one | 20.21 / 22.98 | 7.61 / 12.06 | 7.61 / 12.06 |
-| press palm | 26.46 / 26.16 | 11.64 / 11.86 | 11.64 / 11.86 |
-| press palm-and-fingers | 33.02 / 32.52 | 20.55 / 20.74 | 20.55 / 20.74 |
-| all, median [min–max] over 3 sessions (vs simulator) | 26.61 [23.87–37.22] | 16.00 [14.08–33.54] | 16.00 [14.08–33.54] |
-| all (vs clicks) | 27.75 [25.85–32.51] | 16.72 [16.40–30.69] | 16.72 [16.40–30.69] |
-
-Pressure reprojection: MAE 0.053 [0.022–0.076] kPa, contact IoU 0.657
-[0.432–0.868], volumetric IoU 0.655 [0.415–0.787], correlation 0.873
-[0.841–0.914].
-
-Read with care: the quick preset's budget and 16-frame sequences, so these are
-far from the demo's tuned figures (the README's 3.5-3.9 mm index-press tips
-at the defaults on the dev demo session); the shape stage moves only the
-surface (per-vertex displacement), so its keypoint tips equal the pose
-stage's.
+Every accuracy target is missed; every figure falls from stage to stage. The
+shape stage moves only the surface (per-vertex displacement), so its
+keypoint tips equal the pose stage's. README.md says why the figures are
+where they are.
 """
 
 from __future__ import annotations
