@@ -14,6 +14,7 @@ sync:
   max_tick_residual: 0.25
   timeline: markers
   pad_mode: nearest
+  pad_clock: line
   pad_max_offset: 1.0
   noise_floor_kpa: 0.5
 tracking:

@@ -365,7 +365,12 @@ def test_an_event_delivered_after_the_fallback_started_the_run_processes_nothing
     cand = Candidate(d, snapshot(d), True)
     sid, key = _identify(cand, Ledger(ws))
     first = _start_run(d, sid, key, str(ws), None, PROCESS_DEPLOYMENT)  # the fallback's run
-    # the late event: emitted as the observer does, its API look-up having missed the run (server down)
+    # the late event: emitted as the observer does, its API look-up having missed the run (server down).
+    # It goes through this process's EventsWorker, which keeps the API URL it was created with: after a
+    # test against a server of its own (test_automations.py), start a fresh one for this server
+    from prefect.events.worker import EventsWorker
+
+    EventsWorker.drain_all(timeout=10, at_exit=False)
     row = emit_session_complete(cand, ws, lookup=lambda *_: None)
     assert row["action"] == "announced"
     runs = _wait_terminal(dep.id, 2, runner)
