@@ -131,15 +131,15 @@ def penetration(vertices: np.ndarray) -> np.ndarray:
 
 
 def penetrating_landing(vertices: np.ndarray, normals: np.ndarray, min_normal_z: float = 0.05
-                        ) -> tuple[np.ndarray, np.ndarray]:
-    """The vertices (V, 3) below the pad plane over the device, as indices
-    (P,), and the displacement (P,) metres along their `normals` (V, 3) that
-    lands each on the plane: s = -z / n_z, n_z clamped to >= `min_normal_z`
-    (0 for a normal facing away from the pad)."""
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The vertices (V, 3) below the pad plane over the device: their indices
+    (P,), their depths (P,) metres, and the displacement (P,) metres along
+    their `normals` (V, 3) that lands each on the plane: s = -z / n_z, n_z
+    clamped to >= `min_normal_z` (0 for a normal facing away from the pad)."""
     pen = penetration(vertices)
     hit = np.flatnonzero(pen > 0)
-    nz = normals[hit, 2]
-    return hit, np.where(nz > 0, -pen[hit] / np.maximum(nz, min_normal_z), 0.0)
+    depth, nz = pen[hit], normals[hit, 2]
+    return hit, depth, np.where(nz > 0, -depth / np.maximum(nz, min_normal_z), 0.0)
 
 
 def deform_on_pad(vertices: np.ndarray, normals: np.ndarray, falloff_m: float = 0.006,
@@ -152,7 +152,7 @@ def deform_on_pad(vertices: np.ndarray, normals: np.ndarray, falloff_m: float = 
     `falloff_m` of them get the most negative of s_u (1 - (r / R)^2)^2 over
     the penetrating vertices u at distance r (a smooth falloff)."""
     s = np.zeros(len(vertices))
-    hit, s_own = penetrating_landing(vertices, normals, min_normal_z)
+    hit, _, s_own = penetrating_landing(vertices, normals, min_normal_z)
     if len(hit) == 0:
         return s
     d = np.linalg.norm(vertices[:, None, :] - vertices[None, hit, :], axis=2)  # (V, P)

@@ -83,7 +83,7 @@ from egopressure.hand import anatomy
 from egopressure.hand.lbs import _tree_levels, batch_rigid_transform, batch_rodrigues
 from egopressure.hand.mesh import boundary_edges, mesh_graph_laplacian_smooth
 from egopressure.hand.model import HandModel
-from egopressure.synth.contact import HandPose, UVPressureSampler, penetrating_landing, penetration
+from egopressure.synth.contact import HandPose, UVPressureSampler, penetrating_landing
 from egopressure.synth.raster import vertex_normals
 from egopressure.synth.scene import over_device
 
@@ -574,10 +574,9 @@ class FineHandRig:
         over the contact vertices u, zero at the patch and at the radius. No
         vertex is moved through the plane."""
         s = np.zeros(len(vertices))
-        hit, s_own = penetrating_landing(vertices, normals, min_normal_z)
+        hit, depth, s_own = penetrating_landing(vertices, normals, min_normal_z)
         if len(hit) == 0:
             return s
-        pen = penetration(vertices)
         tree = cKDTree(vertices[hit])
         D = tree.sparse_distance_matrix(cKDTree(vertices), max(FLATTEN_FALLOFF_M, BULGE_RADIUS_M),
                                         output_type="coo_matrix")
@@ -587,7 +586,7 @@ class FineHandRig:
         np.minimum.at(follow, w_[near], (np.clip(1 - (r[near] / FLATTEN_FALLOFF_M) ** 2, 0, None) ** 2) * s_own[u[near]])
         q = r / BULGE_RADIUS_M
         bulge = np.zeros(len(vertices))
-        np.maximum.at(bulge, w_, BULGE_GAIN * pen[hit][u] * np.clip(4 * q * (1 - q), 0, None))
+        np.maximum.at(bulge, w_, BULGE_GAIN * depth[u] * np.clip(4 * q * (1 - q), 0, None))
         s = follow + bulge
         s[hit] = s_own
         # Never through the pad: cap the motion of downward-facing vertices at the plane.
